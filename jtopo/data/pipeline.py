@@ -1,0 +1,322 @@
+"""Grain input pipelines for VONet and LocNet over the TFDS sources of `tfds_builders`.
+
+Training:  `MapDataset.source` -> equal-size shard -> seeded shuffle (a new order each epoch)
+-> repeat -> OpenCV decode + resize -> photometric augmentation (train only, seeded per
+example) -> fixed-shape batches (`drop_remainder=True`, so a jitted step compiles once).
+Evaluation: the same decode, in order, every example once, the last batch padded and marked
+by a `valid` mask.
+
+`make_iterator(ds, worker_count)` turns a dataset into an iterator (optionally fed by worker
+processes) whose `get_state()` / `set_state()` checkpoint the position: a resumed run continues
+with the very batches an uninterrupted run would have seen (STYLE.md points 5, 6, 8).
+
+Batches (numpy; `B` = batch_size, `(H, W)` = image_hw):
+  * VO: `img_prev`, `img_cur` float32 `[B, H, W, 3]` in [0, 1], `target` float32 `[B, 4]`
+    (Euler6 `[dx, dy, sin, cos]` of I_{t-1} -> I_t), `frame` int32 `[B]` (id of I_t); with
+    `depth=True` also `depth_prev`, `depth_cur` float32 `[B, H, W, 1]` in metres (0 = none).
+  * Places: `image` float32 `[B, H, W, 3]`, `label` int32 `[B]`, `pose` float32 `[B, 3]`,
+    `frame` int32 `[B]`; with `depth=True` also `depth` float32 `[B, H, W, 1]`.
+  * Eval variants add `valid` bool `[B]` (False on the padding of the last batch).
+
+>>> import numpy as np, cv2
+>>> png = cv2.imencode(".png", np.zeros((8, 8, 3), np.uint8))[1].tobytes()
+>>> src = [{"image": png, "label": i, "pose": np.zeros(3), "frame": i} for i in range(5)]
+>>> it = make_iterator(place_eval_dataset(src, batch_size=2, image_hw=(4, 4)))
+>>> [b["valid"].tolist() for b in it]
+[[True, True], [True, True], [True, False]]
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any, Sequence
+
+import cv2
+import grain
+import numpy as np
+
+from jtopo.errors import ConfigError, ImageError
+
+VO_KEYS = ("img_prev", "img_cur", "target", "frame_cur")
+VO_DEPTH_KEYS = ("depth_prev", "depth_cur")
+PLACE_KEYS = ("image", "label", "pose", "frame")
+
+
+@dataclasses.dataclass(frozen=True)
+class Augmentation:
+  """Photometric jitter ranges (uniform, per example): a change of light, camera or season.
+
+  Attributes:
+    brightness: additive offset in [-b, b] (images are in [0, 1]).
+    contrast: factor in [1 - c, 1 + c] about the image mean.
+    saturation: factor in [1 - s, 1 + s] about the grey image.
+    colour: per-channel gain in [1 - g, 1 + g] (a colour cast).
+  """
+  brightness: float = 0.2
+  contrast: float = 0.2
+  saturation: float = 0.2
+  colour: float = 0.1
+
+  def sample(self, rng: np.random.Generator) -> dict:
+    return {"brightness": rng.uniform(-self.brightness, self.brightness),
+            "contrast": rng.uniform(1 - self.contrast, 1 + self.contrast),
+            "saturation": rng.uniform(1 - self.saturation, 1 + self.saturation),
+            "gains": rng.uniform(1 - self.colour, 1 + self.colour, size=3).astype(np.float32)}
+
+
+def apply_jitter(img: np.ndarray, p: dict) -> np.ndarray:
+  """Applies sampled jitter `p` to `float32 [H, W, 3]` in [0, 1]; the result stays in [0, 1]."""
+  mean = img.mean()
+  img = (img - mean) * p["contrast"] + mean + p["brightness"]
+  grey = img.mean(axis=-1, keepdims=True)
+  img = grey + (img - grey) * p["saturation"]
+  img = img * p["gains"]
+  return np.clip(img, 0.0, 1.0).astype(np.float32)
+
+
+def decode_rgb(data: bytes, image_hw: tuple[int, int], frame: Any = None) -> np.ndarray:
+  """PNG/JPEG bytes -> `float32 [H, W, 3]` RGB in [0, 1], resized to `image_hw = (H, W)`."""
+  img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+  if img is None:
+    raise ImageError(None, "cannot decode the image bytes of this example (corrupt data "
+                     "source?)", frame=frame)
+  img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+  img = _resize(img, image_hw, cv2.INTER_AREA, cv2.INTER_LINEAR)
+  return img.astype(np.float32) * np.float32(1.0 / 255.0)
+
+
+def decode_depth_m(data: bytes, image_hw: tuple[int, int], frame: Any = None) -> np.ndarray:
+  """16-bit millimetre PNG bytes -> `float32 [H, W, 1]` metres, resized to `image_hw`."""
+  d = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+  if d is None or d.ndim != 2 or d.dtype != np.uint16:
+    raise ImageError(None, "cannot decode the depth bytes of this example as a 16-bit "
+                     "1-channel PNG", frame=frame)
+  # Nearest neighbour: averaging across a depth edge invents surfaces that are not there.
+  d = _resize(d, image_hw, cv2.INTER_NEAREST, cv2.INTER_NEAREST)
+  return (d.astype(np.float32) * np.float32(1e-3))[..., None]
+
+
+def _resize(img, image_hw, down, up):
+  h, w = image_hw
+  if img.shape[:2] == (h, w):
+    return img
+  interp = down if h < img.shape[0] and w < img.shape[1] else up
+  return cv2.resize(img, (w, h), interpolation=interp)
+
+
+# The transforms are classes (not closures) so that worker processes can pickle them.
+class _DecodeVO(grain.transforms.Map):
+
+  def __init__(self, image_hw, depth):
+    self.image_hw, self.depth = tuple(image_hw), depth
+
+  def map(self, ex):
+    frame = int(ex["frame_cur"])
+    out = {"img_prev": decode_rgb(ex["img_prev"], self.image_hw, frame),
+           "img_cur": decode_rgb(ex["img_cur"], self.image_hw, frame),
+           "target": np.asarray(ex["target"], np.float32),
+           "frame": np.int32(frame)}
+    if self.depth:
+      out["depth_prev"] = decode_depth_m(ex["depth_prev"], self.image_hw, frame)
+      out["depth_cur"] = decode_depth_m(ex["depth_cur"], self.image_hw, frame)
+    return out
+
+
+class _DecodePlace(grain.transforms.Map):
+
+  def __init__(self, image_hw, depth):
+    self.image_hw, self.depth = tuple(image_hw), depth
+
+  def map(self, ex):
+    frame = int(ex["frame"])
+    out = {"image": decode_rgb(ex["image"], self.image_hw, frame),
+           "label": np.int32(ex["label"]),
+           "pose": np.asarray(ex["pose"], np.float32),
+           "frame": np.int32(frame)}
+    if self.depth:
+      out["depth"] = decode_depth_m(ex["depth"], self.image_hw, frame)
+    return out
+
+
+class _Augment(grain.transforms.RandomMap):
+  """Jitters the RGB fields of an example with one draw for all of them.
+
+  A VO pair gets the same jitter on both frames: the change models another day or camera, and a
+  brightness jump between consecutive frames would be a cue unrelated to motion.
+  """
+
+  def __init__(self, keys: Sequence[str], aug: Augmentation):
+    self.keys, self.aug = tuple(keys), aug
+
+  def random_map(self, ex, rng: np.random.Generator):
+    p = self.aug.sample(rng)
+    ex = dict(ex)
+    for k in self.keys:
+      ex[k] = apply_jitter(ex[k], p)
+    return ex
+
+
+class _AddValid(grain.transforms.MapWithIndex):
+
+  def __init__(self, n: int):
+    self.n = n
+
+  def map_with_index(self, index, ex):
+    ex = dict(ex)
+    ex["valid"] = np.bool_(index < self.n)
+    return ex
+
+
+def _derived_seeds(seed: int) -> tuple[int, int]:
+  # Grain shuffles epoch e with `seed + e`, so seeds 0 and 1 would share orders one epoch
+  # apart; SeedSequence gives unrelated streams for shuffling and augmentation.
+  s = np.random.SeedSequence(int(seed)).generate_state(2)
+  return int(s[0]), int(s[1])
+
+
+def _check_args(source, batch_size, image_hw, shard_index, shard_count, keys):
+  if not (isinstance(batch_size, (int, np.integer)) and batch_size > 0):
+    raise ConfigError(None, f"batch_size must be a positive int, got {batch_size!r}",
+                      key="batch_size")
+  if (len(image_hw) != 2 or not all(isinstance(v, (int, np.integer)) and v > 0
+                                    for v in image_hw)):
+    raise ConfigError(None, f"image_hw must be (height, width) of positive ints, got "
+                      f"{image_hw!r}", key="image_hw")
+  if not (0 <= shard_index < shard_count):
+    raise ConfigError(None, f"need 0 <= shard_index < shard_count, got {shard_index}, "
+                      f"{shard_count}", key="shard_index")
+  if len(source) == 0:
+    raise ConfigError(None, "the data source is empty", key="source")
+  missing = [k for k in keys if k not in source[0]]
+  if missing:
+    raise ConfigError(None, f"the data source's examples lack {missing} (has "
+                      f"{sorted(source[0])}); for depth, build the route with depth",
+                      key=missing[0])
+
+
+def _train_dataset(source, decode, aug_keys, *, batch_size, seed, train, num_epochs,
+                   shard_index, shard_count, augmentation):
+  ds = grain.MapDataset.source(source)
+  # Equal-size shards (the few examples past a multiple of shard_count are left out), so every
+  # host has the same number of batches and no host waits for another at an epoch's end.
+  per_shard = len(ds) // shard_count
+  if per_shard < batch_size:
+    raise ConfigError(None, f"a shard holds {per_shard} examples, fewer than batch_size "
+                      f"{batch_size}: no full batch", key="batch_size")
+  ds = ds[:per_shard * shard_count][shard_index::shard_count]
+  shuffle_seed, aug_seed = _derived_seeds(seed)
+  ds = ds.shuffle(seed=shuffle_seed).repeat(num_epochs).map(decode)
+  if train and augmentation is not None:
+    ds = ds.random_map(_Augment(aug_keys, augmentation), seed=aug_seed)
+  return ds.batch(batch_size, drop_remainder=True)
+
+
+def _eval_dataset(source, decode, *, batch_size, shard_index, shard_count):
+  ds = grain.MapDataset.source(source)
+  n = len(ds)
+  # Every shard gets ceil(n / count) slots, padded to whole batches, so all hosts run the same
+  # number of steps; padding repeats the shard's last example with valid=False.
+  idx = list(range(shard_index, n, shard_count))
+  slots = math.ceil(math.ceil(n / shard_count) / batch_size) * batch_size
+  real = len(idx)
+  idx += [idx[-1] if idx else n - 1] * (slots - real)
+  ds = ds.slice(idx).map(decode).map_with_index(_AddValid(real))
+  return ds.batch(batch_size, drop_remainder=True)
+
+
+def vo_dataset(source, *, batch_size: int, image_hw: tuple[int, int], seed: int,
+               train: bool, num_epochs: int | None = None, shard_index: int = 0,
+               shard_count: int = 1, depth: bool = False,
+               augmentation: Augmentation | None = Augmentation()) -> grain.MapDataset:
+  """Batches of VO pairs for training (`train=True`: augmented) or validation.
+
+  Args:
+    source: a split of `tfds_builders.build_datasets(...).vo` (any random-access sequence of
+      VO-pair example dicts).
+    batch_size: examples a batch, per host (`B`).
+    image_hw: `(H, W)` the images are resized to.
+    seed: data-order seed; the same seed gives the same batches.
+    train: apply the photometric `augmentation`.
+    num_epochs: passes over the data; None repeats forever.
+    shard_index, shard_count: this host's shard (e.g. `jax.process_index()`, `process_count()`).
+    depth: add `depth_prev`, `depth_cur` `[B, H, W, 1]`.
+    augmentation: the jitter ranges (None: no augmentation even in training).
+
+  Returns:
+    A `grain.MapDataset` of batches (see the module docstring); iterate with `make_iterator`.
+
+  Raises:
+    ConfigError: bad arguments, or a source without the needed fields.
+  """
+  keys = VO_KEYS + (VO_DEPTH_KEYS if depth else ())
+  _check_args(source, batch_size, image_hw, shard_index, shard_count, keys)
+  return _train_dataset(source, _DecodeVO(image_hw, depth), ("img_prev", "img_cur"),
+                        batch_size=batch_size, seed=seed, train=train, num_epochs=num_epochs,
+                        shard_index=shard_index, shard_count=shard_count,
+                        augmentation=augmentation)
+
+
+def place_dataset(source, *, batch_size: int, image_hw: tuple[int, int], seed: int,
+                  train: bool, num_epochs: int | None = None, shard_index: int = 0,
+                  shard_count: int = 1, depth: bool = False,
+                  augmentation: Augmentation | None = Augmentation()) -> grain.MapDataset:
+  """Batches of labelled frames for LocNet; arguments as in `vo_dataset`.
+
+  `source` is a split of `build_datasets(...).places`.
+  """
+  keys = PLACE_KEYS + (("depth",) if depth else ())
+  _check_args(source, batch_size, image_hw, shard_index, shard_count, keys)
+  return _train_dataset(source, _DecodePlace(image_hw, depth), ("image",),
+                        batch_size=batch_size, seed=seed, train=train, num_epochs=num_epochs,
+                        shard_index=shard_index, shard_count=shard_count,
+                        augmentation=augmentation)
+
+
+def vo_eval_dataset(source, *, batch_size: int, image_hw: tuple[int, int],
+                    shard_index: int = 0, shard_count: int = 1,
+                    depth: bool = False) -> grain.MapDataset:
+  """Every VO pair once, in order, unaugmented; the last batch padded (`valid` bool `[B]`).
+
+  Sharded, host `i` gets pairs `i, i + count, ...`.
+  """
+  keys = VO_KEYS + (VO_DEPTH_KEYS if depth else ())
+  _check_args(source, batch_size, image_hw, shard_index, shard_count, keys)
+  return _eval_dataset(source, _DecodeVO(image_hw, depth), batch_size=batch_size,
+                       shard_index=shard_index, shard_count=shard_count)
+
+
+def place_eval_dataset(source, *, batch_size: int, image_hw: tuple[int, int],
+                       shard_index: int = 0, shard_count: int = 1,
+                       depth: bool = False) -> grain.MapDataset:
+  """Every frame of a run once, in order, for inference; padded like `vo_eval_dataset`."""
+  keys = PLACE_KEYS + (("depth",) if depth else ())
+  _check_args(source, batch_size, image_hw, shard_index, shard_count, keys)
+  return _eval_dataset(source, _DecodePlace(image_hw, depth), batch_size=batch_size,
+                       shard_index=shard_index, shard_count=shard_count)
+
+
+def make_iterator(ds: grain.MapDataset, worker_count: int = 0, *, read_threads: int = 4,
+                  prefetch_batches: int = 8, worker_buffer_size: int = 2):
+  """An iterator over `ds` whose position is checkpointable.
+
+  Args:
+    ds: a dataset from `vo_dataset`, `place_dataset` or the eval variants.
+    worker_count: worker processes decoding batches (0: threads in this process only).
+    read_threads: threads per process that compute batches ahead.
+    prefetch_batches: batches each process computes ahead.
+    worker_buffer_size: batches each worker process holds ready.
+
+  Returns:
+    A `grain.DatasetIterator`: `next(it)` gives a batch dict; `it.get_state()` returns a small
+    JSON-able dict, and `it.set_state(state)` on a fresh iterator of the same dataset resumes
+    right after the last batch taken when the state was saved.
+  """
+  if worker_count < 0:
+    raise ConfigError(None, f"worker_count must be >= 0, got {worker_count}", key="worker_count")
+  it_ds = ds.to_iter_dataset(grain.ReadOptions(num_threads=read_threads,
+                                               prefetch_buffer_size=prefetch_batches))
+  if worker_count > 0:
+    it_ds = it_ds.mp_prefetch(grain.MultiprocessingOptions(
+        num_workers=worker_count, per_worker_buffer_size=worker_buffer_size))
+  return iter(it_ds)
