@@ -1,0 +1,91 @@
+"""Flax NNX networks of jtopo: VONet, LocNet, the paper's baselines and their building blocks.
+
+Conventions every model keeps:
+  * constructed as `Model(..., rngs=nnx.Rngs(seed))`; dropout and BatchNorm follow
+    `model.train()` / `model.eval()`;
+  * images enter as float32 `[B, H, W, C]` in [0, 1] and are normalised inside (ImageNet
+    statistics for RGB); depth images (DepthVONet) in metres;
+  * "vo" models map two images to `[B, 4] = [dx, dy, sin dθ, cos dθ]`, "place" models one
+    image to logits `[B, num_places]`;
+  * no Python-side state: `graphdef, state = nnx.split(model)` and a pure `jax.jit` function of
+    `state` see everything.
+
+>>> from flax import nnx
+>>> import jax.numpy as jnp
+>>> net = build_model("vonet", block_layers=(1, 1, 1), fusion_layers=1, growth_rate=4,
+...                   stem_features=(8, 8), hidden=16, head_hidden=8, rngs=nnx.Rngs(0))
+>>> net(jnp.zeros((2, 32, 32, 3)), jnp.zeros((2, 32, 32, 3))).shape
+(2, 4)
+"""
+
+from __future__ import annotations
+
+from flax import nnx
+
+from jtopo.models.baselines import (AlexNetStream, BasicBlock, Bottleneck, CnnBspp, DeepVO,
+                                    DepthVONet, ResNet)
+from jtopo.models.densenet import DenseBlock, DenseLayer, DenseNet, TransitionLayer
+from jtopo.models.layers import Conv1x1, normalize_image
+from jtopo.models.locnet import LocNet
+from jtopo.models.spp import SpatialPyramidPooling, adaptive_pool
+from jtopo.models.vonet import VONet, VONetStream
+
+# "vo": model(img_prev, img_cur) -> [B, 4]; "place": model(img) -> [B, num_places].
+MODEL_KINDS = {
+    "vonet": "vo",
+    "deepvo": "vo",
+    "cnnbspp": "vo",
+    "depthvo": "vo",
+    "locnet121": "place",
+    "locnet169": "place",
+    "locnet201": "place",
+    "resnet34": "place",
+    "resnet50": "place",
+    "resnet101": "place",
+    "resnet152": "place",
+}
+
+# What the model reads: "image" ([B, H, W, C] in [0, 1]) or "depth" ([B, H, W, 1] in metres).
+MODEL_INPUTS = {name: ("depth" if name == "depthvo" else "image") for name in MODEL_KINDS}
+
+_BUILDERS = {
+    "vonet": lambda kw: VONet(**kw),
+    "deepvo": lambda kw: DeepVO(**kw),
+    "cnnbspp": lambda kw: CnnBspp(**kw),
+    "depthvo": lambda kw: DepthVONet(**kw),
+    "locnet121": lambda kw: LocNet(depth=121, **kw),
+    "locnet169": lambda kw: LocNet(depth=169, **kw),
+    "locnet201": lambda kw: LocNet(depth=201, **kw),
+    "resnet34": lambda kw: ResNet(depth=34, **_places_as_classes(kw)),
+    "resnet50": lambda kw: ResNet(depth=50, **_places_as_classes(kw)),
+    "resnet101": lambda kw: ResNet(depth=101, **_places_as_classes(kw)),
+    "resnet152": lambda kw: ResNet(depth=152, **_places_as_classes(kw)),
+}
+
+
+def _places_as_classes(kw):
+  kw = dict(kw)
+  if "num_places" in kw:
+    kw["num_classes"] = kw.pop("num_places")
+  return kw
+
+
+def build_model(name: str, *, rngs: nnx.Rngs | None = None, seed: int = 0, **kwargs):
+  """Builds the model called `name` (a key of `MODEL_KINDS`) with constructor `kwargs`.
+
+  Place models take `num_places` (ResNets accept it for `num_classes`). `rngs` defaults to
+  `nnx.Rngs(seed)`.
+  """
+  key = name.lower()
+  if key not in _BUILDERS:
+    raise ValueError(f"unknown model {name!r}; known: {sorted(_BUILDERS)}")
+  kwargs["rngs"] = rngs if rngs is not None else nnx.Rngs(seed)
+  return _BUILDERS[key](kwargs)
+
+
+__all__ = [
+    "MODEL_KINDS", "MODEL_INPUTS", "build_model",
+    "VONet", "VONetStream", "LocNet", "DeepVO", "CnnBspp", "DepthVONet", "ResNet",
+    "DenseNet", "DenseBlock", "DenseLayer", "TransitionLayer", "SpatialPyramidPooling",
+    "AlexNetStream", "BasicBlock", "Bottleneck", "Conv1x1", "adaptive_pool", "normalize_image",
+]

@@ -1,0 +1,132 @@
+"""Small building blocks shared by every jtopo network.
+
+All tensors are NHWC (`[B, H, W, C]`) and float32. Convolution kernels are stored HWIO
+(`[kh, kw, C_in, C_out]`) like `nnx.Conv`, so the weight import in `pretrained.py` treats every
+convolution the same way.
+"""
+
+from __future__ import annotations
+
+from typing import Callable, Sequence
+
+import jax
+import jax.numpy as jnp
+from flax import nnx
+
+# torchvision's ImageNet statistics; the grey values are their channel means, so an ImageNet
+# RGB filter summed over its input channels sees a comparably scaled grey image.
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+GRAY_MEAN = (0.449,)
+GRAY_STD = (0.226,)
+
+# BatchNorm as in PyTorch (running = 0.9 running + 0.1 batch, eps 1e-5), so imported ImageNet
+# statistics and freshly trained ones mean the same thing.
+BN_MOMENTUM = 0.9
+BN_EPSILON = 1e-5
+
+conv_init = nnx.initializers.variance_scaling(2.0, "fan_out", "normal")  # He, as torchvision
+
+ACTIVATIONS: dict[str, Callable[[jax.Array], jax.Array]] = {
+    "elu": jax.nn.elu,
+    "relu": jax.nn.relu,
+}
+
+
+def activation(name: str) -> Callable[[jax.Array], jax.Array]:
+  """Returns the activation function called `name` (`"elu"` or `"relu"`)."""
+  if name not in ACTIVATIONS:
+    raise ValueError(f"unknown activation {name!r}; known: {sorted(ACTIVATIONS)}")
+  return ACTIVATIONS[name]
+
+
+def normalize_image(x: jax.Array) -> jax.Array:
+  """Standardises images `[B, H, W, C]` in [0, 1] with ImageNet (C=3) or grey (C=1) statistics.
+
+  Other channel counts are centred at 0.5 with unit scale 0.25 (a generic, documented choice).
+  """
+  c = x.shape[-1]
+  if c == 3:
+    mean, std = IMAGENET_MEAN, IMAGENET_STD
+  elif c == 1:
+    mean, std = GRAY_MEAN, GRAY_STD
+  else:
+    mean, std = (0.5,) * c, (0.25,) * c
+  return (x - jnp.asarray(mean, x.dtype)) / jnp.asarray(std, x.dtype)
+
+
+def batch_norm(features: int, rngs: nnx.Rngs) -> nnx.BatchNorm:
+  """`nnx.BatchNorm` over the channel axis with PyTorch's momentum and epsilon."""
+  return nnx.BatchNorm(features, momentum=BN_MOMENTUM, epsilon=BN_EPSILON, rngs=rngs)
+
+
+def conv(in_features: int, out_features: int, kernel: int, stride: int = 1, *,
+         padding: int | None = None, use_bias: bool = False, rngs: nnx.Rngs) -> nnx.Conv:
+  """A square convolution with PyTorch's symmetric padding (`kernel // 2` by default).
+
+  Explicit padding (not 'SAME') keeps strided convolutions aligned with PyTorch's, which pads
+  both sides equally; 'SAME' would pad one more pixel on the right for even inputs.
+  """
+  p = kernel // 2 if padding is None else padding
+  return nnx.Conv(in_features, out_features, (kernel, kernel), (stride, stride),
+                  padding=((p, p), (p, p)), use_bias=use_bias, kernel_init=conv_init,
+                  rngs=rngs)
+
+
+class Conv1x1(nnx.Module):
+  """A 1x1 convolution computed as a matrix product: `[B, H, W, C_in] -> [B, H, W, C_out]`.
+
+  The same math as `nnx.Conv(kernel_size=(1, 1))` (kernel stored as `[1, 1, C_in, C_out]`), but
+  XLA's CPU backend runs it as one GEMM, about 3x faster than `conv_general_dilated` (issue 6).
+  """
+
+  def __init__(self, in_features: int, out_features: int, *, use_bias: bool = False,
+               rngs: nnx.Rngs):
+    self.in_features = in_features
+    self.out_features = out_features
+    self.kernel = nnx.Param(conv_init(rngs.params(), (1, 1, in_features, out_features)))
+    self.bias = nnx.Param(jnp.zeros((out_features,))) if use_bias else nnx.data(None)
+
+  def __call__(self, x: jax.Array) -> jax.Array:
+    y = jnp.einsum("bhwc,cd->bhwd", x, self.kernel[0, 0])
+    if self.bias is not None:
+      y = y + self.bias[...]
+    return y
+
+
+def max_pool(x: jax.Array, window: int, stride: int, padding: int = 0) -> jax.Array:
+  """Max pooling `[B, H, W, C]` with -inf padding (PyTorch's `MaxPool2d`, floor mode)."""
+  pad = ((0, 0), (padding, padding), (padding, padding), (0, 0))
+  return jax.lax.reduce_window(x, -jnp.inf, jax.lax.max, (1, window, window, 1),
+                               (1, stride, stride, 1), pad)
+
+
+def avg_pool(x: jax.Array, window: int, stride: int) -> jax.Array:
+  """Average pooling without padding (PyTorch's `AvgPool2d(window, stride)`, floor mode)."""
+  s = jax.lax.reduce_window(x, 0.0, jax.lax.add, (1, window, window, 1), (1, stride, stride, 1),
+                            "VALID")
+  return s / (window * window)
+
+
+class MLP(nnx.Module):
+  """Fully connected layers with activation and dropout: `[B, D] -> [B, widths[-1]]`.
+
+  The last layer is linear (no activation, no dropout) when `final_linear`.
+  """
+
+  def __init__(self, in_features: int, widths: Sequence[int], *, act: str = "elu",
+               dropout: float = 0.0, final_linear: bool = True, rngs: nnx.Rngs):
+    dims = [in_features, *widths]
+    self.layers = nnx.List(
+        [nnx.Linear(a, b, rngs=rngs) for a, b in zip(dims[:-1], dims[1:])])
+    self.dropout = nnx.Dropout(dropout, rngs=rngs)
+    self.act = act
+    self.final_linear = final_linear
+
+  def __call__(self, x: jax.Array) -> jax.Array:
+    n = len(self.layers)
+    for i, layer in enumerate(self.layers):
+      x = layer(x)
+      if i < n - 1 or not self.final_linear:
+        x = self.dropout(activation(self.act)(x))
+    return x

@@ -1,0 +1,126 @@
+"""VONet: the paper's Siamese DenseNet for visual odometry (Section 3.1).
+
+Each image of a pair (I_{t-1}, I_t) goes through the same stream: a 7x7 and a 5x5 convolution,
+then three dense blocks with transition layers between them. The two streams' feature maps are
+concatenated along the channels, passed through one more dense block and a spatial pyramid
+pooling layer (so any input resolution gives the same vector), then fully connected layers that
+split into a translation head (dx, dy) and a rotation head (sin dθ, cos dθ).
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import jax
+import jax.numpy as jnp
+from flax import nnx
+
+from jtopo.models import layers as L
+from jtopo.models.densenet import DenseBlock, TransitionLayer
+from jtopo.models.spp import SpatialPyramidPooling
+
+
+class VONetStream(nnx.Module):
+  """One stream of VONet: `[B, H, W, C] -> [B, H/16, W/16, out_features]`.
+
+  7x7 conv (stride 2) -> BN -> act -> 5x5 conv (stride 2) -> dense block -> transition ->
+  dense block -> transition -> dense block. Input is already normalised.
+  """
+
+  def __init__(self, in_channels: int, *, stem_features: Sequence[int] = (32, 64),
+               block_layers: Sequence[int] = (4, 4, 4), growth_rate: int = 16,
+               bn_size: int | None = None, compression: float = 0.5, dropout: float = 0.0,
+               act: str = "elu", impl: str = "buffer", rngs: nnx.Rngs):
+    if len(stem_features) != 2:
+      raise ValueError(f"stem_features holds the widths of the 7x7 and 5x5 convs, got "
+                       f"{stem_features}")
+    self.act = act
+    self.conv7 = L.conv(in_channels, stem_features[0], 7, 2, rngs=rngs)
+    self.norm7 = L.batch_norm(stem_features[0], rngs)
+    self.conv5 = L.conv(stem_features[0], stem_features[1], 5, 2, rngs=rngs)
+    blocks, transitions = [], []
+    c = stem_features[1]
+    for i, n in enumerate(block_layers):
+      block = DenseBlock(n, c, growth_rate, bn_size=bn_size, dropout=dropout, act=act,
+                         impl=impl, rngs=rngs)
+      blocks.append(block)
+      c = block.out_features
+      if i < len(block_layers) - 1:
+        out = max(1, int(c * compression))
+        transitions.append(TransitionLayer(c, out, dropout=dropout, act=act, rngs=rngs))
+        c = out
+    self.blocks = nnx.List(blocks)
+    self.transitions = nnx.List(transitions)
+    self.out_features = c
+
+  def __call__(self, x: jax.Array) -> jax.Array:
+    x = self.conv7(x)
+    x = self.conv5(L.activation(self.act)(self.norm7(x)))
+    for i, block in enumerate(self.blocks):
+      x = block(x)
+      if i < len(self.transitions):
+        x = self.transitions[i](x)
+    return x
+
+
+class VONet(nnx.Module):
+  """Siamese DenseNet regressing the relative pose between two frames.
+
+  `VONet(img_prev, img_cur) -> [B, 4] = [dx, dy, sin dθ, cos dθ]` (the Euler6 target of
+  `jtopo.geometry.euler6_encode`; the rotation head is not normalised, decode with atan2).
+  Images are float32 `[B, H, W, in_channels]` in [0, 1], normalised inside; any `H, W` that
+  survive the /16 downsampling (>= 16 px) work.
+
+  Weight sharing is by construction: there is one `stream` module. Both images go through it
+  in one call, stacked along the batch axis (`[2B, H, W, C]`): one convolution per layer
+  instead of two, and in training mode BatchNorm's batch statistics cover both images.
+
+  Args:
+    in_channels: 3 (RGB) or 1 (grey).
+    stem_features: widths of the 7x7 and 5x5 convolutions.
+    block_layers: dense layers of the three stream blocks.
+    fusion_layers: dense layers of the block after the concatenation.
+    growth_rate: channels added per dense layer.
+    bn_size: `None` for the paper's plain dense layers, or a bottleneck factor.
+    spp_levels: pyramid levels of the SPP layer.
+    hidden: width of the shared fully connected layer; `head_hidden` of each head's hidden one.
+    dropout: rate in dense, transition and fully connected layers.
+  """
+
+  def __init__(self, in_channels: int = 3, *, stem_features: Sequence[int] = (32, 64),
+               block_layers: Sequence[int] = (4, 4, 4), fusion_layers: int = 4,
+               growth_rate: int = 16, bn_size: int | None = None, compression: float = 0.5,
+               spp_levels: Sequence[int] = (1, 2, 4), hidden: int = 256, head_hidden: int = 128,
+               dropout: float = 0.2, act: str = "elu", impl: str = "buffer", rngs: nnx.Rngs):
+    self.act = act
+    self.stream = VONetStream(in_channels, stem_features=stem_features,
+                              block_layers=block_layers, growth_rate=growth_rate,
+                              bn_size=bn_size, compression=compression, dropout=dropout, act=act,
+                              impl=impl, rngs=rngs)
+    c = 2 * self.stream.out_features
+    self.fusion = DenseBlock(fusion_layers, c, growth_rate, bn_size=bn_size, dropout=dropout,
+                             act=act, impl=impl, rngs=rngs)
+    c = self.fusion.out_features
+    self.norm = L.batch_norm(c, rngs)
+    self.spp = SpatialPyramidPooling(spp_levels)
+    self.fc = L.MLP(self.spp.output_features(c), (hidden,), act=act, dropout=dropout,
+                    final_linear=False, rngs=rngs)
+    self.translation_head = L.MLP(hidden, (head_hidden, 2), act=act, dropout=dropout,
+                                  rngs=rngs)
+    self.rotation_head = L.MLP(hidden, (head_hidden, 2), act=act, dropout=dropout, rngs=rngs)
+
+  def features(self, img_prev: jax.Array, img_cur: jax.Array) -> jax.Array:
+    """The SPP vector of a pair, `[B, spp.output_features(C)]`."""
+    b = img_prev.shape[0]
+    x = L.normalize_image(jnp.concatenate([img_prev, img_cur], axis=0))
+    f = self.stream(x)
+    f = jnp.concatenate([f[:b], f[b:]], axis=-1)  # I_{t-1}'s channels first: order matters
+    f = L.activation(self.act)(self.norm(self.fusion(f)))
+    return self.spp(f)
+
+  def __call__(self, img_prev: jax.Array, img_cur: jax.Array) -> jax.Array:
+    if img_prev.shape != img_cur.shape:
+      raise ValueError(f"VONet needs two images of one shape, got {img_prev.shape} and "
+                       f"{img_cur.shape}")
+    h = self.fc(self.features(img_prev, img_cur))
+    return jnp.concatenate([self.translation_head(h), self.rotation_head(h)], axis=-1)

@@ -1,0 +1,227 @@
+"""Shapes, weight sharing, parameter counts and the optimised-vs-plain identity of jtopo.models.
+
+Every network is built tiny (growth 4, one or two layers a block) so each compiles in seconds on
+the 2-core CI machine; the full-size ones are only instantiated abstractly (`nnx.eval_shape`).
+"""
+
+from __future__ import annotations
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import nnx
+
+from jtopo import models
+from jtopo.models import layers as L
+
+TINY_DENSE = dict(block_layers=(1, 1, 1, 1), growth_rate=4, init_features=8, hidden=16)
+TINY = {
+    "vonet": dict(stem_features=(8, 8), block_layers=(1, 2, 1), fusion_layers=1, growth_rate=4,
+                  hidden=16, head_hidden=8),
+    "deepvo": dict(widths=(8, 8, 8, 8, 8), hidden=(16, 8), pool_size=2),
+    "cnnbspp": dict(widths=(8, 8, 8, 8, 8), hidden=16, head_hidden=8),
+    "depthvo": dict(widths=(4, 8), hidden=16),
+    "locnet121": dict(num_places=5, **TINY_DENSE),
+    "locnet169": dict(num_places=5, **TINY_DENSE),
+    "locnet201": dict(num_places=5, **TINY_DENSE),
+    "resnet34": dict(num_places=5, widths=(4, 8, 8, 8), stage_blocks=(1, 2, 1, 1)),
+    "resnet50": dict(num_places=5, widths=(4, 4, 8, 8), stage_blocks=(1, 1, 2, 1)),
+    "resnet101": dict(num_places=5, widths=(4, 4, 4, 4), stage_blocks=(1, 1, 1, 1)),
+    "resnet152": dict(num_places=5, widths=(4, 4, 4, 4), stage_blocks=(1, 1, 1, 1)),
+}
+# AlexNet streams need >= 63 px a side; the DenseNets take anything /32.
+RESOLUTIONS = {"deepvo": [(64, 64), (72, 96)], "cnnbspp": [(64, 64), (72, 96)]}
+DEFAULT_RESOLUTIONS = [(32, 32), (48, 64)]
+
+
+def n_params(model) -> int:
+  return sum(int(np.prod(x.shape)) for x in jax.tree.leaves(nnx.state(model, nnx.Param)))
+
+
+def pure_apply(model):
+  """The boundary the training code uses: a jitted function of (state, inputs)."""
+  graphdef, state = nnx.split(model)
+
+  @jax.jit
+  def apply(state, *inputs):
+    m = nnx.merge(graphdef, state)
+    out = m(*inputs)
+    return out, nnx.state(m)
+
+  return apply, state
+
+
+def test_model_kinds_cover_every_builder():
+  assert set(models.MODEL_KINDS) == set(TINY)
+  assert set(models.MODEL_KINDS.values()) == {"vo", "place"}
+  with pytest.raises(ValueError, match="unknown model"):
+    models.build_model("alexnet")
+
+
+@pytest.mark.parametrize("name", sorted(TINY))
+def test_output_shapes_at_two_resolutions(name):
+  model = models.build_model(name, rngs=nnx.Rngs(0), **TINY[name])
+  apply, state = pure_apply(model)
+  rng = np.random.default_rng(0)
+  channels = 1 if models.MODEL_INPUTS[name] == "depth" else 3
+  for h, w in RESOLUTIONS.get(name, DEFAULT_RESOLUTIONS):
+    b = 2
+    x = rng.uniform(0, 1, (b, h, w, channels)).astype(np.float32)
+    if models.MODEL_KINDS[name] == "vo":
+      y = rng.uniform(0, 1, x.shape).astype(np.float32)
+      out, _ = apply(state, x, y)
+      assert out.shape == (b, 4)
+    else:
+      out, _ = apply(state, x)
+      assert out.shape == (b, 5)
+    assert np.all(np.isfinite(np.asarray(out))), name
+
+
+def test_vonet_shares_one_stream_and_is_order_sensitive():
+  net = models.VONet(rngs=nnx.Rngs(0), **TINY["vonet"])
+  paths = {p[0] for p, _ in nnx.to_flat_state(nnx.state(net, nnx.Param))}
+  assert paths == {"stream", "fusion", "norm", "fc", "translation_head", "rotation_head"}
+  # One stream's parameters, not two: the total is the stream once plus the rest.
+  rest = sum(n_params(getattr(net, k)) for k in paths - {"stream"})
+  assert n_params(net) == n_params(net.stream) + rest
+  net.eval()
+  rng = np.random.default_rng(1)
+  a = jnp.asarray(rng.uniform(0, 1, (2, 32, 48, 3)), jnp.float32)
+  b = jnp.asarray(rng.uniform(0, 1, (2, 32, 48, 3)), jnp.float32)
+  ab, ba = net(a, b), net(b, a)
+  assert float(jnp.max(jnp.abs(ab - ba))) > 1e-4
+  # Each image's stream features are those of the stream module applied to it alone.
+  feats = net.stream(L.normalize_image(a))
+  both = net.stream(L.normalize_image(jnp.concatenate([a, b])))
+  np.testing.assert_allclose(both[:2], feats, rtol=1e-5, atol=1e-5)
+
+
+def test_vo_baselines_are_siamese():
+  for name in ("deepvo", "cnnbspp"):
+    net = models.build_model(name, rngs=nnx.Rngs(0), **TINY[name])
+    top = {p[0] for p, _ in nnx.to_flat_state(nnx.state(net, nnx.Param))}
+    assert sum(k.startswith("stream") for k in top) == 1, (name, top)
+    net.eval()
+    rng = np.random.default_rng(2)
+    a, b = (jnp.asarray(rng.uniform(0, 1, (1, 64, 64, 3)), jnp.float32) for _ in range(2))
+    assert float(jnp.max(jnp.abs(net(a, b) - net(b, a)))) > 1e-6, name
+
+
+def test_train_and_eval_modes_through_the_pure_boundary():
+  net = models.VONet(rngs=nnx.Rngs(0), dropout=0.5, **TINY["vonet"])
+  x = jnp.asarray(np.random.default_rng(3).uniform(0, 1, (2, 32, 32, 3)), jnp.float32)
+  apply, state = pure_apply(net)
+  out1, state1 = apply(state, x, x[::-1])
+  out2, _ = apply(state1, x, x[::-1])
+  assert not np.allclose(out1, out2)  # fresh dropout masks from the advanced rng state
+  bn_mean = lambda s: s["norm"]["mean"][...]
+  assert not np.allclose(bn_mean(state1), bn_mean(state))  # running statistics moved
+  net.eval()
+  apply, state = pure_apply(net)
+  e1, s1 = apply(state, x, x[::-1])
+  e2, _ = apply(s1, x, x[::-1])
+  np.testing.assert_array_equal(e1, e2)
+  np.testing.assert_array_equal(bn_mean(s1), bn_mean(state))
+
+
+def test_pure_apply_compiles_once_per_shape():
+  net = models.LocNet(rngs=nnx.Rngs(0), num_places=3, **TINY_DENSE)
+  graphdef, state = nnx.split(net)
+
+  @jax.jit
+  @chex.assert_max_traces(n=1)
+  def logits(state, x):
+    return nnx.merge(graphdef, state)(x)
+
+  x = np.zeros((2, 32, 32, 3), np.float32)
+  for _ in range(3):
+    logits(state, x)
+
+
+def _block_pair(bn_size):
+  kw = dict(num_layers=3, in_features=6, growth_rate=4, bn_size=bn_size, dropout=0.0)
+  return (models.DenseBlock(**kw, impl="buffer", rngs=nnx.Rngs(7)),
+          models.DenseBlock(**kw, impl="concat", rngs=nnx.Rngs(7)))
+
+
+@pytest.mark.parametrize("bn_size", [None, 2])
+def test_buffered_dense_block_equals_concatenation(bn_size):
+  """The preallocated-buffer block computes the textbook block: outputs and gradients."""
+  fast, plain = _block_pair(bn_size)
+  x = jnp.asarray(np.random.default_rng(4).normal(size=(2, 8, 6, 6)), jnp.float32)
+
+  def loss(block, x):
+    y = block(x)
+    return jnp.sum(jnp.sin(y) * jnp.arange(y.shape[-1])), y
+
+  (lf, yf), gf = nnx.value_and_grad(loss, has_aux=True, argnums=(0, 1))(fast, x)
+  (lp, yp), gp = nnx.value_and_grad(loss, has_aux=True, argnums=(0, 1))(plain, x)
+  assert yf.shape == (2, 8, 6, 6 + 3 * 4)
+  np.testing.assert_allclose(yf, yp, rtol=1e-6, atol=1e-6)
+  np.testing.assert_allclose(lf, lp, rtol=1e-6)
+  for a, b in zip(jax.tree.leaves(gf), jax.tree.leaves(gp)):
+    scale = float(np.max(np.abs(b))) + 1e-6  # float32 sums in another order
+    np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6 * scale)
+
+
+def test_conv1x1_is_a_1x1_convolution():
+  conv = models.Conv1x1(5, 7, use_bias=True, rngs=nnx.Rngs(0))
+  conv.bias[...] = jnp.arange(7.0)
+  ref = nnx.Conv(5, 7, (1, 1), rngs=nnx.Rngs(1))
+  ref.kernel[...] = conv.kernel[...]
+  ref.bias[...] = conv.bias[...]
+  x = jnp.asarray(np.random.default_rng(5).normal(size=(2, 4, 3, 5)), jnp.float32)
+  np.testing.assert_allclose(conv(x), ref(x), rtol=1e-5, atol=1e-5)
+
+
+def _adaptive_max_reference(x, n):
+  b, h, w, c = x.shape
+  out = np.zeros((b, n, n, c), x.dtype)
+  for i in range(n):
+    for j in range(n):
+      r0, r1 = (i * h) // n, -((-(i + 1) * h) // n)
+      c0, c1 = (j * w) // n, -((-(j + 1) * w) // n)
+      out[:, i, j] = x[:, r0:r1, c0:c1].max(axis=(1, 2))
+  return out
+
+
+@pytest.mark.parametrize("hw", [(1, 1), (3, 5), (8, 8), (7, 12)])
+def test_spp_fixed_length_and_matches_reference(hw):
+  spp = models.SpatialPyramidPooling((1, 2, 4))
+  x = np.random.default_rng(6).normal(size=(2, *hw, 3)).astype(np.float32)
+  v = np.asarray(spp(jnp.asarray(x)))
+  assert v.shape == (2, spp.output_features(3)) == (2, 63)
+  ref = np.concatenate([_adaptive_max_reference(x, n).reshape(2, -1) for n in (1, 2, 4)], -1)
+  np.testing.assert_allclose(v, ref)
+
+
+def test_vonet_rejects_mismatched_pair():
+  net = models.VONet(rngs=nnx.Rngs(0), **TINY["vonet"])
+  with pytest.raises(ValueError, match="one shape"):
+    net(jnp.zeros((1, 32, 32, 3)), jnp.zeros((1, 32, 48, 3)))
+
+
+# Full-size parameter counts, abstractly (no compile, no memory).
+@pytest.mark.parametrize("depth,paper_m", [(121, 9.0), (169, 15.0), (201, 20.0)])
+def test_locnet_parameter_counts_near_paper(depth, paper_m):
+  net = nnx.eval_shape(lambda: models.LocNet(100, depth, rngs=nnx.Rngs(0)))
+  millions = n_params(net) / 1e6
+  assert abs(millions - paper_m) / paper_m < 0.10, millions
+
+
+@pytest.mark.parametrize("depth,expected", [(121, 7_978_856), (169, 14_149_480),
+                                            (201, 20_013_928)])
+def test_densenet_backbone_has_torchvision_counts(depth, expected):
+  blocks, growth, init = models.densenet.DENSENET_CONFIGS[depth]
+  net = nnx.eval_shape(lambda: models.DenseNet(blocks, growth, init_features=init,
+                                               num_classes=1000, rngs=nnx.Rngs(0)))
+  assert n_params(net) == expected
+
+
+@pytest.mark.parametrize("depth,expected", [(34, 21_797_672), (50, 25_557_032),
+                                            (101, 44_549_160), (152, 60_192_808)])
+def test_resnet_parameter_counts_are_torchvision(depth, expected):
+  net = nnx.eval_shape(lambda: models.ResNet(1000, depth, rngs=nnx.Rngs(0)))
+  assert n_params(net) == expected
