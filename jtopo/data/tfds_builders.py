@@ -20,11 +20,17 @@ is missing, corrupt or was built from another route. Each build records the rout
 fingerprint and the size of every file it wrote in `jtopo_build.json`, written last: a build
 without it (interrupted) is never read.
 
-Memory: TFDS's writer keeps up to 1 GB of examples in memory and, with `disable_shuffling`,
-puts small integer keys all in one temporary bucket that it later sorts in memory. Keys are
-therefore spread evenly over TFDS's 128-bit key space (order kept) and the in-memory buffer
-is lowered while building, so a route of any length builds with memory bounded by about
-`max(buffer, size / 1000)`.
+Memory: TFDS's writer keeps up to 1 GB of examples in memory, then spills them to 1000
+temporary bucket files which it sorts one at a time. Three things keep a build of any length
+bounded without TensorFlow:
+  * the in-memory buffer is lowered while building (`shuffle_buffer_bytes`, 64 MB);
+  * with `disable_shuffling` TFDS buckets examples by their key, and small integer keys would
+    all land in one bucket (read back whole): keys are spread evenly over TFDS's 128-bit key
+    space, order kept, so each bucket holds about 1/1000 of the data;
+  * the buckets are written through `tf.io.gfile`; when TensorFlow is absent, local files
+    stand in for it (only `GFile`, `exists`, `remove` are used), and the open-file limit is
+    raised for the 1000 bucket files.
+Peak memory is then about `max(buffer, dataset size / 1000)` plus one example.
 """
 
 from __future__ import annotations
@@ -32,11 +38,13 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import hashlib
+import importlib.util
 import json
 import os
 import pathlib
 import re
 import shutil
+import types
 
 import cv2
 import numpy as np
@@ -111,6 +119,12 @@ def _spread_key(i: int, n: int) -> int:
   return i * (_HKEY_SPACE // max(n, 1))
 
 
+# tf.Example stores floats as float32; poses are kept exact (metres far from the origin).
+def _f64x3():
+  return tfds.features.Tensor(shape=(3,), dtype=np.float64,
+                              encoding=tfds.features.Encoding.BYTES)
+
+
 class _RouteBuilder(tfds.core.GeneratorBasedBuilder, skip_registration=True):
   """Shared parts of the two builders: the route, its splits, the feature dict."""
 
@@ -152,8 +166,8 @@ class JtopoVoPairs(_RouteBuilder):
         "rel_pose": tfds.features.Tensor(shape=(3,), dtype=np.float32),
         "frame_prev": np.int32,
         "frame_cur": np.int32,
-        "pose_prev": tfds.features.Tensor(shape=(3,), dtype=np.float64),
-        "pose_cur": tfds.features.Tensor(shape=(3,), dtype=np.float64),
+        "pose_prev": _f64x3(),
+        "pose_cur": _f64x3(),
     }
     if self.with_depth:
       feats["depth_prev"] = tfds.features.Tensor(shape=(), dtype=np.object_)
@@ -196,7 +210,7 @@ class JtopoPlaces(_RouteBuilder):
     feats = {
         "image": tfds.features.Tensor(shape=(), dtype=np.object_),
         "label": np.int32,
-        "pose": tfds.features.Tensor(shape=(3,), dtype=np.float64),
+        "pose": _f64x3(),
         "frame": np.int32,
         "node_distance_m": np.float32,
     }
@@ -226,14 +240,43 @@ class JtopoPlaces(_RouteBuilder):
 BUILDERS = {"vo": JtopoVoPairs, "places": JtopoPlaces}
 
 
+class _NeverRaised(Exception):
+  pass
+
+
+# The part of `tf.io.gfile` / `tf.errors` that TFDS's temporary buckets use, on local files.
+_LOCAL_TF = types.SimpleNamespace(
+    io=types.SimpleNamespace(gfile=types.SimpleNamespace(
+        GFile=lambda path, mode: open(os.fspath(path), mode),
+        exists=lambda path: os.path.exists(os.fspath(path)),
+        remove=lambda path: os.remove(os.fspath(path)))),
+    errors=types.SimpleNamespace(ResourceExhaustedError=_NeverRaised))
+
+
 @contextlib.contextmanager
-def _bounded_shuffle_buffer(nbytes: int):
-  old = tfds_shuffle.MAX_MEM_BUFFER_SIZE
+def _bounded_writer(nbytes: int):
+  """Lowers TFDS's writer buffer and lets it spill to disk without TensorFlow (see above)."""
+  old_size, old_tf = tfds_shuffle.MAX_MEM_BUFFER_SIZE, tfds_shuffle.tf
   tfds_shuffle.MAX_MEM_BUFFER_SIZE = nbytes
+  if importlib.util.find_spec("tensorflow") is None:
+    tfds_shuffle.tf = _LOCAL_TF
+  old_limit = None
+  try:
+    import resource  # pylint: disable=g-import-not-at-top  (POSIX only)
+    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    want = tfds_shuffle.BUCKETS_NUMBER + 256
+    if soft != resource.RLIM_INFINITY and soft < want:
+      new = want if hard == resource.RLIM_INFINITY else min(want, hard)
+      resource.setrlimit(resource.RLIMIT_NOFILE, (new, hard))
+      old_limit = (soft, hard)
+  except (ImportError, ValueError, OSError):
+    resource = None
   try:
     yield
   finally:
-    tfds_shuffle.MAX_MEM_BUFFER_SIZE = old
+    tfds_shuffle.MAX_MEM_BUFFER_SIZE, tfds_shuffle.tf = old_size, old_tf
+    if old_limit is not None:
+      resource.setrlimit(resource.RLIMIT_NOFILE, old_limit)
 
 
 @dataclasses.dataclass
@@ -391,7 +434,7 @@ def build_datasets(route_dir, data_dir, *, kinds=("vo", "places"), keyframe_kwar
     builder = BUILDERS[kind](data_dir=os.fspath(data_dir), config=cfg,
                              file_format="array_record")
     tfds.display_progress_bar(progress)
-    with _bounded_shuffle_buffer(shuffle_buffer_bytes):
+    with _bounded_writer(shuffle_buffer_bytes):
       builder.download_and_prepare(download_config=tfds.download.DownloadConfig(
           try_download_gcs=False, compute_stats=tfds.download.ComputeStatsMode.SKIP))
     stamp = dict(expected, files=_file_sizes(vdir))

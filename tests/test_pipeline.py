@@ -1,0 +1,178 @@
+"""Grain pipelines: fixed shapes, seeded order, train-only augmentation, resumable position."""
+
+from __future__ import annotations
+
+import itertools
+
+import cv2
+import numpy as np
+import pytest
+
+from jtopo.data import pipeline
+from jtopo.data import tfds_builders as tb
+from jtopo.data.route import Route
+from jtopo.errors import ConfigError, ImageError
+from tests import synthetic_routes
+
+HW = (12, 16)  # half the synthetic frames' 24x32: the pipeline resizes
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+  root = tmp_path_factory.mktemp("pipe")
+  route = synthetic_routes.make_route(root / "route", n_map=27, n_query=21, depth=True)
+  return Route.open(route), tb.build_datasets(route, root / "data")
+
+
+def _frames(batches):
+  return [b["frame"].tolist() for b in batches]
+
+
+def _take(ds, n, **kw):
+  it = pipeline.make_iterator(ds, **kw)
+  return list(itertools.islice(it, n))
+
+
+def test_fixed_shapes_and_drop_remainder(data):
+  route, ds = data
+  src = ds.vo["map_run"]  # 26 pairs
+  batches = list(pipeline.make_iterator(pipeline.vo_dataset(
+      src, batch_size=4, image_hw=HW, seed=0, train=True, num_epochs=1, depth=True)))
+  assert len(batches) == 26 // 4
+  for b in batches:
+    assert b["img_prev"].shape == b["img_cur"].shape == (4, *HW, 3)
+    assert b["img_prev"].dtype == np.float32
+    assert 0.0 <= b["img_cur"].min() and b["img_cur"].max() <= 1.0
+    assert b["target"].shape == (4, 4) and b["target"].dtype == np.float32
+    assert b["frame"].shape == (4,) and b["frame"].dtype == np.int32
+    assert b["depth_prev"].shape == (4, *HW, 1) and b["depth_cur"].dtype == np.float32
+  frames = sum(_frames(batches), [])
+  assert len(set(frames)) == len(frames) == 24  # an epoch without repeats; 2 left out
+  # Targets travel with their frames; depth is in metres (nearest-neighbour resize).
+  by_frame = {int(src[i]["frame_cur"]): i for i in range(len(src))}
+  b = batches[0]
+  for j, f in enumerate(b["frame"]):
+    np.testing.assert_array_equal(b["target"][j], src[by_frame[int(f)]]["target"])
+    depth = route.map_run.load_depth_m(by_frame[int(f)] + 1)
+    near = cv2.resize(depth, HW[::-1], interpolation=cv2.INTER_NEAREST)
+    np.testing.assert_allclose(b["depth_cur"][j, ..., 0], near, atol=1e-6)
+
+
+def test_place_batches(data):
+  _, ds = data
+  b = _take(pipeline.place_dataset(ds.places["map_run"], batch_size=5, image_hw=(20, 20),
+                                   seed=1, train=True), 1)[0]
+  assert b["image"].shape == (5, 20, 20, 3) and b["image"].dtype == np.float32
+  assert b["label"].dtype == np.int32 and b["label"].shape == (5,)
+  assert b["pose"].dtype == np.float32 and b["pose"].shape == (5, 3)
+  np.testing.assert_array_equal(b["label"], ds.topomap.labels["map_run"][b["frame"]])
+
+
+def test_seeded_order(data):
+  _, ds = data
+  src = ds.vo["map_run"]
+  make = lambda seed: pipeline.vo_dataset(src, batch_size=4, image_hw=HW, seed=seed,
+                                          train=True)
+  a, a2, b = _frames(_take(make(0), 12)), _frames(_take(make(0), 12)), _frames(_take(make(1), 12))
+  assert a == a2
+  assert a != b
+  # Each epoch (6 batches) is a new permutation.
+  assert a[:6] != a[6:]
+  assert len(set(sum(a[:6], []))) == 24  # 24 distinct pairs of the 26 an epoch
+
+
+def test_augmentation_only_in_training(data):
+  _, ds = data
+  src = ds.vo["query_run"]
+  kw = dict(batch_size=4, image_hw=HW, seed=3, num_epochs=1)
+  plain = _take(pipeline.vo_dataset(src, train=False, **kw), 2)
+  aug = _take(pipeline.vo_dataset(src, train=True, **kw), 2)
+  aug2 = _take(pipeline.vo_dataset(src, train=True, **kw), 2)
+  by_frame = {int(src[i]["frame_cur"]): i for i in range(len(src))}
+  for p, a, a2 in zip(plain, aug, aug2):
+    assert p["frame"].tolist() == a["frame"].tolist()  # augmentation does not reorder
+    for j, f in enumerate(p["frame"]):
+      want = pipeline.decode_rgb(src[by_frame[int(f)]]["img_cur"], HW)
+      np.testing.assert_array_equal(p["img_cur"][j], want)
+    assert np.abs(a["img_cur"] - p["img_cur"]).mean() > 1e-3
+    assert 0.0 <= a["img_cur"].min() and a["img_cur"].max() <= 1.0
+    np.testing.assert_array_equal(a["img_cur"], a2["img_cur"])  # seeded per example
+    np.testing.assert_array_equal(a["target"], p["target"])  # labels untouched
+
+
+@pytest.mark.parametrize("worker_count", [0, 2])
+def test_checkpointed_state_resumes_the_same_sequence(data, worker_count):
+  _, ds = data
+  make = lambda: pipeline.vo_dataset(ds.vo["map_run"], batch_size=3, image_hw=HW, seed=7,
+                                     train=True)
+  k, m = 5, 6 if worker_count == 0 else 3
+  it = pipeline.make_iterator(make(), worker_count=worker_count)
+  head = list(itertools.islice(it, k))
+  state = it.get_state()
+  tail = list(itertools.islice(it, m))
+  resumed = pipeline.make_iterator(make(), worker_count=worker_count)
+  resumed.set_state(state)
+  again = list(itertools.islice(resumed, m))
+  assert _frames(again) == _frames(tail)
+  for x, y in zip(again, tail):
+    np.testing.assert_array_equal(x["img_prev"], y["img_prev"])  # same augmentation too
+  if worker_count:
+    # Workers change nothing about the order.
+    assert _frames(head + tail) == _frames(_take(make(), k + m))
+    it.close()
+    resumed.close()
+
+
+def test_eval_covers_every_frame_once_with_a_mask(data):
+  _, ds = data
+  src = ds.places["query_run"]  # 21 frames
+  batches = list(pipeline.make_iterator(pipeline.place_eval_dataset(src, batch_size=4,
+                                                                    image_hw=HW)))
+  assert len(batches) == 6 and all(b["image"].shape == (4, *HW, 3) for b in batches)
+  valid = np.concatenate([b["valid"] for b in batches])
+  frames = np.concatenate([b["frame"] for b in batches])
+  assert valid.sum() == 21 and not valid[21:].any()
+  assert frames[valid].tolist() == [src[i]["frame"] for i in range(21)]  # in order
+  # Unaugmented: exactly the decoded frame.
+  np.testing.assert_array_equal(batches[0]["image"][1], pipeline.decode_rgb(src[1]["image"], HW))
+
+
+def test_sharded_eval_and_training(data):
+  _, ds = data
+  src = ds.vo["map_run"]  # 26 pairs
+  shards = [list(pipeline.make_iterator(pipeline.vo_eval_dataset(
+      src, batch_size=4, image_hw=HW, shard_index=i, shard_count=3))) for i in range(3)]
+  assert len({len(s) for s in shards}) == 1  # every host runs the same number of steps
+  seen = [f for s in shards for b in s for f, v in zip(b["frame"], b["valid"]) if v]
+  assert sorted(seen) == list(range(1, 27))
+  train = [set(sum(_frames(pipeline.make_iterator(pipeline.vo_dataset(
+      src, batch_size=4, image_hw=HW, seed=0, train=True, num_epochs=1, shard_index=i,
+      shard_count=2))), [])) for i in range(2)]
+  assert not train[0] & train[1]
+  assert len(train[0]) == len(train[1]) == 12
+
+
+def test_bad_arguments(data):
+  _, ds = data
+  src = ds.vo["map_run"]
+  with pytest.raises(ConfigError, match="batch_size"):
+    pipeline.vo_dataset(src, batch_size=0, image_hw=HW, seed=0, train=True)
+  with pytest.raises(ConfigError, match="image_hw"):
+    pipeline.vo_dataset(src, batch_size=2, image_hw=(0, 4), seed=0, train=True)
+  with pytest.raises(ConfigError, match="fewer than batch_size"):
+    pipeline.vo_dataset(src, batch_size=64, image_hw=HW, seed=0, train=True)
+  with pytest.raises(ConfigError, match="shard_index"):
+    pipeline.vo_dataset(src, batch_size=2, image_hw=HW, seed=0, train=True, shard_index=2,
+                        shard_count=2)
+  no_depth = [{k: v for k, v in src[i].items() if not k.startswith("depth")} for i in range(4)]
+  with pytest.raises(ConfigError, match="depth_prev"):
+    pipeline.vo_dataset(no_depth, batch_size=2, image_hw=HW, seed=0, train=True, depth=True)
+
+
+def test_corrupt_example_names_the_frame(data):
+  _, ds = data
+  src = [dict(ds.places["map_run"][i]) for i in range(4)]
+  src[2]["image"] = src[2]["image"][:30]
+  it = pipeline.make_iterator(pipeline.place_eval_dataset(src, batch_size=4, image_hw=HW))
+  with pytest.raises(ImageError, match=r"frame 2"):
+    next(it)
