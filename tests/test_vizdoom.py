@@ -1,0 +1,182 @@
+"""The ViZDoom route renderer: both runs, poses from the engine, determinism, the CLI."""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import os
+import pathlib
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+pytest.importorskip("vizdoom")
+
+from jtopo.data import route as route_lib  # noqa: E402
+from jtopo.data import vizdoom  # noqa: E402
+from jtopo.errors import ConfigError, RouteError  # noqa: E402
+
+REPO = pathlib.Path(__file__).resolve().parent.parent
+SIZE = (64, 48)
+
+
+@pytest.fixture(scope="module")
+def depth_route(tmp_path_factory):
+  """40 mapping frames at 64x48 with depth; the query run with monsters and dusk light."""
+  out = tmp_path_factory.mktemp("doom") / "depth"
+  return vizdoom.make_route(out, frames=40, size=SIZE, depth=True, seed=3,
+                            query_conditions="both", progress=False)
+
+
+@pytest.fixture(scope="module")
+def clean_route(tmp_path_factory):
+  """No depth, a clean query run: frames can be compared with fresh renders."""
+  out = tmp_path_factory.mktemp("doom") / "clean"
+  return vizdoom.make_route(out, frames=30, size=SIZE, depth=False, seed=5,
+                            query_conditions="clean", progress=False)
+
+
+def _digest(root: pathlib.Path) -> dict[str, str]:
+  return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
+          for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+def test_both_runs_decode_with_depth(depth_route):
+  route = route_lib.Route.open(depth_route.root, validate_images=True)
+  assert list(route.traversals) == ["map_run", "query_run"]
+  assert len(route.map_run) == 40
+  assert len(route.query_run) >= 30
+  for t in (route.map_run, route.query_run):
+    assert t.has_depth and t.image_size == SIZE
+    d = t.load_depth_m(len(t) // 2)
+    valid = d[d > 0]
+    # Planar depth of walls a few metres away: within the calibrated range.
+    assert valid.size > 0.5 * d.size
+    assert 0.4 < valid.min() and valid.max() < 35.0
+  assert route.intrinsics == {"fx": 32.0, "fy": 38.4, "cx": 31.5, "cy": 23.5, "width": 64,
+                              "height": 48}
+  assert route.metres_per_unit == pytest.approx(1 / 32)
+  q = route.meta["runs"]["query_run"]
+  assert q["conditions"]["monsters"] and q["conditions"]["fog_m"]
+  assert not route.meta["runs"]["map_run"]["conditions"]["monsters"]
+
+
+def test_clean_route_has_no_depth(clean_route):
+  assert not clean_route.map_run.has_depth and not clean_route.query_run.has_depth
+  assert not (clean_route.map_run.root / "depth").exists()
+
+
+def test_poses_match_the_engine(clean_route):
+  """Teleporting a fresh camera to each recorded pose reports that pose and shows that frame."""
+  t = clean_route.map_run
+  mpu = clean_route.metres_per_unit
+  renders = []
+  with vizdoom.DoomCamera("freedoom2", "MAP01", size=SIZE) as cam:
+    for i in range(len(t)):
+      x, y, yaw = t.poses[i]
+      target = (int(round(x / mpu)), int(round(y / mpu)), math.degrees(yaw))
+      # Recorded positions are whole map units (warp truncates): exact in the CSV's 6 digits.
+      assert abs(x / mpu - target[0]) < 1e-3 and abs(y / mpu - target[1]) < 1e-3
+      cap = cam.capture(*target)
+      assert vizdoom.pose_error(cap, target) is None
+      assert cap.pose_units[0] * mpu == pytest.approx(x, abs=1e-6)
+      assert cap.pose_units[1] * mpu == pytest.approx(y, abs=1e-6)
+      renders.append(cap.rgb.astype(np.int16))
+  stored = [t.load_rgb(i).astype(np.int16) for i in range(len(t))]
+  diff = np.array([[np.abs(r - s).mean() for r in renders] for s in stored])
+  # Same pose, same picture: most frames agree to the bit (animated textures and flickering
+  # lights differ a little), and every frame is closer to its own pose's render than to any
+  # other frame's.
+  assert np.median(np.diag(diff)) < 0.1
+  assert np.all(np.argmin(diff, axis=1) == np.arange(len(t)))
+
+
+def test_runs_cover_the_same_route(depth_route):
+  m, q = depth_route.map_run.poses, depth_route.query_run.poses
+  d = np.linalg.norm(q[:, None, :2] - m[None, :, :2], axis=-1).min(1)
+  assert d.max() < 1.5  # every query frame is near the mapped route ...
+  assert d.mean() > 0.02  # ... but not on it: the lateral offset
+  # Both runs walk the same stretch: their path lengths agree.
+  lm = np.linalg.norm(np.diff(m[:, :2], axis=0), axis=1).sum()
+  lq = np.linalg.norm(np.diff(q[:, :2], axis=0), axis=1).sum()
+  assert lq == pytest.approx(lm, rel=0.25)
+  spacing_m = lm / (len(m) - 1)
+  spacing_q = lq / (len(q) - 1)
+  assert spacing_q < 0.9 * spacing_m  # different frame spacing
+
+
+def test_query_jitter_is_smooth():
+  """Heading jitter and lateral offset are correlated over metres, not white per frame."""
+  plan = vizdoom.plan_route("freedoom2", "MAP01", seed=0)
+  poses, s = vizdoom.run_trajectory(plan, vizdoom.QUERY_RUN, 40 / vizdoom.METRES_PER_UNIT,
+                                    np.random.default_rng(0))
+  _, ref_yaw, _ = plan.at(s)
+  jitter = np.unwrap(poses[:, 2] - ref_yaw)
+  jitter -= jitter.mean()
+  assert np.std(jitter) > np.deg2rad(1.0)
+  # Lag-1 autocorrelation of white noise is 0; a walker's jitter is close to 1 (below 1
+  # here because turning corners at a capped rate adds its own lag).
+  rho = np.corrcoef(jitter[:-1], jitter[1:])[0, 1]
+  assert rho > 0.8, rho
+
+
+def test_same_seed_same_bytes(tmp_path):
+  kw = dict(frames=12, size=SIZE, depth=True, seed=11, query_conditions="both",
+            progress=False)
+  a = vizdoom.make_route(tmp_path / "a", **kw)
+  b = vizdoom.make_route(tmp_path / "b", **kw)
+  c = vizdoom.make_route(tmp_path / "c", **{**kw, "seed": 12})
+  da, db = _digest(a.root), _digest(b.root)
+  assert len(da) > 40 and da == db
+  assert _digest(c.root) != da
+
+
+def test_unknown_names_list_the_valid_ones(tmp_path):
+  with pytest.raises(ConfigError, match=r"unknown map 'MAP99'.*MAP01.*MAP32"):
+    vizdoom.make_route(tmp_path / "r", map_name="MAP99", progress=False)
+  with pytest.raises(ConfigError, match=r"unknown wad 'doom3'.*freedoom1, freedoom2"):
+    vizdoom.make_route(tmp_path / "r", wad="doom3", progress=False)
+  with pytest.raises(ConfigError, match=r"unknown conditions 'rain'.*clean"):
+    vizdoom.make_route(tmp_path / "r", query_conditions="rain", progress=False)
+  with pytest.raises(ConfigError, match="4:3"):
+    vizdoom.make_route(tmp_path / "r", size="100x100", progress=False)
+  assert not (tmp_path / "r").exists()
+
+
+def test_existing_route_is_not_overwritten(clean_route):
+  with pytest.raises(RouteError, match="overwrite"):
+    vizdoom.make_route(clean_route.root, frames=5, size=SIZE, progress=False)
+
+
+def test_default_route_is_cached(tmp_path):
+  kw = dict(frames=8, size=SIZE, seed=1, query_conditions="clean", cache_dir=tmp_path,
+            progress=False)
+  a = vizdoom.default_route(**kw)
+  t0 = time.perf_counter()
+  b = vizdoom.default_route(**kw)
+  assert time.perf_counter() - t0 < 0.5  # opened, not rendered again
+  assert a.root == b.root and a.root.parent == tmp_path
+  c = vizdoom.default_route(**{**kw, "seed": 2})
+  assert c.root != a.root  # the key names every setting
+  assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".")] == []
+
+
+def test_cli_end_to_end(tmp_path):
+  env = {**os.environ, "PYTHONPATH": str(REPO)}
+  out = tmp_path / "cli"
+  r = subprocess.run([sys.executable, "-m", "experiments.make_routes", "--out", str(out),
+                      "--frames", "10", "--size", "64x48", "--depth", "--seed", "4",
+                      "--conditions", "light"], cwd=REPO, env=env, capture_output=True,
+                     text=True, timeout=120)
+  assert r.returncode == 0, r.stderr
+  route = route_lib.Route.open(out, validate_images=True)
+  assert len(route.map_run) == 10 and route.map_run.has_depth
+  assert route.meta["runs"]["query_run"]["conditions"]["fog_m"] is not None
+  bad = subprocess.run([sys.executable, "-m", "experiments.make_routes", "--out",
+                        str(tmp_path / "bad"), "--map", "MAP99"], cwd=REPO, env=env,
+                       capture_output=True, text=True, timeout=120)
+  assert bad.returncode != 0
+  assert "unknown map 'MAP99'" in bad.stderr and "Traceback" not in bad.stderr
