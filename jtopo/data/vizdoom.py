@@ -733,6 +733,8 @@ class DoomCamera:
     g = vzd.DoomGame()
     g.set_doom_game_path(os.fspath(wad_path(wad)))
     g.set_doom_map(self.map_name)
+    # The engine writes its settings file where it is told: keep it out of the caller's cwd.
+    g.set_doom_config_path(os.path.join(tempfile.gettempdir(), f"jtopo_vizdoom_{os.getpid()}.ini"))
     g.set_doom_skill(int(skill))
     g.set_screen_resolution(getattr(vzd.ScreenResolution, f"RES_{self._res[0]}X{self._res[1]}"))
     g.set_screen_format(vzd.ScreenFormat.RGB24)
