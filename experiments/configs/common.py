@@ -1,0 +1,92 @@
+"""Fields every training config shares, with their defaults (see `jtopo.train.loop`).
+
+Variants (the `arg` of `get_config`): `smoke` (tests: seconds, a tiny network, a few steps; the
+tests pass a tiny route with `--config.route=...`), `quick` (the CPU demo: minutes on the
+default ViZDoom route) and `paper` (the paper's settings: 512x384 input, beta = 10, Adam 1e-3
+x0.99 every 2 epochs, batch 2, 100 epochs).
+"""
+
+from __future__ import annotations
+
+import ml_collections
+
+VARIANTS = ("smoke", "quick", "paper")
+
+
+def parse_arg(arg: str, default_variant: str = "quick") -> tuple[str, list[str]]:
+  """`"quick"` or `"deepvo,quick"` -> (variant, the other comma-separated tokens)."""
+  tokens = [t.strip() for t in (arg or "").split(",") if t.strip()]
+  variants = [t for t in tokens if t in VARIANTS]
+  if len(variants) > 1:
+    raise ValueError(f"config arg {arg!r} names several variants {variants}")
+  return (variants[0] if variants else default_variant), [t for t in tokens if t not in VARIANTS]
+
+
+def base(model: str, method: str, variant: str) -> ml_collections.ConfigDict:
+  c = ml_collections.ConfigDict()
+  c.model = model              # a key of jtopo.models.MODEL_KINDS
+  c.method = method            # the name in the paper's tables
+  c.model_kwargs = ml_collections.ConfigDict()
+  # Loss: "eq1" (Eq. 1, ||dx_hat - dx|| + beta ||dr_hat - dr||), "l2" (DeepVO), "xent" (places).
+  c.loss = "eq1"
+  c.beta = 10.0
+  # Optimiser (Section 4): VONet Adam 1e-3 x0.99 every two epochs.
+  c.optimizer = "adam"
+  c.learning_rate = 1e-3
+  c.lr_decay = 0.99
+  c.lr_decay_epochs = 2.0
+  c.momentum = 0.9
+  c.nesterov = True
+  c.grad_clip_norm = 0.0       # 0: off (the paper does not clip)
+  c.batch_size = 2
+  c.eval_batch_size = 8
+  c.num_epochs = 100
+  c.num_steps = 0              # > 0 overrides num_epochs
+  c.image_hw = (384, 512)      # network input (height, width)
+  c.augment = True             # photometric jitter of the training images
+  c.seed = 0
+  # Data: a route folder; empty -> the default ViZDoom route with `route_kwargs`
+  # (jtopo.data.vizdoom.default_route, rendered on first use).
+  c.route = ""
+  c.route_kwargs = ml_collections.ConfigDict({"size": (512, 384)})
+  c.data_dir = ""              # TFDS data_dir; empty -> "<route>.tfds" beside the route
+  c.train_run = "map_run"
+  c.eval_run = "query_run"
+  c.eval_lengths_m = ()        # KITTI segment lengths; empty -> scaled to the route
+  c.keyframe_kwargs = ml_collections.ConfigDict()
+  c.log_every_steps = 50
+  c.checkpoint_every_steps = 1000
+  c.keep_checkpoints = 3
+  c.worker_count = 0           # Grain worker processes (0: threads only)
+  c.progress = True
+  if variant == "smoke":
+    c.num_epochs = 0
+    c.num_steps = 4
+    c.batch_size = 2
+    c.eval_batch_size = 4
+    c.image_hw = (24, 32)
+    c.route_kwargs = ml_collections.ConfigDict({"frames": 24, "size": (64, 48)})
+    c.log_every_steps = 1
+    c.checkpoint_every_steps = 2
+    c.keep_checkpoints = 2
+    c.progress = False
+  elif variant == "quick":
+    c.batch_size = 8
+    c.eval_batch_size = 16
+    c.image_hw = (96, 128)
+    c.route_kwargs = ml_collections.ConfigDict({"size": (128, 96)})
+    c.log_every_steps = 10
+    c.checkpoint_every_steps = 200
+  elif variant != "paper":
+    raise ValueError(f"unknown variant {variant!r}; known: {VARIANTS}")
+  return c
+
+
+def places_optimizer(c: ml_collections.ConfigDict) -> None:
+  """LocNet's optimiser (Section 4): SGD with Nesterov momentum at 0.01, no decay."""
+  c.loss = "xent"
+  c.optimizer = "sgd"
+  c.learning_rate = 0.01
+  c.momentum = 0.9
+  c.nesterov = True
+  c.lr_decay = 1.0

@@ -1,0 +1,42 @@
+"""VONet (Section 3.1): `python -m experiments.vonet --config experiments/configs/vonet.py:quick`.
+
+Variants: `smoke`, `quick`, `paper` (see `common.py`). Every field can be overridden,
+e.g. `--config.beta=1 --config.model_kwargs.growth_rate=8`.
+"""
+
+from experiments.configs import common
+
+
+def get_config(arg: str = "quick"):
+  variant, rest = common.parse_arg(arg)
+  if rest:
+    raise ValueError(f"vonet config takes only a variant {common.VARIANTS}, got {arg!r}")
+  c = common.base("vonet", "VONet", variant)
+  k = c.model_kwargs
+  # The paper's VONet: 7x7 and 5x5 convolutions, three dense blocks with transitions, a
+  # fusion dense block, SPP and split translation/rotation heads (jtopo.models.VONet defaults).
+  k.stem_features = (32, 64)
+  k.block_layers = (4, 4, 4)
+  k.fusion_layers = 4
+  k.growth_rate = 16
+  k.spp_levels = (1, 2, 4)
+  k.hidden = 256
+  k.head_hidden = 128
+  k.dropout = 0.2
+  if variant == "smoke":
+    k.stem_features = (4, 8)
+    k.block_layers = (1, 1, 1)
+    k.fusion_layers = 1
+    k.growth_rate = 4
+    k.spp_levels = (1, 2)
+    k.hidden = 16
+    k.head_hidden = 8
+  elif variant == "quick":
+    k.stem_features = (16, 32)
+    k.block_layers = (2, 2, 2)
+    k.fusion_layers = 2
+    k.growth_rate = 12
+    k.hidden = 128
+    k.head_hidden = 64
+    c.num_epochs = 6
+  return c

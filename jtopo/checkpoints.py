@@ -1,0 +1,291 @@
+"""Orbax checkpoints of a workdir, shared by training (resume) and inference (`load`).
+
+```
+<workdir>/checkpoints/<step>/
+  model/   params + model_state (BatchNorm statistics)        what inference needs
+  train/   step + optimiser state                             what resuming also needs
+  meta/    JSON: format_version, model name and kwargs, task, parameter shapes
+  data/    the training data iterator's position (Grain iterator state, one file a process)
+```
+
+Orbax writes each step into a temporary folder and renames it when complete, so a run killed
+at any moment (even during a save) leaves only complete checkpoints; `latest_step()` sees only
+those. The manager keeps the last `max_to_keep` steps and, besides them, the best one (lowest
+`best_metric`, e.g. the training loss since the previous save).
+
+This module never imports the training loop: `load(workdir)` rebuilds the network from the
+checkpoint's own metadata and restores only `model/`.
+
+>>> # ckpts = Checkpoints(workdir + "/checkpoints", meta=checkpoint_meta(...))
+>>> # ckpts.save(step, state, data_iter=it, metrics={"loss": 0.3})
+>>> # state = ckpts.restore(abstract_state, data_iter=it)      # latest step
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import pathlib
+from typing import Any
+
+import jax
+import numpy as np
+import orbax.checkpoint as ocp
+from orbax.checkpoint import checkpoint_managers as ocm
+
+from jtopo import pure
+from jtopo.errors import CheckpointError
+
+FORMAT_VERSION = 1
+CHECKPOINT_DIR = "checkpoints"
+ITEMS = ("model", "train", "meta", "data")
+
+
+def checkpoint_meta(model_name: str, model_kwargs: dict, task: str, params,
+                    extra: dict | None = None) -> dict:
+  """The JSON metadata stored with every checkpoint (checked on restore)."""
+  return {"format_version": FORMAT_VERSION, "model": model_name,
+          "model_kwargs": _jsonable(model_kwargs), "task": task,
+          "num_params": pure.count_params(params), "param_shapes": pure.flat_shapes(params),
+          **(extra or {})}
+
+
+def _jsonable(x):
+  return json.loads(json.dumps(x, default=lambda o: o.tolist() if hasattr(o, "tolist") else
+                               list(o) if isinstance(o, (tuple, set)) else str(o)))
+
+
+def _is_grain_iterator(it) -> bool:
+  try:
+    import grain
+  except ImportError:  # pragma: no cover - grain is a dependency
+    return False
+  return isinstance(it, (grain.DatasetIterator, grain.DataLoaderIterator))
+
+
+class Checkpoints:
+  """An Orbax `CheckpointManager` over `<directory>/<step>/{model,train,meta,data}`.
+
+  Args:
+    directory: the checkpoint folder (made absolute, created if missing).
+    meta: `checkpoint_meta(...)` of the model being trained (checked against every restore).
+    max_to_keep: how many of the latest steps to keep.
+    keep_best: also keep the step with the lowest `best_metric` among the saved metrics.
+    best_metric: the metrics key that ranks checkpoints (lower is better).
+  """
+
+  def __init__(self, directory, *, meta: dict | None = None, max_to_keep: int = 3,
+               keep_best: bool = True, best_metric: str = "loss", read_only: bool = False):
+    self.directory = pathlib.Path(directory).absolute()
+    self.meta = meta
+    policies = [ocm.LatestN(n=max_to_keep)]
+    if keep_best:
+      # BestN sorts by the metric (descending with reverse=True) and keeps the tail: the lowest.
+      policies.append(ocm.BestN(get_metric_fn=lambda m: float(m[best_metric]), reverse=True,
+                                n=1, keep_checkpoints_without_metrics=False))
+    options = ocp.CheckpointManagerOptions(
+        preservation_policy=ocm.AnyPreservationPolicy(policies), create=not read_only,
+        enable_async_checkpointing=False, read_only=read_only,
+        cleanup_tmp_directories=not read_only)
+    try:
+      if not read_only:
+        self.directory.mkdir(parents=True, exist_ok=True)
+      self.manager = ocp.CheckpointManager(self.directory, options=options, item_names=ITEMS)
+    except OSError as e:
+      raise CheckpointError(self.directory, f"cannot open the checkpoint folder: "
+                            f"{e.strerror or e}") from None
+
+  def all_steps(self) -> list[int]:
+    return sorted(self.manager.all_steps())
+
+  def latest_step(self) -> int | None:
+    return self.manager.latest_step()
+
+  def save(self, step: int, state, *, data_iter=None, metrics: dict | None = None) -> bool:
+    """Saves `state` (a `TrainState`) as `step`; `data_iter` with get_state/set_state.
+
+    Raises:
+      CheckpointError: when the folder cannot be written (e.g. a full disk); the checkpoints
+        saved before stay intact.
+    """
+    if self.meta is None:
+      raise ValueError("Checkpoints(meta=...) is required to save")
+    items = {
+        "model": ocp.args.StandardSave({"params": state.params,
+                                        "model_state": state.model_state}),
+        "train": ocp.args.StandardSave({"step": state.step, "opt_state": state.opt_state}),
+        "meta": ocp.args.JsonSave(self.meta),
+    }
+    if data_iter is not None:
+      items["data"] = self._data_save(data_iter)
+    if metrics is not None:
+      metrics = {k: float(v) for k, v in metrics.items()}
+    try:
+      saved = self.manager.save(int(step), args=ocp.args.Composite(**items), metrics=metrics,
+                                force=True)
+      self.manager.wait_until_finished()
+    except OSError as e:
+      raise CheckpointError(self.directory / str(step), f"writing the checkpoint failed: "
+                            f"{e.strerror or e}; the earlier checkpoints "
+                            f"{self.all_steps()} are intact") from None
+    return saved
+
+  @staticmethod
+  def _data_save(it):
+    if _is_grain_iterator(it):
+      import grain
+      return grain.checkpoint.CheckpointSave(it)
+    return ocp.args.JsonSave(_jsonable(it.get_state()))
+
+  def read_meta(self, step: int) -> dict:
+    path = self.directory / str(step) / "meta"
+    try:
+      meta = self.manager.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))
+    except Exception as e:  # orbax raises many kinds for a damaged folder
+      raise CheckpointError(path, f"cannot read the checkpoint metadata: {e}") from None
+    meta = meta["meta"]
+    if not isinstance(meta, dict) or "format_version" not in meta:
+      raise CheckpointError(path, "not a jtopo checkpoint (no format_version)",
+                            key="format_version")
+    return meta
+
+  def check(self, step: int, expected: dict | None = None) -> dict:
+    """Reads step `step`'s metadata and checks it against `expected` (default `self.meta`).
+
+    Raises:
+      CheckpointError: a newer format, another model, or a parameter of another shape, naming
+        the key.
+    """
+    meta = self.read_meta(step)
+    path = self.directory / str(step) / "meta"
+    if int(meta["format_version"]) > FORMAT_VERSION:
+      raise CheckpointError(path, f"written in checkpoint format {meta['format_version']}, "
+                            f"newer than this jtopo reads ({FORMAT_VERSION}); upgrade jtopo",
+                            key="format_version")
+    expected = self.meta if expected is None else expected
+    if expected is None:
+      return meta
+    saved, want = meta.get("param_shapes", {}), expected["param_shapes"]
+    other = (f"the checkpoint holds model {meta.get('model')!r}, this run builds "
+             f"{expected['model']!r}")
+    for key in sorted(set(saved) | set(want)):
+      if key not in saved:
+        raise CheckpointError(path, f"parameter missing from the checkpoint ({other})",
+                              key=f"params/{key}")
+      if key not in want:
+        raise CheckpointError(path, f"parameter the model does not have ({other})",
+                              key=f"params/{key}")
+      if list(saved[key]) != list(want[key]):
+        raise CheckpointError(path, f"parameter has shape {saved[key]} in the checkpoint, the "
+                              f"model expects {want[key]} ({other})", key=f"params/{key}")
+    if meta.get("task") != expected.get("task"):
+      raise CheckpointError(path, f"task {meta.get('task')!r} in the checkpoint, this run is "
+                            f"{expected.get('task')!r}", key="task")
+    return meta
+
+  def restore(self, abstract_state, *, step: int | None = None, data_iter=None):
+    """Restores a `TrainState` like `abstract_state` (and `data_iter`'s position in place).
+
+    `step` defaults to the latest complete checkpoint.
+    """
+    step = self.latest_step() if step is None else step
+    if step is None:
+      raise CheckpointError(self.directory, "no checkpoint to restore")
+    self.check(step)
+    items = {
+        "model": ocp.args.StandardRestore({"params": abstract_state.params,
+                                           "model_state": abstract_state.model_state}),
+        "train": ocp.args.StandardRestore({"step": abstract_state.step,
+                                           "opt_state": abstract_state.opt_state}),
+    }
+    has_data = data_iter is not None and (self.directory / str(step) / "data").exists()
+    grain_data = has_data and _is_grain_iterator(data_iter)
+    if grain_data:
+      import grain
+      items["data"] = grain.checkpoint.CheckpointRestore(data_iter)
+    elif has_data:
+      items["data"] = ocp.args.JsonRestore()
+    try:
+      out = self.manager.restore(step, args=ocp.args.Composite(**items))
+    except Exception as e:
+      raise CheckpointError(self.directory / str(step), f"cannot restore: {e}") from None
+    if has_data and not grain_data:
+      data_iter.set_state(out["data"])
+    return dataclasses.replace(abstract_state, step=out["train"]["step"],
+                               params=out["model"]["params"],
+                               model_state=out["model"]["model_state"],
+                               opt_state=out["train"]["opt_state"])
+
+  def restore_model(self, params_like, model_state_like, *, step: int | None = None):
+    """Restores only `model/` (params, model_state) as numpy-backed arrays."""
+    step = self.latest_step() if step is None else step
+    if step is None:
+      raise CheckpointError(self.directory, "no checkpoint to restore")
+    abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype),
+                            {"params": params_like, "model_state": model_state_like})
+    try:
+      out = self.manager.restore(step, args=ocp.args.Composite(
+          model=ocp.args.StandardRestore(abstract)))
+    except Exception as e:
+      raise CheckpointError(self.directory / str(step), f"cannot restore: {e}") from None
+    return out["model"]["params"], out["model"]["model_state"]
+
+  def close(self):
+    self.manager.wait_until_finished()
+    self.manager.close()
+
+
+@dataclasses.dataclass
+class Loaded:
+  """A trained network loaded from a workdir: the static `model_def` and its two pytrees."""
+  model_def: pure.ModelDef
+  params: Any
+  model_state: Any
+  meta: dict
+  step: int
+
+  @property
+  def state(self) -> dict:
+    """`{"params", "model_state"}`: the pytree `jtopo.inference` functions take."""
+    return {"params": self.params, "model_state": self.model_state}
+
+
+def load(workdir, *, step: int | None = None) -> Loaded:
+  """Loads the latest (or `step`'s) trained network of a workdir, for inference.
+
+  Rebuilds the network from the checkpoint metadata with `jtopo.models.build_model` and restores
+  only the parameters and model state (no optimiser, no data, no training code).
+
+  Raises:
+    CheckpointError: no checkpoint, a newer format, or parameters that do not fit the model.
+  """
+  from jtopo import models  # the models package, not the training loop
+
+  root = pathlib.Path(workdir).absolute()
+  directory = root / CHECKPOINT_DIR if (root / CHECKPOINT_DIR).is_dir() else root
+  if not directory.is_dir():
+    raise CheckpointError(root, "no checkpoints folder: not a trained workdir")
+  ckpts = Checkpoints(directory, read_only=True, keep_best=False)
+  try:
+    step = ckpts.latest_step() if step is None else step
+    if step is None:
+      raise CheckpointError(directory, "holds no complete checkpoint")
+    meta = ckpts.check(step, expected=None)
+    try:
+      model = models.build_model(meta["model"], **meta["model_kwargs"], rngs=_rngs(0))
+    except (TypeError, ValueError, KeyError) as e:
+      raise CheckpointError(directory / str(step) / "meta", f"cannot rebuild the model: {e}",
+                            key="model") from None
+    model_def, params, model_state = pure.split_model(model, meta["task"])
+    ckpts.check(step, expected={"model": meta["model"], "task": meta["task"],
+                                "param_shapes": pure.flat_shapes(params)})
+    params, model_state = ckpts.restore_model(params, model_state, step=step)
+  finally:
+    ckpts.close()
+  return Loaded(model_def, params, model_state, meta, int(step))
+
+
+def _rngs(seed: int):
+  from flax import nnx
+  return nnx.Rngs(seed)

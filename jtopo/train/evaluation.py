@@ -1,0 +1,141 @@
+"""Evaluation of trained networks on a query run, and the paper's tables.
+
+* VO (Tables 1-2): the predictions of every consecutive pair of the query run are decoded and
+  accumulated into a trajectory (`geometry.accumulate(geometry.euler6_decode(pred))`, started at
+  the ground-truth first pose) and scored with the KITTI odometry metric at segment lengths
+  scaled to the route (`segment_lengths`), plus the ATE.
+* Places (Tables 3-4): each query frame's predicted place (arg-max of the softmax) is looked up
+  in the topological map (node id -> pose, the paper's "hash table"); the accuracy is the
+  fraction of frames whose node lies within 1 m of the frame's true position.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from typing import Sequence
+
+import jax
+import numpy as np
+
+from jtopo import geometry, metrics
+
+
+def segment_lengths(path_length_m: float, count: int = 8) -> tuple[float, ...]:
+  """KITTI-style segment lengths for a route of `path_length_m` metres.
+
+  KITTI uses 100..800 m on sequences of several km. A short route gets `count` equally spaced
+  lengths up to about half its length, on a round step (1, 2, 2.5, 5 x 10^k m), so that every
+  length has several segments: a 160 m route gives 10, 20, ..., 80 m.
+
+  >>> segment_lengths(160.0)
+  (10.0, 20.0, 30.0, 40.0, 50.0, 60.0, 70.0, 80.0)
+  >>> segment_lengths(5000.0)
+  (100.0, 200.0, 300.0, 400.0, 500.0, 600.0, 700.0, 800.0)
+  """
+  if not path_length_m > 0:
+    raise ValueError(f"the route has no length ({path_length_m} m)")
+  if path_length_m >= 1600:
+    return tuple(float(v) for v in metrics.KITTI_LENGTHS_M)
+  raw = 0.5 * path_length_m / count
+  mag = 10 ** math.floor(math.log10(raw))
+  step = max(f * mag for f in (1, 2, 2.5, 5, 10) if f * mag <= raw) if raw >= mag else mag
+  return tuple(float(round(step * (i + 1), 6)) for i in range(count))
+
+
+def vo_trajectory(pred: np.ndarray, origin) -> np.ndarray:
+  """Euler6 predictions `[N-1, 4]` of consecutive pairs -> trajectory `[N, 3]` from `origin`."""
+  rel = geometry.euler6_decode(jax.numpy.asarray(pred, jax.numpy.float32))
+  traj = geometry.accumulate(rel, jax.numpy.asarray(origin, jax.numpy.float32))
+  return np.asarray(traj, np.float64)
+
+
+def vo_results(pred: np.ndarray, gt: np.ndarray, lengths: Sequence[float] | None = None) -> dict:
+  """KITTI errors and ATE of the accumulated predictions against the ground truth `[N, 3]`.
+
+  The trajectory is accumulated in float32 relative to the first pose (so routes far from the
+  origin lose nothing), then moved back.
+  """
+  gt = np.asarray(gt, np.float64)
+  if len(pred) != len(gt) - 1:
+    raise ValueError(f"{len(pred)} predictions for a run of {len(gt)} frames (expected "
+                     f"{len(gt) - 1}: one a consecutive pair)")
+  local = vo_trajectory(pred, np.zeros(3))
+  est = np.array(geometry.compose(gt[0], local), np.float64)
+  est[0] = gt[0]
+  path_m = float(metrics.trajectory_distances(gt)[-1])
+  lengths = tuple(lengths) if lengths else segment_lengths(path_m)
+  res = metrics.kitti_errors(gt, est, lengths=lengths)
+  out = res.as_dict()
+  out.update(ate_m=metrics.ate(gt, est), path_length_m=path_m, num_frames=int(len(gt)))
+  return out, est
+
+
+def place_results(probs: np.ndarray, gt_poses: np.ndarray, node_poses: np.ndarray,
+                  labels: np.ndarray | None = None, radius_m: float = 1.0) -> dict:
+  """Place accuracy within `radius_m` of the arg-max node of `probs [N, K]`."""
+  probs = np.asarray(probs)
+  pred = np.argmax(probs, axis=-1)
+  pred_xy = np.asarray(node_poses, np.float64)[pred, :2]
+  out = {"accuracy_1m": metrics.place_accuracy(pred_xy, np.asarray(gt_poses)[:, :2], radius_m),
+         "radius_m": float(radius_m), "num_frames": int(len(probs)),
+         "num_places": int(probs.shape[-1]),
+         "mean_top_probability": float(np.mean(np.max(probs, axis=-1)))}
+  if labels is not None:
+    out["label_accuracy"] = float(np.mean(pred == np.asarray(labels)))
+  out["accuracy_1m_percent"] = 100.0 * out["accuracy_1m"]
+  return out
+
+
+def model_depth(model_name: str) -> str:
+  """`"locnet121"` -> `"121"`; `""` when the name has no depth."""
+  m = re.search(r"(\d+)$", model_name)
+  return m.group(1) if m else ""
+
+
+def format_params(n: int) -> str:
+  return f"{n / 1e6:.1f}M" if n >= 1e5 else f"{n / 1e3:.1f}k"
+
+
+def _table(headers, rows) -> str:
+  cells = [list(map(str, headers))] + [[str(c) for c in r] for r in rows]
+  widths = [max(len(r[i]) for r in cells) for i in range(len(headers))]
+  line = lambda r: "  ".join(c.ljust(w) for c, w in zip(r, widths)).rstrip()
+  return "\n".join([line(cells[0]), line(["-" * w for w in widths])] + [line(r) for r in cells[1:]])
+
+
+def format_tables(results: Sequence[dict], extra_columns: Sequence[str] = ()) -> str:
+  """The paper's tables for a list of `results.json` objects.
+
+  Tables 1-2 (odometry): method, t_err_percent, r_err_deg_per_m (and the lengths used);
+  Tables 3-4 (places): classifier, depth, params, accuracy within 1 m. `extra_columns` (e.g.
+  a sweep's overridden fields, read from each result's `"overrides"`) come first.
+  """
+  out = []
+  vo = [r for r in results if r.get("task") == "vo"]
+  pl = [r for r in results if r.get("task") == "place"]
+  ex = list(extra_columns)
+  exv = lambda r: [r.get("overrides", {}).get(c, "") for c in ex]
+  if vo:
+    lengths = sorted({(min(r["lengths_m"]), max(r["lengths_m"])) for r in vo if r.get("lengths_m")})
+    span = ", ".join(f"{a:g}..{b:g} m" for a, b in lengths)
+    out.append(f"Tables 1-2: visual odometry on {_runs(vo)} (KITTI metric, segments {span})")
+    out.append(_table(ex + ["method", "t_err_percent", "r_err_deg_per_m", "ate_m", "segments",
+                            "train_s"],
+                      [exv(r) + [r["method"], f"{r['t_err_percent']:.2f}",
+                                 f"{r['r_err_deg_per_m']:.4f}", f"{r['ate_m']:.2f}",
+                                 r["num_segments"], f"{r.get('train_time_s', 0):.0f}"]
+                       for r in vo]))
+  if pl:
+    out.append(f"Tables 3-4: place recognition on {_runs(pl)} (accuracy within 1 m)")
+    out.append(_table(ex + ["classifier", "depth", "params", "accuracy_percent", "train_s"],
+                      [exv(r) + [r["method"], model_depth(r["model"]),
+                                 format_params(r["num_params"]),
+                                 f"{r['accuracy_1m_percent']:.1f}",
+                                 f"{r.get('train_time_s', 0):.0f}"] for r in pl]))
+  return "\n\n".join(out)
+
+
+def _runs(results) -> str:
+  return ", ".join(sorted({f"{r.get('route_name', '?')}:{r.get('eval_run', '?')}"
+                           for r in results}))

@@ -1,0 +1,536 @@
+"""`train_and_evaluate(config, workdir)`: one training run of a VO or place network, then its
+evaluation on the query run.
+
+The run, in order:
+  1. checks the config (`ConfigError` naming the key) and the workdir (absolute, writable);
+     writes the resolved `config.json`;
+  2. opens the route (the default ViZDoom route, rendered on first use, when `config.route` is
+     empty), builds or reuses its TFDS datasets and makes the Grain iterator of the training run
+     (`map_run`), shuffled with a seed derived from `jax.random.key(config.seed)`;
+  3. builds the network (`jtopo.models.build_model`), splits it at the pure boundary
+     (`jtopo.pure`) and compiles one `Trainer` step for the device mesh;
+  4. resumes from the latest checkpoint of the workdir if there is one (parameters, optimiser,
+     step and the data iterator's position), so rerunning the same command continues the run;
+  5. trains with a progress bar (loss, examples/s), writing `metrics.jsonl` (and TensorBoard
+     event files when a writer is installed); checkpoints every `checkpoint_every_steps` and at
+     the end; a NaN/inf loss or gradient stops the run with `NumericalError` naming the step,
+     leaving the last good checkpoint as the latest; SIGTERM or Ctrl-C save a checkpoint and
+     raise `Interrupted`;
+  6. evaluates on the query run (`jtopo.train.evaluation`), writes `results.json` and the
+     predictions, and prints the paper's table.
+
+Only process 0 writes logs, config and results; every process takes part in the steps and in
+Orbax's collective checkpoint writes.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import pathlib
+import signal
+import sys
+import time
+from typing import Any
+
+import jax
+import ml_collections
+import numpy as np
+import optax
+from flax import nnx
+from jax.experimental import multihost_utils
+
+from jtopo import checkpoints as ckpt_lib
+from jtopo import configs, pure
+from jtopo.errors import ConfigError, JtopoError, NumericalError
+from jtopo.train import evaluation, steps
+
+REQUIRED_FIELDS = {
+    "model": str, "model_kwargs": ml_collections.ConfigDict, "method": str, "loss": str,
+    "beta": float, "optimizer": str, "learning_rate": float, "lr_decay": float,
+    "lr_decay_epochs": float, "momentum": float, "nesterov": bool, "grad_clip_norm": float,
+    "batch_size": int, "eval_batch_size": int, "num_epochs": int, "num_steps": int,
+    "image_hw": tuple, "augment": bool, "seed": int, "route": str,
+    "route_kwargs": ml_collections.ConfigDict, "data_dir": str, "train_run": str,
+    "eval_run": str, "eval_lengths_m": tuple, "keyframe_kwargs": ml_collections.ConfigDict,
+    "log_every_steps": int, "checkpoint_every_steps": int, "keep_checkpoints": int,
+    "worker_count": int, "progress": bool,
+}
+
+
+class Interrupted(JtopoError):
+  """The run was stopped by SIGTERM or Ctrl-C after saving a checkpoint."""
+
+  def __init__(self, message: str, signum: int):
+    super().__init__(message)
+    self.signum = signum
+
+
+def is_main_process() -> bool:
+  return jax.process_index() == 0
+
+
+# ----------------------------------------------------------------------------- config checks
+
+def check_config(config: ml_collections.ConfigDict) -> None:
+  """Raises `ConfigError` naming the first missing, mistyped or invalid field."""
+  from jtopo import models
+
+  for key, typ in REQUIRED_FIELDS.items():
+    if key not in config:
+      raise ConfigError(None, "missing config field", key=key)
+    v = config[key]
+    ok = isinstance(v, typ) or (typ is float and isinstance(v, int) and not isinstance(v, bool))
+    if typ is tuple:
+      ok = isinstance(v, (tuple, list))
+    if typ is int and isinstance(v, bool):
+      ok = False
+    if not ok:
+      raise ConfigError(None, f"expected {typ.__name__}, got {type(v).__name__} {v!r}", key=key)
+  if config.model not in models.MODEL_KINDS:
+    raise ConfigError(None, f"unknown model {config.model!r}; known: "
+                      f"{', '.join(sorted(models.MODEL_KINDS))}", key="model")
+  task = models.MODEL_KINDS[config.model]
+  try:
+    steps.make_loss_fn(task, config.loss, config.beta)
+  except ValueError as e:
+    raise ConfigError(None, str(e), key="loss") from None
+  if config.optimizer not in OPTIMIZERS:
+    raise ConfigError(None, f"unknown optimizer {config.optimizer!r}; known: "
+                      f"{', '.join(OPTIMIZERS)}", key="optimizer")
+  for key in ("batch_size", "eval_batch_size", "log_every_steps", "checkpoint_every_steps",
+              "keep_checkpoints"):
+    if config[key] <= 0:
+      raise ConfigError(None, f"must be positive, got {config[key]}", key=key)
+  if config.num_steps <= 0 and config.num_epochs <= 0:
+    raise ConfigError(None, "set num_epochs or num_steps to a positive value", key="num_epochs")
+  n = jax.device_count()
+  for key in ("batch_size", "eval_batch_size"):
+    if config[key] % n:
+      raise ConfigError(None, f"{config[key]} is not a multiple of the {n} devices (the batch "
+                        "is split evenly over them)", key=key)
+  hw = tuple(config.image_hw)
+  if len(hw) != 2 or not all(isinstance(v, int) and v > 0 for v in hw):
+    raise ConfigError(None, f"expected (height, width) in pixels, got {hw}", key="image_hw")
+  if not config.learning_rate > 0:
+    raise ConfigError(None, f"must be positive, got {config.learning_rate}",
+                      key="learning_rate")
+
+
+# ----------------------------------------------------------------------------- optimiser
+
+def _adam(config, schedule):
+  return optax.adam(schedule)
+
+
+def _sgd(config, schedule):
+  return optax.sgd(schedule, momentum=config.momentum or None, nesterov=config.nesterov)
+
+
+OPTIMIZERS = {"adam": _adam, "sgd": _sgd}
+
+
+def make_optimizer(config, steps_per_epoch: int):
+  """The paper's optimisers: `(tx, schedule)`.
+
+  VONet: Adam at `learning_rate` (1e-3) multiplied by `lr_decay` (0.99) every `lr_decay_epochs`
+  (2) epochs (a staircase). LocNet: SGD with Nesterov momentum (`momentum`) at 0.01.
+  `lr_decay = 1` keeps the rate constant.
+  """
+  every = max(1, int(round(config.lr_decay_epochs * steps_per_epoch)))
+  schedule = optax.exponential_decay(config.learning_rate, transition_steps=every,
+                                     decay_rate=config.lr_decay, staircase=True)
+  tx = OPTIMIZERS[config.optimizer](config, schedule)
+  if config.grad_clip_norm > 0:
+    tx = optax.chain(optax.clip_by_global_norm(config.grad_clip_norm), tx)
+  return tx, schedule
+
+
+# ----------------------------------------------------------------------------- workdir, logs
+
+def prepare_workdir(workdir) -> pathlib.Path:
+  """The absolute workdir, created; `ConfigError` if it cannot be written."""
+  if not workdir:
+    raise ConfigError(None, "no workdir given", key="workdir")
+  path = pathlib.Path(workdir).expanduser().absolute()
+  try:
+    path.mkdir(parents=True, exist_ok=True)
+    probe = path / f".write-test-{os.getpid()}"
+    probe.write_text("")
+    probe.unlink()
+  except OSError as e:
+    raise ConfigError(path, f"workdir is not writable: {e.strerror or e}", key="workdir") from None
+  return path
+
+
+class MetricsLog:
+  """Appends one JSON object a line to `<workdir>/metrics.jsonl` (and TensorBoard if present)."""
+
+  def __init__(self, workdir: pathlib.Path, enabled: bool):
+    self.enabled = enabled
+    self.path = workdir / "metrics.jsonl"
+    self._tb = None
+    if enabled:
+      self._tb = _tensorboard_writer(workdir / "tensorboard")
+
+  def write(self, step: int, scalars: dict, kind: str = "train"):
+    if not self.enabled:
+      return
+    row = {"step": int(step), "kind": kind, "time": time.time(),
+           **{k: _num(v) for k, v in scalars.items()}}
+    with open(self.path, "a") as f:
+      f.write(json.dumps(row) + "\n")
+    if self._tb is not None:
+      for k, v in scalars.items():
+        if isinstance(row[k], (int, float)):
+          self._tb.add_scalar(f"{kind}/{k}", row[k], int(step))
+      self._tb.flush()
+
+  def close(self):
+    if self._tb is not None:
+      self._tb.close()
+
+
+def _num(v):
+  v = np.asarray(v).item() if hasattr(v, "shape") else v
+  return bool(v) if isinstance(v, (bool, np.bool_)) else v
+
+
+def _tensorboard_writer(logdir):
+  for mod in ("tensorboardX", "torch.utils.tensorboard"):
+    try:
+      writer = __import__(mod, fromlist=["SummaryWriter"]).SummaryWriter
+    except Exception:  # noqa: BLE001 - optional: not installed or broken
+      continue
+    return writer(os.fspath(logdir))
+  return None
+
+
+@contextlib.contextmanager
+def _stop_signals():
+  """Turns SIGTERM and SIGINT into a flag the loop checks after each step."""
+  caught: list[int] = []
+  handlers = {}
+
+  def handler(signum, frame):
+    if caught:  # a second signal: stop now
+      signal.signal(signum, handlers.get(signum, signal.SIG_DFL))
+      raise KeyboardInterrupt
+    caught.append(signum)
+
+  main_thread = sys.modules["threading"].current_thread() is sys.modules["threading"].main_thread()
+  if main_thread:
+    for s in (signal.SIGTERM, signal.SIGINT):
+      handlers[s] = signal.signal(s, handler)
+  try:
+    yield caught
+  finally:
+    for s, h in handlers.items():
+      signal.signal(s, h)
+
+
+# ----------------------------------------------------------------------------- data
+
+def resolve_route(config):
+  """The route folder of a run: `config.route`, or the default ViZDoom route."""
+  from jtopo.data import route as route_lib
+
+  if config.route:
+    return route_lib.Route.open(config.route)
+  from jtopo.data import vizdoom
+
+  kw = dict(config.route_kwargs)
+  kw.setdefault("progress", config.progress and is_main_process())
+  return vizdoom.default_route(**kw)
+
+
+def open_data(config, route):
+  """Builds (or reuses) the route's TFDS datasets; returns `RouteDatasets`."""
+  from jtopo.data import tfds_builders
+
+  data_dir = config.data_dir or os.fspath(route.root.parent / f"{route.root.name}.tfds")
+  kinds = ("vo",) if _task(config) == "vo" else ("places",)
+  # One process builds; the others wait and open the finished build.
+  if is_main_process():
+    ds = tfds_builders.build_datasets(route.root, data_dir, kinds=kinds,
+                                      keyframe_kwargs=dict(config.keyframe_kwargs) or None)
+  if jax.process_count() > 1:
+    multihost_utils.sync_global_devices("jtopo:datasets-built")
+    if not is_main_process():
+      ds = tfds_builders.open_datasets(route.root, data_dir, kinds=kinds)
+  return ds
+
+
+def _task(config) -> str:
+  from jtopo import models
+  return models.MODEL_KINDS[config.model]
+
+
+def _inputs(config) -> str:
+  from jtopo import models
+  return models.MODEL_INPUTS[config.model]
+
+
+def _source(ds, task: str, run: str, key: str):
+  sources = ds.vo if task == "vo" else ds.places
+  if run not in sources:
+    raise ConfigError(None, f"the route has no run {run!r} (has {sorted(sources)})", key=key)
+  return sources[run]
+
+
+def data_seed(seed: int) -> int:
+  """The Grain shuffle seed of a run: drawn from `fold_in(jax.random.key(seed), 1)`."""
+  k = jax.random.fold_in(jax.random.key(seed), 1)
+  return int(jax.random.randint(k, (), 0, 2 ** 31 - 1))
+
+
+def model_rngs(seed: int) -> nnx.Rngs:
+  """The model's RNG streams: initialisation and dropout keys from `fold_in(key(seed), 0)`."""
+  return nnx.Rngs(jax.random.fold_in(jax.random.key(seed), 0))
+
+
+# ----------------------------------------------------------------------------- the run
+
+def train_and_evaluate(config: ml_collections.ConfigDict, workdir) -> dict:
+  """Trains `config.model` on the route's training run, evaluates it, returns `results.json`.
+
+  Args:
+    config: an experiment config (`experiments/configs/*.py`).
+    workdir: where config.json, metrics.jsonl, checkpoints/ and results.json go; a workdir
+      with checkpoints is resumed from its latest step.
+
+  Returns:
+    The results dict written to `<workdir>/results.json`.
+
+  Raises:
+    ConfigError, RouteError, CheckpointError, ...: bad inputs (all `JtopoError`).
+    NumericalError: a NaN/inf loss or gradient (names the step).
+    Interrupted: SIGTERM or Ctrl-C (after saving a checkpoint).
+  """
+  t_start = time.time()
+  check_config(config)
+  workdir = prepare_workdir(workdir)
+  main = is_main_process()
+  if main:
+    configs.write_json(config, workdir / "config.json")
+  log = MetricsLog(workdir, enabled=main)
+  say = print if main else (lambda *a, **k: None)
+
+  from jtopo import models
+  from jtopo.data import pipeline
+
+  task, inputs = _task(config), _inputs(config)
+  route = resolve_route(config)
+  ds = open_data(config, route)
+  train_source = _source(ds, task, config.train_run, "train_run")
+  eval_source = _source(ds, task, config.eval_run, "eval_run")
+
+  nproc, pid = jax.process_count(), jax.process_index()
+  local_batch = config.batch_size // nproc
+  steps_per_epoch = len(train_source) // nproc // local_batch
+  if steps_per_epoch < 1:
+    raise ConfigError(None, f"the training run has {len(train_source)} examples, fewer than "
+                      f"one batch of {config.batch_size}", key="batch_size")
+  total_steps = config.num_steps if config.num_steps > 0 else config.num_epochs * steps_per_epoch
+  depth = inputs == "depth"
+  make_ds = pipeline.vo_dataset if task == "vo" else pipeline.place_dataset
+  train_ds = make_ds(train_source, batch_size=local_batch, image_hw=tuple(config.image_hw),
+                     seed=data_seed(config.seed), train=True, num_epochs=None,
+                     shard_index=pid, shard_count=nproc, depth=depth,
+                     augmentation=pipeline.Augmentation() if config.augment else None)
+  train_iter = pipeline.make_iterator(train_ds, config.worker_count)
+
+  model_kwargs = dict(config.model_kwargs)
+  if task == "place":
+    model_kwargs["num_places"] = int(ds.topomap.num_nodes)
+  try:
+    model = models.build_model(config.model, rngs=model_rngs(config.seed), **model_kwargs)
+  except (TypeError, ValueError) as e:
+    raise ConfigError(None, f"cannot build {config.model!r}: {e}", key="model_kwargs") from None
+  model_def, params, model_state = pure.split_model(model, task, inputs)
+  del model
+  tx, schedule = make_optimizer(config, steps_per_epoch)
+  trainer = steps.Trainer(model_def, tx, steps.make_loss_fn(task, config.loss, config.beta),
+                          learning_rate=schedule)
+  num_params = pure.count_params(params)
+  meta = ckpt_lib.checkpoint_meta(config.model, model_kwargs, task, params, extra={
+      "inputs": inputs, "image_hw": list(config.image_hw), "method": config.method})
+  ckpts = ckpt_lib.Checkpoints(workdir / ckpt_lib.CHECKPOINT_DIR, meta=meta,
+                               max_to_keep=config.keep_checkpoints)
+  state = trainer.init_state(params, model_state)
+  start = ckpts.latest_step()
+  if start is not None:
+    state = ckpts.restore(trainer.abstract_state(params, model_state), data_iter=train_iter)
+    say(f"resumed from step {int(state.step)} (checkpoint {ckpts.directory / str(start)})")
+  del params, model_state
+
+  say(f"{config.method}: {config.model} ({evaluation.format_params(num_params)} parameters), "
+      f"{len(train_source)} training examples of {route.name}:{config.train_run}, "
+      f"{steps_per_epoch} steps/epoch, {total_steps} steps, batch {config.batch_size} on "
+      f"{trainer.num_devices} device(s)")
+  state_box = [state]
+  train_time = _train(config, trainer, state_box, train_iter, ckpts, log, say, total_steps,
+                      steps_per_epoch)
+  state = state_box[0]
+
+  if trainer.num_traces["train_step"] > 1:
+    raise RuntimeError(f"the train step compiled {trainer.num_traces['train_step']} times; "
+                       "batches must have one static shape")
+  results = _evaluate(config, trainer, state, eval_source, ds, route, workdir, task, depth)
+  results.update(
+      method=config.method, model=config.model, task=task, route=os.fspath(route.root),
+      route_name=route.name, train_run=config.train_run, eval_run=config.eval_run,
+      num_params=num_params, train_steps=int(state.step), steps_per_epoch=steps_per_epoch,
+      batch_size=config.batch_size, image_hw=list(config.image_hw), seed=config.seed,
+      train_time_s=train_time, wall_time_s=time.time() - t_start,
+      num_devices=trainer.num_devices, compiles_train_step=trainer.num_traces["train_step"])
+  if main:
+    tmp = workdir / ".tmp-results.json"
+    tmp.write_text(json.dumps(results, indent=2, sort_keys=True) + "\n")
+    os.replace(tmp, workdir / "results.json")
+    log.write(int(state.step), {k: v for k, v in results.items()
+                                if isinstance(v, (int, float)) and not isinstance(v, bool)},
+              kind="eval")
+    say("\n" + evaluation.format_tables([results]))
+  log.close()
+  ckpts.close()
+  return results
+
+
+def _train(config, trainer, state_box, train_iter, ckpts, log, say, total_steps,
+           steps_per_epoch) -> float:
+  """The training loop; `state_box[0]` holds the current state. Returns seconds spent."""
+  from tqdm import tqdm
+
+  state = state_box[0]
+  step = int(state.step)
+  if step >= total_steps:
+    say(f"already trained to step {step} (>= {total_steps}); evaluating")
+    return 0.0
+  window: dict[str, list[float]] = {}
+  since_save: list[float] = []
+  t0 = time.time()
+  t_log, n_log = time.time(), 0
+  bar = tqdm(total=total_steps, initial=step, disable=not (config.progress and
+                                                          is_main_process()),
+             dynamic_ncols=True, desc=config.method, file=sys.stderr)
+  with _stop_signals() as caught:
+    try:
+      while step < total_steps:
+        batch = next(train_iter)
+        state, m = trainer.train_step(state, trainer.shard_batch(batch))
+        state_box[0] = state
+        m = jax.device_get(m)
+        step += 1
+        if not bool(m["finite"]):
+          last = ckpts.latest_step()
+          raise NumericalError(
+              f"step {step}: non-finite loss ({float(m['loss'])}) or gradient norm "
+              f"({float(m['grad_norm'])}); training stopped. The last good checkpoint is "
+              + (f"step {last} in {ckpts.directory}" if last is not None else "none (no "
+                 "checkpoint was saved yet)")
+              + "; lower the learning rate or check the data")
+        for k, v in m.items():
+          if k != "finite":
+            window.setdefault(k, []).append(float(v))
+        since_save.append(float(m["loss"]))
+        n_log += config.batch_size
+        bar.update(1)
+        if step % config.log_every_steps == 0 or step == total_steps:
+          dt = max(time.time() - t_log, 1e-9)
+          scalars = {k: float(np.mean(v)) for k, v in window.items()}
+          scalars.update(examples_per_s=n_log / dt, epoch=step / steps_per_epoch)
+          log.write(step, scalars)
+          bar.set_postfix(loss=f"{scalars['loss']:.4g}", ex_s=f"{n_log / dt:.1f}")
+          window, t_log, n_log = {}, time.time(), 0
+        if caught:
+          ckpts.save(step, state, data_iter=train_iter,
+                     metrics={"loss": float(np.mean(since_save))})
+          name = signal.Signals(caught[0]).name
+          bar.close()
+          raise Interrupted(f"stopped by {name} at step {step}; checkpoint saved in "
+                            f"{ckpts.directory}; rerun the same command to resume",
+                            caught[0])
+        if step % config.checkpoint_every_steps == 0 or step == total_steps:
+          ckpts.save(step, state, data_iter=train_iter,
+                     metrics={"loss": float(np.mean(since_save))})
+          since_save = []
+    except KeyboardInterrupt:
+      # A second Ctrl-C during a step: the state in hand is the last completed step.
+      bar.close()
+      step_done = int(state_box[0].step)
+      if ckpts.latest_step() != step_done:
+        ckpts.save(step_done, state_box[0], data_iter=train_iter)
+      raise Interrupted(f"interrupted at step {step_done}; checkpoint saved in "
+                        f"{ckpts.directory}; rerun the same command to resume",
+                        signal.SIGINT) from None
+  bar.close()
+  return time.time() - t0
+
+
+def _gather_eval(trainer, state, eval_ds, keys):
+  """Runs `eval_step` over an eval dataset; returns host arrays of outputs and `keys`."""
+  from jtopo.data import pipeline
+
+  outs, extra = [], {k: [] for k in keys}
+  valid = []
+  for batch in pipeline.make_iterator(eval_ds, 0):
+    y = trainer.eval_step(state, trainer.shard_inputs(batch))
+    if jax.process_count() > 1:
+      y = multihost_utils.process_allgather(y, tiled=True)
+      batch = {k: multihost_utils.process_allgather(np.asarray(batch[k]), tiled=True)
+               for k in (*keys, "valid")}
+    outs.append(np.asarray(y))
+    valid.append(np.asarray(batch["valid"]))
+    for k in keys:
+      extra[k].append(np.asarray(batch[k]))
+  v = np.concatenate(valid)
+  return np.concatenate(outs)[v], {k: np.concatenate(x)[v] for k, x in extra.items()}
+
+
+def _evaluate(config, trainer, state, eval_source, ds, route, workdir, task, depth) -> dict:
+  from jtopo.data import pipeline
+
+  hw = tuple(config.image_hw)
+  run = route[config.eval_run]
+  gt = np.asarray(run.poses, np.float64)
+  frames = np.asarray(run.frames)
+  if task == "vo":
+    eval_ds = pipeline.vo_eval_dataset(eval_source, batch_size=config.eval_batch_size,
+                                       image_hw=hw, shard_index=jax.process_index(),
+                                       shard_count=jax.process_count(), depth=depth)
+    pred, extra = _gather_eval(trainer, state, eval_ds, ("frame",))
+    order = np.argsort(extra["frame"], kind="stable")
+    pred, fr = pred[order], extra["frame"][order]
+    if not np.array_equal(fr, frames[1:]):
+      raise RuntimeError("the evaluation pairs do not cover the query run's frames in order")
+    out, est = evaluation.vo_results(pred, gt, tuple(config.eval_lengths_m) or None)
+    if is_main_process():
+      _write_csv(workdir / f"vo_predictions_{config.eval_run}.csv",
+                 "frame,dx_m,dy_m,sin_dyaw,cos_dyaw", np.column_stack([fr, pred]))
+      _write_csv(workdir / f"vo_trajectory_{config.eval_run}.csv", "frame,x_m,y_m,yaw_rad",
+                 np.column_stack([frames, est]))
+    return out
+  eval_ds = pipeline.place_eval_dataset(eval_source, batch_size=config.eval_batch_size,
+                                        image_hw=hw, shard_index=jax.process_index(),
+                                        shard_count=jax.process_count(), depth=depth)
+  probs, extra = _gather_eval(trainer, state, eval_ds, ("frame", "pose", "label"))
+  order = np.argsort(extra["frame"], kind="stable")
+  probs = probs[order]
+  extra = {k: v[order] for k, v in extra.items()}
+  out = evaluation.place_results(probs, extra["pose"], ds.topomap.node_poses, extra["label"])
+  if is_main_process():
+    top = np.argmax(probs, axis=-1)
+    _write_csv(workdir / f"place_predictions_{config.eval_run}.csv",
+               "frame,node,probability,x_m,y_m,yaw_rad",
+               np.column_stack([extra["frame"], top, probs[np.arange(len(top)), top],
+                                ds.topomap.node_poses[top]]))
+    np.save(workdir / f"place_probabilities_{config.eval_run}.npy", probs.astype(np.float32))
+  return out
+
+
+def _write_csv(path: pathlib.Path, header: str, rows: np.ndarray):
+  tmp = path.with_name(f".tmp-{path.name}")
+  np.savetxt(tmp, rows, delimiter=",", header=header, comments="", fmt="%.9g")
+  os.replace(tmp, path)
