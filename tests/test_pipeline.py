@@ -176,3 +176,17 @@ def test_corrupt_example_names_the_frame(data):
   it = pipeline.make_iterator(pipeline.place_eval_dataset(src, batch_size=4, image_hw=HW))
   with pytest.raises(ImageError, match=r"frame 2"):
     next(it)
+
+
+def test_jitter_known_answers():
+  img = np.random.default_rng(0).uniform(0.2, 0.8, size=(6, 5, 3)).astype(np.float32)
+  ident = {"brightness": 0.0, "contrast": 1.0, "saturation": 1.0, "gains": np.ones(3)}
+  np.testing.assert_allclose(pipeline.apply_jitter(img, ident), img, atol=1e-6)
+  np.testing.assert_allclose(pipeline.apply_jitter(img, dict(ident, brightness=0.1)),
+                             np.clip(img + 0.1, 0, 1), atol=1e-6)
+  grey = pipeline.apply_jitter(img, dict(ident, saturation=0.0))
+  np.testing.assert_allclose(grey, np.repeat(img.mean(-1, keepdims=True), 3, -1), atol=1e-6)
+  flat = pipeline.apply_jitter(img, dict(ident, contrast=0.0))
+  np.testing.assert_allclose(flat, np.full_like(img, img.mean()), atol=1e-6)
+  cast = pipeline.apply_jitter(img, dict(ident, gains=np.array([2.0, 1.0, 0.5])))
+  np.testing.assert_allclose(cast, np.clip(img * [2.0, 1.0, 0.5], 0, 1), atol=1e-6)

@@ -66,13 +66,22 @@ class Augmentation:
 
 
 def apply_jitter(img: np.ndarray, p: dict) -> np.ndarray:
-  """Applies sampled jitter `p` to `float32 [H, W, 3]` in [0, 1]; the result stays in [0, 1]."""
-  mean = img.mean()
-  img = (img - mean) * p["contrast"] + mean + p["brightness"]
-  grey = img.mean(axis=-1, keepdims=True)
-  img = grey + (img - grey) * p["saturation"]
-  img = img * p["gains"]
-  return np.clip(img, 0.0, 1.0).astype(np.float32)
+  """Applies sampled jitter `p` to `float32 [H, W, 3]` in [0, 1]; the result stays in [0, 1].
+
+  In order: contrast `c` about the mean `m` plus brightness `b`, saturation `s` about the grey
+  image, channel gains `g`. All three are affine in the pixel, so they collapse into one 3x4
+  colour matrix applied in a single pass (`cv2.transform`):
+  `out = c s g * x + c (1 - s) g * grey(x) + (m (1 - c) + b) g`.
+  """
+  c, b, s = float(p["contrast"]), float(p["brightness"]), float(p["saturation"])
+  g = np.asarray(p["gains"], np.float64)
+  m = float(np.mean(cv2.mean(img)[:3]))
+  mat = np.zeros((3, 4), np.float64)
+  mat[:, :3] = (c * (1 - s) * g / 3.0)[:, None]  # the grey image's share of each channel
+  mat[np.arange(3), np.arange(3)] += c * s * g
+  mat[:, 3] = (m * (1 - c) + b) * g
+  out = cv2.transform(img, mat)
+  return np.clip(out, 0.0, 1.0, out=out)
 
 
 def decode_rgb(data: bytes, image_hw: tuple[int, int], frame: Any = None) -> np.ndarray:
