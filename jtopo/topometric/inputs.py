@@ -1,0 +1,268 @@
+"""Inputs of the topometric fusion: validation of arrays and the CSV files of `experiments.fuse`.
+
+Every problem is a `FusionInputError` naming the file and line when the data came from a file
+(`det.csv:7: unknown node id 12`), else the argument (`[place_probs] (frame 3): ...`).
+
+Files:
+  * odometry: a route CSV `frame,timestamp_s,x_m,y_m,yaw_rad` of absolute VO poses
+    (`jtopo.poses.read_route_csv`).
+  * nodes: `node,x_m,y_m,yaw_rad`, one row a node of the topological map, integer ids.
+  * detections: `frame,node,probability`, zero or more rows a frame; frames without a row have
+    no detection.
+
+>>> import os, tempfile
+>>> d = tempfile.mkdtemp()
+>>> with open(os.path.join(d, "nodes.csv"), "w") as f:
+...   _ = f.write("node,x_m,y_m,yaw_rad\\n7,1.0,2.0,0.0\\n")
+>>> read_nodes_csv(os.path.join(d, "nodes.csv")).ids.tolist()
+[7]
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+from jtopo.errors import FusionInputError
+
+NODES_HEADER = ("node", "x_m", "y_m", "yaw_rad")
+DETECTIONS_HEADER = ("frame", "node", "probability")
+
+
+@dataclasses.dataclass(frozen=True)
+class Nodes:
+  """The topological map: `ids` `[K]` int64 (as in the file) and `poses` `[K, 3]` float64."""
+  ids: np.ndarray
+  poses: np.ndarray
+
+  def index_of(self) -> dict[int, int]:
+    return {int(i): k for k, i in enumerate(self.ids)}
+
+
+@dataclasses.dataclass(frozen=True)
+class Detections:
+  """Sparse place-recognition output: one row a (frame, node, probability).
+
+  Attributes:
+    frames: `[D]` int64 frame numbers (as in the odometry file, or row indices).
+    nodes: `[D]` int64 node ids.
+    probabilities: `[D]` float64 in [0, 1].
+    lines: `[D]` int64 source line numbers (0 where not from a file).
+    path: the file the rows came from, if any.
+  """
+  frames: np.ndarray
+  nodes: np.ndarray
+  probabilities: np.ndarray
+  lines: np.ndarray | None = None
+  path: str | None = None
+
+  def __len__(self):
+    return len(self.frames)
+
+
+def _rows(path, header):
+  """Yields (line number, fields) after checking the header; blank and `#` lines skipped."""
+  try:
+    f = open(path, "r", encoding="utf-8")
+  except FileNotFoundError:
+    raise FusionInputError(path, "file not found") from None
+  except IsADirectoryError:
+    raise FusionInputError(path, "is a directory, expected a CSV file") from None
+  with f:
+    seen = False
+    try:
+      for lineno, raw in enumerate(f, start=1):
+        text = raw.strip()
+        if not text or text.startswith("#"):
+          continue
+        fields = [c.strip() for c in text.split(",")]
+        if not seen:
+          if tuple(fields) != header:
+            raise FusionInputError(path, f"expected the header {','.join(header)!r}, got "
+                                   f"{text[:80]!r}", line=lineno)
+          seen = True
+          continue
+        if len(fields) != len(header):
+          raise FusionInputError(path, f"expected {len(header)} columns ({','.join(header)}), "
+                                 f"got {len(fields)}", line=lineno)
+        yield lineno, fields
+    except UnicodeDecodeError as e:
+      raise FusionInputError(path, f"not a text file ({e.reason} at byte {e.start})") from None
+    if not seen:
+      raise FusionInputError(path, f"is empty: expected the header {','.join(header)!r}")
+
+
+def _int(path, lineno, name, text):
+  try:
+    v = float(text)
+  except ValueError:
+    raise FusionInputError(path, f"{name}: {text!r} is not an integer", line=lineno) from None
+  if not math.isfinite(v) or v != int(v):
+    raise FusionInputError(path, f"{name}: {text!r} is not an integer", line=lineno)
+  return int(v)
+
+
+def _float(path, lineno, name, text):
+  try:
+    v = float(text)
+  except ValueError:
+    raise FusionInputError(path, f"{name}: {text!r} is not a number", line=lineno) from None
+  if not math.isfinite(v):
+    raise FusionInputError(path, f"{name}: {text} is not finite", line=lineno)
+  return v
+
+
+def read_nodes_csv(path) -> Nodes:
+  """Reads `node,x_m,y_m,yaw_rad` (unique integer ids, finite poses, at least one node)."""
+  ids, poses, seen = [], [], {}
+  for lineno, fields in _rows(path, NODES_HEADER):
+    node = _int(path, lineno, "node", fields[0])
+    if node in seen:
+      raise FusionInputError(path, f"duplicate node id {node} (first on line {seen[node]})",
+                             line=lineno)
+    seen[node] = lineno
+    ids.append(node)
+    poses.append([_float(path, lineno, name, t) for name, t in zip(NODES_HEADER[1:], fields[1:])])
+  if not ids:
+    raise FusionInputError(path, "contains no nodes")
+  return Nodes(np.asarray(ids, np.int64), np.asarray(poses, np.float64).reshape(-1, 3))
+
+
+def read_detections_csv(path) -> Detections:
+  """Reads `frame,node,probability` (zero or more rows a frame; probabilities in [0, 1])."""
+  frames, nodes, probs, lines = [], [], [], []
+  for lineno, fields in _rows(path, DETECTIONS_HEADER):
+    frame = _int(path, lineno, "frame", fields[0])
+    node = _int(path, lineno, "node", fields[1])
+    p = _float(path, lineno, "probability", fields[2])
+    if not 0.0 <= p <= 1.0:
+      raise FusionInputError(path, f"probability {p} is outside [0, 1]", line=lineno)
+    frames.append(frame)
+    nodes.append(node)
+    probs.append(p)
+    lines.append(lineno)
+  return Detections(np.asarray(frames, np.int64), np.asarray(nodes, np.int64),
+                    np.asarray(probs, np.float64), np.asarray(lines, np.int64), str(path))
+
+
+def _where(det: Detections, i: int) -> dict:
+  line = int(det.lines[i]) if det.lines is not None and det.lines[i] > 0 else None
+  return {"line": line} if line is not None else {"key": f"detections[{i}]"}
+
+
+def resolve_detections(det: Detections, frame_numbers, nodes: Nodes):
+  """Maps detections' frame numbers and node ids to row indices, checking both exist.
+
+  Args:
+    det: the detections.
+    frame_numbers: `[N]` the odometry's frame numbers (strictly increasing).
+    nodes: the map.
+
+  Returns:
+    `(frame_index [D], node_index [D], probabilities [D])`.
+  """
+  frame_numbers = np.asarray(frame_numbers, np.int64)
+  node_index = nodes.index_of()
+  fi = np.searchsorted(frame_numbers, det.frames)
+  ok = (fi < len(frame_numbers)) & (frame_numbers[np.minimum(fi, len(frame_numbers) - 1)]
+                                    == det.frames)
+  if not ok.all():
+    i = int(np.nonzero(~ok)[0][0])
+    raise FusionInputError(det.path, f"frame {int(det.frames[i])} is not in the odometry "
+                           f"(frames {int(frame_numbers[0])}..{int(frame_numbers[-1])})",
+                           **_where(det, i))
+  ni = np.empty(len(det), np.int64)
+  for i, n in enumerate(det.nodes.tolist()):
+    k = node_index.get(n)
+    if k is None:
+      raise FusionInputError(det.path, f"unknown node id {n} (not in the nodes file)",
+                             **_where(det, i))
+    ni[i] = k
+  pairs = fi * max(len(nodes.ids), 1) + ni
+  uniq, first, counts = np.unique(pairs, return_index=True, return_counts=True)
+  if (counts > 1).any():
+    dup = uniq[counts > 1][0]
+    i = int(np.nonzero(pairs == dup)[0][1])
+    raise FusionInputError(det.path, f"frame {int(det.frames[i])} lists node "
+                           f"{int(det.nodes[i])} twice", **_where(det, i))
+  return fi, ni, np.asarray(det.probabilities, np.float64)
+
+
+def check_increments(increments, name: str = "increments") -> np.ndarray:
+  """`[N - 1, 3]` finite VO increments as float64, else FusionInputError."""
+  a = np.asarray(increments)
+  if a.ndim != 2 or a.shape[1] != 3:
+    raise FusionInputError(None, f"must have shape [N - 1, 3], got {a.shape}", key=name)
+  if not np.issubdtype(a.dtype, np.number) or np.issubdtype(a.dtype, np.complexfloating):
+    raise FusionInputError(None, f"must be real numbers, got dtype {a.dtype}", key=name)
+  a = a.astype(np.float64)
+  bad = ~np.isfinite(a).all(axis=1)
+  if bad.any():
+    i = int(np.nonzero(bad)[0][0])
+    raise FusionInputError(None, f"increment {i} (to frame {i + 1}) is not finite: {a[i]}",
+                           key=name)
+  return a
+
+
+def check_poses(poses, name: str, shape_text: str = "[K, 3]") -> np.ndarray:
+  """Finite SE(2) poses `[K, 3]` as float64, else FusionInputError."""
+  a = np.asarray(poses)
+  if a.ndim != 2 or a.shape[1] != 3 or not np.issubdtype(a.dtype, np.number) or \
+      np.issubdtype(a.dtype, np.complexfloating):
+    raise FusionInputError(None, f"must be real poses of shape {shape_text}, got {a.shape} "
+                           f"{a.dtype}", key=name)
+  a = a.astype(np.float64)
+  bad = ~np.isfinite(a).all(axis=1)
+  if bad.any():
+    i = int(np.nonzero(bad)[0][0])
+    raise FusionInputError(None, f"row {i} is not finite: {a[i]}", key=name)
+  return a
+
+
+def check_probabilities(probs, num_frames: int, num_nodes: int, name: str = "place_probs"):
+  """Dense place probabilities `[N, K]` in [0, 1] as float64, else FusionInputError."""
+  a = np.asarray(probs)
+  if a.shape != (num_frames, num_nodes):
+    raise FusionInputError(None, f"must have shape [N, K] = ({num_frames}, {num_nodes}), got "
+                           f"{a.shape}", key=name)
+  if not np.issubdtype(a.dtype, np.number) or np.issubdtype(a.dtype, np.complexfloating):
+    raise FusionInputError(None, f"must be real numbers, got dtype {a.dtype}", key=name)
+  a = a.astype(np.float64)
+  bad = ~(np.isfinite(a) & (a >= 0.0) & (a <= 1.0))
+  if bad.any():
+    f, k = (int(v) for v in np.argwhere(bad)[0])
+    raise FusionInputError(None, f"probability of node {k} is {a[f, k]}, not in [0, 1]",
+                           key=name, frame=f)
+  return a
+
+
+def check_detections(frame_index, node_index, probabilities, num_frames: int, num_nodes: int):
+  """Sparse detections given as row indices: `[D]` each, in range, probabilities in [0, 1]."""
+  arrays = []
+  for name, v in (("frame_index", frame_index), ("node_index", node_index),
+                  ("probabilities", probabilities)):
+    a = np.asarray(v)
+    if a.ndim != 1:
+      raise FusionInputError(None, f"must be 1-D [D], got shape {a.shape}", key=name)
+    if not np.issubdtype(a.dtype, np.number) or np.issubdtype(a.dtype, np.complexfloating):
+      raise FusionInputError(None, f"must be real numbers, got dtype {a.dtype}", key=name)
+    arrays.append(a)
+  fi, ni, p = arrays
+  if not len(fi) == len(ni) == len(p):
+    raise FusionInputError(None, f"frame_index, node_index and probabilities differ in length: "
+                           f"{len(fi)}, {len(ni)}, {len(p)}", key="detections")
+  for name, a, n in (("frame_index", fi, num_frames), ("node_index", ni, num_nodes)):
+    bad = ~np.isfinite(a.astype(np.float64)) | (a != np.round(a)) | (a < 0) | (a >= n)
+    if bad.any():
+      i = int(np.nonzero(bad)[0][0])
+      raise FusionInputError(None, f"detection {i}: {a[i]} is not an index in [0, {n})",
+                             key=name)
+  p = p.astype(np.float64)
+  bad = ~(np.isfinite(p) & (p >= 0.0) & (p <= 1.0))
+  if bad.any():
+    i = int(np.nonzero(bad)[0][0])
+    raise FusionInputError(None, f"detection {i}: probability {p[i]} is not in [0, 1]",
+                           key="probabilities")
+  return fi.astype(np.int64), ni.astype(np.int64), p
