@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import socket
 
 import cv2
 import numpy as np
@@ -152,4 +153,29 @@ def test_corrupt_png_names_the_frame(tmp_path):
   bad.write_bytes(bad.read_bytes()[:40])
   with pytest.raises(ImageError, match="cannot decode") as e:
     tb.build_datasets(route, tmp_path / "data", kinds=("vo",))
+  assert str(bad) in str(e.value)
+
+
+def test_build_needs_no_network(tmp_path, monkeypatch):
+  def refuse(*args, **kwargs):
+    raise AssertionError("the TFDS build tried to use the network")
+  monkeypatch.setattr(socket.socket, "connect", refuse)
+  monkeypatch.setattr(socket, "create_connection", refuse)
+  monkeypatch.setattr(socket, "getaddrinfo", refuse)
+  route = synthetic_routes.make_route(tmp_path / "route", n_map=8, n_query=5)
+  ds = tb.build_datasets(route, tmp_path / "data")
+  assert len(ds.vo["query_run"]) == 4 and len(ds.places["query_run"]) == 5
+
+
+def test_unwritable_data_dir(built, tmp_path):
+  route_dir, _, _ = built
+  if os.geteuid() == 0:
+    # root writes anywhere: a file where the data_dir should be fails for everyone.
+    (tmp_path / "file").write_text("")
+    bad = tmp_path / "file" / "data"
+  else:
+    (tmp_path / "ro").mkdir(mode=0o500)
+    bad = tmp_path / "ro" / "data"
+  with pytest.raises(tb.DataDirError, match="cannot") as e:
+    tb.build_datasets(route_dir, bad, kinds=("vo",))
   assert str(bad) in str(e.value)

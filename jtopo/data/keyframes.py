@@ -185,7 +185,7 @@ class TopologicalMap:
                           fingerprint=stored_fp, params=params)
 
 
-def select_keyframes(route: route_lib.Route, *, d_th_m: float = 2.0, min_spacing_m: float = 1.0,
+def select_keyframes(route: route_lib.Route, *, d_th_m: float = 1.5, min_spacing_m: float = 1.0,
                      min_corr: float = 0.7, descriptor_hw: tuple[int, int] = (12, 16),
                      map_run: str = "map_run") -> TopologicalMap:
   """Selects key-frames on the mapping run and labels every frame of every run.

@@ -372,8 +372,8 @@ def open_datasets(route_dir, data_dir, *, kinds=("vo", "places")) -> RouteDatase
 
 def _open(route, data_dir: pathlib.Path, kinds, route_fp) -> RouteDatasets:
   if not data_dir.is_dir():
-    raise DataDirError(data_dir, "TFDS data_dir does not exist; build it with "
-                       "build_datasets(route_dir, data_dir)")
+    raise DataDirError(data_dir, "TFDS data_dir does not exist (or is not a folder); build "
+                       "it with build_datasets(route_dir, data_dir)")
   out, vdirs = {}, {}
   for kind in kinds:
     vdir = _version_dir(data_dir, kind, route)
@@ -434,9 +434,13 @@ def build_datasets(route_dir, data_dir, *, kinds=("vo", "places"), keyframe_kwar
     builder = BUILDERS[kind](data_dir=os.fspath(data_dir), config=cfg,
                              file_format="array_record")
     tfds.display_progress_bar(progress)
-    with _bounded_writer(shuffle_buffer_bytes):
-      builder.download_and_prepare(download_config=tfds.download.DownloadConfig(
-          try_download_gcs=False, compute_stats=tfds.download.ComputeStatsMode.SKIP))
+    try:
+      with _bounded_writer(shuffle_buffer_bytes):
+        builder.download_and_prepare(download_config=tfds.download.DownloadConfig(
+            try_download_gcs=False, compute_stats=tfds.download.ComputeStatsMode.SKIP))
+    except OSError as e:  # not writable, disk full: TFDS leaves only an `incomplete.*` dir
+      raise DataDirError(data_dir, f"cannot write the {BUILDERS[kind].name} build: "
+                         f"{e.strerror or e}") from None
     stamp = dict(expected, files=_file_sizes(vdir))
     tmp = vdir / f".tmp-{STAMP}"
     tmp.write_text(json.dumps(stamp, indent=2) + "\n")
