@@ -154,7 +154,7 @@ class Traversal:
         self.load_depth_m(i)
 
 
-def _load_traversal(route_root: pathlib.Path, name: str) -> Traversal:
+def _load_traversal(route_root: pathlib.Path, name: str, min_frames: int = 1) -> Traversal:
   root = route_root / name
   if not root.is_dir():
     raise RouteError(route_root / ROUTE_JSON, f"lists traversal {name!r} but {root} is missing",
@@ -163,6 +163,9 @@ def _load_traversal(route_root: pathlib.Path, name: str) -> Traversal:
   if not csv.exists():
     raise RouteError(csv, "missing poses file")
   traj = poses_lib.read_route_csv(csv)
+  if len(traj) < min_frames:
+    raise RouteError(csv, f"has {len(traj)} frame(s) (frame {int(traj.frames[0])}); at least "
+                     f"{min_frames} needed (consecutive-frame pairs need 2)")
   rgb = root / "rgb"
   if not rgb.is_dir():
     raise RouteError(rgb, "missing frame folder")
@@ -226,12 +229,13 @@ class Route:
     return self["query_run"]
 
   @staticmethod
-  def open(path, *, validate_images: bool = False) -> "Route":
+  def open(path, *, validate_images: bool = False, min_frames: int = 1) -> "Route":
     """Opens and checks a route folder.
 
     Checks `route.json` (present, complete, known version), each traversal's `poses.csv`
     against its frames (one frame a row, no missing or extra frame, depth for every frame),
     and decodes the first frame of each. With `validate_images=True` every frame is decoded.
+    `min_frames` refuses shorter traversals (2 for anything built on consecutive pairs).
 
     Raises:
       RouteError, PoseFileError, ImageError: naming the file (and line or frame).
@@ -240,7 +244,7 @@ class Route:
     meta = read_route_json(root)
     traversals = {}
     for name in meta["traversals"]:
-      t = _load_traversal(root, name)
+      t = _load_traversal(root, name, min_frames)
       if validate_images:
         t.validate_images()
       traversals[name] = t
