@@ -1,0 +1,323 @@
+"""Classical (non-learned) localisation baselines: the "traditional vision-based localization"
+the paper's abstract compares against (Section 4), with OpenCV and numpy only.
+
+Odometry, returning SE(2) increments `[N-1, 3]` = `(dx_m, dy_m, dyaw_rad)` of frame t in frame
+t-1's SE(2) frame (what `jtopo.geometry.increments` gives for the ground truth):
+  * `orb_mono_vo`: ORB matches + essential matrix (RANSAC) + `recoverPose`. Monocular VO has no
+    scale, so each step's length is taken from the ground truth: an OPTIMISTIC baseline (it is
+    told how far it moved), labelled as such in every table.
+  * `orb_rgbd_vo`: ORB matches, the previous frame's keypoints back-projected with its depth,
+    PnP + RANSAC against the current frame's keypoints: metric, no ground truth.
+
+Place recognition, returning the index of the predicted map frame for every query frame `[Nq]`:
+  * `hog_nearest_neighbour`: HOG descriptors (Dalal & Triggs; computed here with numpy, OpenCV 5
+    has no HOGDescriptor) and the nearest map frame by Euclidean distance.
+  * `seqslam`: SeqSLAM (Milford & Wyeth 2012): patch-normalised thumbnails, a difference matrix
+    with local contrast enhancement, and the best constant-velocity sequence ending at each
+    query frame.
+
+Frames are numpy `uint8` `[H, W, 3]` (RGB) or `[H, W]` (grey); depth is float32 `[H, W]` in
+metres (0 = invalid); intrinsics are `(fx, fy, cx, cy)` of the frames as given. Camera frames are
+OpenCV's (x right, y down, z forward); `axes` says how they project to SE(2) (default "kitti":
+`(t_z, t_x, atan2(R02, R22))`, see `jtopo.geometry.se3_to_se2`).
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import cv2
+import numpy as np
+
+from jtopo import geometry
+
+# --- odometry --------------------------------------------------------------------------------
+
+
+def _gray(img: np.ndarray) -> np.ndarray:
+  img = np.asarray(img)
+  if img.ndim == 3 and img.shape[2] == 3:
+    return cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
+  if img.ndim == 3 and img.shape[2] == 1:
+    return img[..., 0]
+  if img.ndim != 2:
+    raise ValueError(f"expected a frame [H, W], [H, W, 1] or [H, W, 3], got {img.shape}")
+  return img
+
+
+def _as_uint8(img: np.ndarray) -> np.ndarray:
+  img = np.asarray(img)
+  if img.dtype == np.uint8:
+    return img
+  if np.issubdtype(img.dtype, np.floating) and img.max(initial=0) <= 1.0:
+    img = img * 255.0
+  return np.clip(img, 0, 255).astype(np.uint8)
+
+
+def _camera_matrix(intrinsics: Sequence[float]) -> np.ndarray:
+  fx, fy, cx, cy = (float(v) for v in intrinsics)
+  return np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]], np.float64)
+
+
+class _OrbMatcher:
+  """ORB keypoints with Lowe's ratio test on Hamming distances."""
+
+  def __init__(self, n_features: int, ratio: float):
+    self.orb = cv2.ORB_create(nfeatures=n_features)
+    self.matcher = cv2.BFMatcher(cv2.NORM_HAMMING)
+    self.ratio = ratio
+
+  def detect(self, img):
+    kps, desc = self.orb.detectAndCompute(_gray(_as_uint8(img)), None)
+    pts = np.array([k.pt for k in kps], np.float64).reshape(-1, 2)
+    return pts, desc
+
+  def match(self, a, b) -> tuple[np.ndarray, np.ndarray]:
+    (pa, da), (pb, db) = a, b
+    if da is None or db is None or len(da) < 2 or len(db) < 2:
+      return np.zeros((0, 2)), np.zeros((0, 2))
+    ia, ib = [], []
+    for pair in self.matcher.knnMatch(da, db, k=2):
+      if len(pair) == 2 and pair[0].distance < self.ratio * pair[1].distance:
+        ia.append(pair[0].queryIdx)
+        ib.append(pair[0].trainIdx)
+    return pa[ia], pb[ib]
+
+
+def _increment(R_cur_prev: np.ndarray, t_cur_prev: np.ndarray, axes) -> np.ndarray:
+  """SE(2) pose of the current camera in the previous one's frame, from X_cur = R X_prev + t."""
+  T = np.eye(4)
+  T[:3, :3] = R_cur_prev.T
+  T[:3, 3] = -R_cur_prev.T @ np.asarray(t_cur_prev, np.float64).reshape(3)
+  return geometry.se3_to_se2(T, axes)
+
+
+def orb_mono_vo(frames: Sequence[np.ndarray], intrinsics: Sequence[float],
+                step_lengths_m: Sequence[float], *, n_features: int = 3000, ratio: float = 0.8,
+                ransac_px: float = 1.0, axes="kitti", return_info: bool = False):
+  """Monocular ORB + essential-matrix VO with the step lengths taken from ground truth.
+
+  OPTIMISTIC: monocular VO cannot observe scale; here each step's translation is rescaled to the
+  ground-truth length `step_lengths_m[t]` (e.g. `norm(increments(gt)[:, :2])`), so only the
+  direction of motion and the rotation are estimated.
+
+  Args:
+    frames: N frames `[H, W]` / `[H, W, 3]`, uint8 (or float in [0, 1]).
+    intrinsics: `(fx, fy, cx, cy)` in pixels.
+    step_lengths_m: `[N-1]` ground-truth distances between consecutive frames.
+    return_info: also return `{"inliers": [N-1], "failed": [N-1] bool}`.
+
+  Returns:
+    `[N-1, 3]` SE(2) increments. A step with fewer than 8 inlier matches (no texture, no motion)
+    repeats the previous increment (constant velocity), flagged in `info["failed"]`.
+  """
+  frames = list(frames)
+  steps = np.asarray(step_lengths_m, np.float64).reshape(-1)
+  if len(steps) != len(frames) - 1:
+    raise ValueError(f"need {len(frames) - 1} step lengths for {len(frames)} frames, got "
+                     f"{len(steps)}")
+  K = _camera_matrix(intrinsics)
+  orb = _OrbMatcher(n_features, ratio)
+  out = np.zeros((len(frames) - 1, 3))
+  inliers = np.zeros(len(frames) - 1, np.int64)
+  failed = np.zeros(len(frames) - 1, bool)
+  prev = orb.detect(frames[0])
+  for t in range(1, len(frames)):
+    cur = orb.detect(frames[t])
+    pa, pb = orb.match(prev, cur)
+    ok = False
+    if len(pa) >= 8:
+      # USAC_ACCURATE (graph-cut RANSAC with local optimisation): plain RANSAC picks a
+      # sideways-motion solution on some KITTI steps; this one does not (measured on seq. 06).
+      E, mask = cv2.findEssentialMat(pa, pb, K, method=cv2.USAC_ACCURATE, prob=0.999,
+                                     threshold=ransac_px)
+      if E is not None and E.shape[0] >= 3:
+        E = E[:3]  # several solutions come stacked; recoverPose's chirality check picks one
+        n, R, tvec, mask = cv2.recoverPose(E, pa, pb, K, mask=mask)
+        inliers[t - 1] = int(n)
+        if n >= 8:
+          tvec = tvec.reshape(3) / max(np.linalg.norm(tvec), 1e-12) * steps[t - 1]
+          out[t - 1] = _increment(R, tvec, axes)
+          ok = True
+    if not ok:
+      failed[t - 1] = True
+      out[t - 1] = out[t - 2] if t >= 2 else 0.0
+    prev = cur
+  return (out, {"inliers": inliers, "failed": failed}) if return_info else out
+
+
+def orb_rgbd_vo(frames: Sequence[np.ndarray], depths: Sequence[np.ndarray],
+                intrinsics: Sequence[float], *, n_features: int = 3000, ratio: float = 0.8,
+                min_depth_m: float = 0.1, max_depth_m: float = 40.0, ransac_px: float = 2.0,
+                axes="kitti", return_info: bool = False):
+  """RGB-D ORB VO: back-project the previous frame's keypoints, PnP + RANSAC on the current one.
+
+  Metric (depth gives scale), no ground truth used.
+
+  Args:
+    frames: N frames `[H, W]` / `[H, W, 3]`.
+    depths: N depth maps `[H, W]` float32 in metres, aligned with the frames; 0 is invalid.
+    intrinsics: `(fx, fy, cx, cy)`.
+    min_depth_m, max_depth_m: depths outside are not used (noisy or invalid).
+    return_info: also return `{"inliers": [N-1], "failed": [N-1] bool}`.
+
+  Returns:
+    `[N-1, 3]` SE(2) increments; a step with fewer than 6 PnP inliers repeats the previous one.
+  """
+  frames, depths = list(frames), list(depths)
+  if len(frames) != len(depths):
+    raise ValueError(f"got {len(frames)} frames but {len(depths)} depth maps")
+  K = _camera_matrix(intrinsics)
+  fx, fy, cx, cy = (float(v) for v in intrinsics)
+  orb = _OrbMatcher(n_features, ratio)
+  out = np.zeros((len(frames) - 1, 3))
+  inliers = np.zeros(len(frames) - 1, np.int64)
+  failed = np.zeros(len(frames) - 1, bool)
+  prev = orb.detect(frames[0])
+  for t in range(1, len(frames)):
+    cur = orb.detect(frames[t])
+    pa, pb = orb.match(prev, cur)
+    ok = False
+    d = np.asarray(depths[t - 1], np.float64)
+    if len(pa):
+      u = np.clip(np.round(pa[:, 0]).astype(int), 0, d.shape[1] - 1)
+      v = np.clip(np.round(pa[:, 1]).astype(int), 0, d.shape[0] - 1)
+      z = d[v, u]
+      keep = (z > min_depth_m) & (z < max_depth_m)
+      X = np.stack([(pa[keep, 0] - cx) * z[keep] / fx, (pa[keep, 1] - cy) * z[keep] / fy,
+                    z[keep]], -1)
+      pb_k = pb[keep]
+      if len(X) >= 6:
+        found, rvec, tvec, idx = cv2.solvePnPRansac(
+            X, pb_k, K, None, iterationsCount=200, reprojectionError=ransac_px,
+            confidence=0.999, flags=cv2.SOLVEPNP_EPNP)
+        if found and idx is not None and len(idx) >= 6:
+          idx = idx.reshape(-1)
+          # Refine on the inliers (Levenberg-Marquardt from the RANSAC pose).
+          rvec, tvec = cv2.solvePnPRefineLM(X[idx], pb_k[idx], K, None, rvec, tvec)
+          R, _ = cv2.Rodrigues(rvec)
+          inliers[t - 1] = len(idx)
+          out[t - 1] = _increment(R, tvec, axes)
+          ok = True
+    if not ok:
+      failed[t - 1] = True
+      out[t - 1] = out[t - 2] if t >= 2 else 0.0
+    prev = cur
+  return (out, {"inliers": inliers, "failed": failed}) if return_info else out
+
+
+def step_lengths(poses) -> np.ndarray:
+  """`[N-1]` distances between consecutive poses (SE(2) `[N, 3]` or SE(3) `[N, 4, 4]`/`[N, 3, 4]`),
+  the ground-truth scale `orb_mono_vo` needs."""
+  p = np.asarray(poses, np.float64)
+  xyz = p[:, :2] if p.ndim == 2 else p[:, :3, 3]
+  return np.linalg.norm(np.diff(xyz, axis=0), axis=1)
+
+
+# --- place recognition ------------------------------------------------------------------------
+
+
+def hog_descriptor(img: np.ndarray, *, size: tuple[int, int] = (128, 64), cell: int = 8,
+                   block: int = 2, bins: int = 9, clip: float = 0.2) -> np.ndarray:
+  """The HOG descriptor of one frame (Dalal & Triggs 2005), computed with numpy.
+
+  The frame is converted to grey and resized to `size = (width, height)`; gradients by central
+  differences; unsigned orientations in `bins` bins over [0, 180) degrees with linear
+  interpolation between neighbouring bins; magnitude-weighted histograms per `cell x cell`
+  cell; `block x block` cell blocks at a one-cell stride, each L2-Hys normalised (L2, clip at
+  `clip`, L2 again).
+
+  Returns:
+    float32 `[n_blocks_y * n_blocks_x * block * block * bins]`.
+  """
+  w, h = size
+  if w % cell or h % cell:
+    raise ValueError(f"HOG size {size} must be a multiple of the cell size {cell}")
+  g = cv2.resize(_gray(_as_uint8(img)), (w, h), interpolation=cv2.INTER_AREA).astype(np.float32)
+  gx = cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=1)  # [-1, 0, 1]
+  gy = cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=1)
+  mag = np.hypot(gx, gy)
+  ang = np.mod(np.degrees(np.arctan2(gy, gx)), 180.0)
+  pos = ang / (180.0 / bins) - 0.5  # bin centres at (k + 0.5) * 180 / bins
+  lo = np.floor(pos).astype(np.int64)
+  frac = pos - lo
+  hist = np.zeros((h // cell, w // cell, bins), np.float32)
+  cy, cx = np.divmod(np.arange(h * w), w)
+  cy, cx = cy // cell, cx // cell
+  for b_idx, weight in ((np.mod(lo, bins), 1.0 - frac), (np.mod(lo + 1, bins), frac)):
+    np.add.at(hist, (cy, cx, b_idx.reshape(-1)), (mag * weight).reshape(-1))
+  ny, nx = hist.shape[0] - block + 1, hist.shape[1] - block + 1
+  blocks = np.stack([hist[i:i + ny, j:j + nx] for i in range(block) for j in range(block)], 2)
+  blocks = blocks.reshape(ny, nx, -1)
+  blocks /= np.sqrt(np.sum(blocks ** 2, -1, keepdims=True) + 1e-6)
+  blocks = np.minimum(blocks, clip)
+  blocks /= np.sqrt(np.sum(blocks ** 2, -1, keepdims=True) + 1e-6)
+  return blocks.reshape(-1).astype(np.float32)
+
+
+def _pairwise_sq_dist(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+  d = (a ** 2).sum(1)[:, None] + (b ** 2).sum(1)[None, :] - 2.0 * a @ b.T
+  return np.maximum(d, 0.0)
+
+
+def hog_nearest_neighbour(map_frames: Sequence[np.ndarray], query_frames: Sequence[np.ndarray],
+                          **hog_kwargs) -> np.ndarray:
+  """Index of the nearest map frame (Euclidean HOG distance) for each query frame, `[Nq]`."""
+  m = np.stack([hog_descriptor(f, **hog_kwargs) for f in map_frames])
+  q = np.stack([hog_descriptor(f, **hog_kwargs) for f in query_frames])
+  return np.argmin(_pairwise_sq_dist(q, m), axis=1)
+
+
+def seqslam_thumbnail(img: np.ndarray, *, size: tuple[int, int] = (64, 32),
+                      patch: int = 8) -> np.ndarray:
+  """SeqSLAM's image representation: a grey thumbnail `size = (w, h)`, patch-normalised (each
+  `patch x patch` patch shifted to zero mean and unit variance). Returns float32 `[h * w]`."""
+  w, h = size
+  g = cv2.resize(_gray(_as_uint8(img)), (w, h), interpolation=cv2.INTER_AREA).astype(np.float32)
+  hp, wp = h // patch * patch, w // patch * patch
+  p = g[:hp, :wp].reshape(hp // patch, patch, wp // patch, patch)
+  p = (p - p.mean((1, 3), keepdims=True)) / (p.std((1, 3), keepdims=True) + 1e-3)
+  return p.reshape(-1)
+
+
+def seqslam(map_frames: Sequence[np.ndarray], query_frames: Sequence[np.ndarray], *,
+            seq_len: int = 10, velocities: Sequence[float] | None = None,
+            enhance_window: int = 10, **thumb_kwargs) -> np.ndarray:
+  """SeqSLAM-style sequence matching: the predicted map index of every query frame, `[Nq]`.
+
+  1. Difference matrix `D[q, m]`: mean absolute difference of patch-normalised thumbnails.
+  2. Local contrast enhancement: each entry standardised against the map entries within
+     `enhance_window` of it in the same query row (so a query that resembles everything does
+     not dominate).
+  3. For query frame `i`, every straight line through the enhanced matrix ending at `(i, m)`
+     with slope `v` map frames per query frame (`velocities`, default 0.5..2 in 16 steps, the
+     speed ratio of the two runs) is scored by its mean over the last `seq_len` query frames
+     (fewer at the start of the run); the end `m` of the best line is the prediction.
+  """
+  m = np.stack([seqslam_thumbnail(f, **thumb_kwargs) for f in map_frames])
+  q = np.stack([seqslam_thumbnail(f, **thumb_kwargs) for f in query_frames])
+  D = np.abs(q[:, None, :] - m[None, :, :]).mean(-1)  # [Nq, Nm]
+  nq, nm = D.shape
+  E = np.empty_like(D)
+  for j in range(nm):
+    lo, hi = max(0, j - enhance_window), min(nm, j + enhance_window + 1)
+    local = D[:, lo:hi]
+    E[:, j] = (D[:, j] - local.mean(1)) / (local.std(1) + 1e-6)
+  vel = np.linspace(0.5, 2.0, 16) if velocities is None else np.asarray(velocities, float)
+  pred = np.zeros(nq, np.int64)
+  ends = np.arange(nm)
+  for i in range(nq):
+    n = min(seq_len, i + 1)
+    k = np.arange(n)  # steps back from query i
+    best, best_j = np.inf, 0
+    for v in vel:
+      cols = np.round(ends[:, None] - v * k[None, :]).astype(np.int64)  # [Nm, n]
+      valid = cols >= 0
+      score = np.where(valid, E[i - k[None, :], np.clip(cols, 0, nm - 1)], 0.0).sum(1)
+      score = score / np.maximum(valid.sum(1), 1)
+      # Lines leaving the map at its start are scored by their covered part only.
+      j = int(np.argmin(score))
+      if score[j] < best:
+        best, best_j = score[j], j
+    pred[i] = best_j
+  return pred
