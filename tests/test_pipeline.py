@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import itertools
+import json
 
 import cv2
 import numpy as np
@@ -108,7 +109,7 @@ def test_checkpointed_state_resumes_the_same_sequence(data, worker_count):
   k, m = 5, 6 if worker_count == 0 else 3
   it = pipeline.make_iterator(make(), worker_count=worker_count)
   head = list(itertools.islice(it, k))
-  state = it.get_state()
+  state = json.loads(json.dumps(it.get_state()))  # what a checkpoint stores: plain JSON
   tail = list(itertools.islice(it, m))
   resumed = pipeline.make_iterator(make(), worker_count=worker_count)
   resumed.set_state(state)
