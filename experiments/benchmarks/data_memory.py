@@ -9,6 +9,12 @@ process and reports that process's peak RSS: `keyframes` (select + save the topo
 training batches plus a whole in-order eval pass over the places of the query run). Memory
 that stays flat as the route grows 50x is memory that does not hold the route (issue 7,
 item 7).
+
+With `--render` the route is rendered by the ViZDoom engine instead (`jtopo.data.vizdoom.
+make_route` at `--render-size`, a `render` stage in its own process), so the whole path a
+user runs (render -> build -> stream) is measured:
+
+    python -m experiments.benchmarks.data_memory --frames 100000 --render --render-size 64x48
 """
 
 from __future__ import annotations
@@ -49,13 +55,19 @@ def write_route(out: pathlib.Path, frames: int, size=(128, 96), bank: int = 97):
           t.add(np.roll(textures[i % bank], i % w, axis=1), (s, 0.0, 0.0), timestamp_s=0.1 * i)
 
 
-def run_stage(stage: str, route: str, data_dir: str, batches: int) -> dict:
+def run_stage(stage: str, route: str, data_dir: str, batches: int, frames: int = 0,
+              size: str = "64x48") -> dict:
   """Runs one stage in this process; returns its time and this process's peak RSS."""
   from jtopo.data import keyframes, pipeline, tfds_builders  # pylint: disable=g-import-not-at-top
   from jtopo.data.route import Route  # pylint: disable=g-import-not-at-top
   t0 = time.perf_counter()
   info = {}
-  if stage == "keyframes":
+  if stage == "render":
+    from jtopo.data import vizdoom  # pylint: disable=g-import-not-at-top
+    r = vizdoom.make_route(route, frames=frames, size=size, query_conditions="clean",
+                           overwrite=True, progress=False)
+    info["map_frames"], info["query_frames"] = len(r.map_run), len(r.query_run)
+  elif stage == "keyframes":
     r = Route.open(route)
     tm = keyframes.select_keyframes(r)
     tm.save(r.root)
@@ -88,26 +100,35 @@ def main(argv=None) -> int:
   p.add_argument("--workdir", help="where routes and builds go (default: temporary, removed)")
   p.add_argument("--stream-batches", type=int, default=300)
   p.add_argument("--json", help="write the results here")
+  p.add_argument("--render", action="store_true",
+                 help="render the route with ViZDoom (a `render` stage) instead of writing "
+                 "synthetic textures")
+  p.add_argument("--render-size", default="64x48", help="ViZDoom frame size with --render")
   p.add_argument("--stage", help=argparse.SUPPRESS)  # internal: run one stage in a child
   p.add_argument("--route", help=argparse.SUPPRESS)
   p.add_argument("--data-dir", help=argparse.SUPPRESS)
+  p.add_argument("--stage-frames", type=int, default=0, help=argparse.SUPPRESS)
   args = p.parse_args(argv)
   if args.stage:
-    print(json.dumps(run_stage(args.stage, args.route, args.data_dir, args.stream_batches)))
+    print(json.dumps(run_stage(args.stage, args.route, args.data_dir, args.stream_batches,
+                               args.stage_frames, args.render_size)))
     return 0
   work = pathlib.Path(args.workdir or tempfile.mkdtemp(prefix="jtopo-mem-"))
   rows = []
   for frames in (int(v) for v in args.frames.split(",")):
     route, data = work / f"route{frames}", work / f"data{frames}"
-    t0 = time.perf_counter()
-    write_route(route, frames)
-    rows.append({"frames": frames, "stage": "write_route", "seconds": time.perf_counter() - t0,
-                 "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0})
-    for stage in STAGES:
+    if not args.render:
+      t0 = time.perf_counter()
+      write_route(route, frames)
+      rows.append({"frames": frames, "stage": "write_route",
+                   "seconds": time.perf_counter() - t0,
+                   "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0})
+    for stage in (("render",) if args.render else ()) + STAGES:
       out = subprocess.run(
           [sys.executable, "-m", "experiments.benchmarks.data_memory", "--stage", stage,
            "--route", str(route), "--data-dir", str(data),
-           "--stream-batches", str(args.stream_batches)],
+           "--stream-batches", str(args.stream_batches), "--stage-frames", str(frames),
+           "--render-size", args.render_size],
           capture_output=True, text=True, check=False)
       if out.returncode:
         print(out.stderr[-3000:], file=sys.stderr)
