@@ -73,6 +73,19 @@ DEPTH_MAX_LEVEL = 150  # the buffer is linear up to here; deeper levels are unre
 
 WADS = ("freedoom1", "freedoom2")
 
+# Mean 8-bit luma of clean 128x96 frames over each map's loop, measured with
+# `python -m experiments.benchmarks.maps` (vizdoom 1.3.2). Bright maps suit feature-based
+# baselines; dark ones (the paper's night-time case) starve them.
+BRIGHT_MAPS = (("freedoom1", "E1M6"),  # 66.1, 269 m loop through many distinct rooms
+               ("freedoom2", "MAP04"),  # 70.5, 130 m loop around a pillared hall
+               ("freedoom1", "E1M5"),  # 75.9, 129 m
+               ("freedoom1", "E1M9"))  # 57.5, 188 m
+DARK_MAPS = (("freedoom2", "MAP02"),  # 23.8, 395 m
+             ("freedoom2", "MAP22"),  # 14.2, 121 m
+             ("freedoom2", "MAP18"),  # 16.5, 408 m
+             ("freedoom1", "E3M2"))  # 10.3, 164 m
+DEFAULT_MAP = BRIGHT_MAPS[0]  # what `default_route` renders when a config names no route
+
 # Doom map-format facts used by the planner.
 _ML_BLOCKING = 0x0001  # linedef flag: impassable
 _MAX_STEP_UNITS = 24  # the tallest step a player climbs
@@ -520,7 +533,7 @@ class Conditions:
       keep = np.exp(-np.where(depth_m > 0, depth_m, 1e3) / self.fog_m)[..., None]
       img = img * keep + np.asarray(self.fog_color, np.float32) * (1.0 - keep)
     if self.noise_std > 0:
-      img = img + rng.normal(0.0, self.noise_std, img.shape).astype(np.float32)
+      img += np.float32(self.noise_std) * rng.standard_normal(img.shape, dtype=np.float32)
     return np.clip(np.rint(img), 0, 255).astype(np.uint8)
 
   def as_dict(self) -> dict:
@@ -754,7 +767,9 @@ class DoomCamera:
     self._vars = [gv.POSITION_X, gv.POSITION_Y, gv.POSITION_Z, gv.ANGLE, gv.VIEW_HEIGHT]
     g.set_available_game_variables(self._vars)
     g.set_episode_timeout(0)
-    g.add_game_args("+sv_cheats 1" + ("" if monsters else " -nomonsters"))
+    # Infinitely tall actors (Doom's original rule): a camera sent onto a monster stays on the
+    # floor instead of landing on its head.
+    g.add_game_args("+sv_cheats 1 +compat_nopassover 1" + ("" if monsters else " -nomonsters"))
     g.set_seed(int(seed) % (2 ** 31))
     g.init()
     if monsters:
@@ -784,11 +799,11 @@ class DoomCamera:
   def _turn_to(self, angle_deg: float, tics: int):
     delta = (angle_deg - self._angle + 180.0) % 360.0 - 180.0
     # TURN_LEFT_RIGHT_DELTA turns right for positive values; Doom angles grow to the left.
-    self.game.set_action([-delta])
-    self.game.advance_action(1)
+    # The turn is spread over the tics so that one engine call advances the whole frame
+    # (each call is a round trip to the engine process; under CPU contention they dominate).
+    self.game.set_action([-delta / tics])
+    self.game.advance_action(tics)
     self.game.set_action([0.0])
-    if tics > 1:
-      self.game.advance_action(tics - 1)
 
   def capture(self, x_units: int, y_units: int, angle_deg: float,
               tics: int = SETTLE_TICS) -> Capture:
@@ -1078,7 +1093,8 @@ def route_key(**settings) -> str:
   return f"{settings.get('wad')}-{settings.get('map_name')}-{digest}"
 
 
-def default_route(*, wad: str = "freedoom2", map_name: str = "MAP01", frames: int | None = None,
+def default_route(*, wad: str = DEFAULT_MAP[0], map_name: str = DEFAULT_MAP[1],
+                  frames: int | None = None,
                   length_m: float | None = None, size=(128, 96), depth: bool = False,
                   seed: int = 0, query_conditions="both", map_conditions="clean",
                   cache_dir=None, progress: bool = True) -> route_lib.Route:
@@ -1114,3 +1130,35 @@ def default_route(*, wad: str = "freedoom2", map_name: str = "MAP01", frames: in
   finally:
     shutil.rmtree(tmp, ignore_errors=True)
   return route_lib.Route.open(final)
+
+
+def survey_map(wad: str = "freedoom2", map_name: str = "MAP01", *, frames: int = 48,
+               seed: int = 0) -> dict:
+  """Measures what a map offers a route: loop length, open area and brightness.
+
+  Renders `frames` clean frames spread evenly over the planned loop at 128x96.
+
+  Returns:
+    `{"wad", "map", "loop_length_m", "open_area_m2", "mean_brightness", "refused_fraction"}`;
+    brightness is the mean 8-bit luma (0..255) of the frames.
+  """
+  geom = load_map(wad, map_name)
+  fs = free_space(geom)
+  plan = plan_route(wad, map_name, seed=seed)
+  s = np.linspace(0.0, plan.length_units, frames, endpoint=False)
+  xy, yaw, _ = plan.at(s)
+  luma, refused = [], 0
+  with DoomCamera(wad, map_name, size=(128, 96), seed=seed) as cam:
+    for (x, y), th in zip(xy, yaw):
+      target = (int(round(x)), int(round(y)), float(np.rad2deg(th)))
+      cap = cam.capture(*target)
+      if pose_error(cap, target, floors_under(geom, fs, *target[:2])) is not None:
+        refused += 1
+        continue
+      luma.append(float(cv2.cvtColor(cap.rgb, cv2.COLOR_RGB2GRAY).mean()))
+  free = fs.clearance >= 40.0
+  return {"wad": str(wad), "map": _check_map(wad, map_name),
+          "loop_length_m": round(plan.length_units * METRES_PER_UNIT, 1),
+          "open_area_m2": round(float(free.sum()) * (fs.cell * METRES_PER_UNIT) ** 2, 1),
+          "mean_brightness": round(float(np.mean(luma)) if luma else float("nan"), 1),
+          "refused_fraction": round(refused / frames, 3)}
