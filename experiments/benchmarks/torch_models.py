@@ -1,0 +1,185 @@
+"""VONet and LocNet written in PyTorch: the reference side of the speed benchmarks (issue 6).
+
+The same architecture as `jtopo.models.VONet` / `jtopo.models.LocNet` (layer for layer, same
+widths, ELU, dropout positions, BatchNorm momentum and epsilon), so the FLOPs per step are the
+same and a throughput ratio compares the frameworks, not the networks. `tests/torch_reference.py`
+has torchvision's DenseNet, but with ReLU and without LocNet's taps and extra layer, so it cannot
+stand in here. Tensors are NCHW in the API and run in `channels_last` memory format.
+
+Only needed for benchmarking: importing this module needs `torch==2.13.0` (the CPU build).
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+import torch.nn.functional as F
+
+from jtopo.models import layers as L
+from jtopo.models.densenet import DENSENET_CONFIGS
+
+# PyTorch's momentum is the weight of the new batch statistic: 1 - Flax's decay.
+_BN = dict(momentum=1.0 - L.BN_MOMENTUM, eps=L.BN_EPSILON)
+
+
+def _act(name: str) -> nn.Module:
+  return {"elu": nn.ELU, "relu": nn.ReLU}[name]()
+
+
+class DenseLayer(nn.Module):
+  """As `jtopo.models.DenseLayer`: (BN-act-1x1 conv-)BN-act-3x3 conv-dropout."""
+
+  def __init__(self, in_features, growth_rate, bn_size, dropout, act):
+    super().__init__()
+    mods = []
+    c = in_features
+    if bn_size is not None:
+      width = bn_size * growth_rate
+      mods += [nn.BatchNorm2d(c, **_BN), _act(act), nn.Conv2d(c, width, 1, bias=False)]
+      c = width
+    mods += [nn.BatchNorm2d(c, **_BN), _act(act), nn.Conv2d(c, growth_rate, 3, padding=1,
+                                                             bias=False)]
+    if dropout:
+      mods.append(nn.Dropout(dropout))
+    self.body = nn.Sequential(*mods)
+
+  def forward(self, x):
+    return self.body(x)
+
+
+class DenseBlock(nn.Module):
+  """torchvision's dense block: each layer sees the concatenation of all earlier features."""
+
+  def __init__(self, num_layers, in_features, growth_rate, bn_size, dropout, act):
+    super().__init__()
+    self.layers = nn.ModuleList([
+        DenseLayer(in_features + i * growth_rate, growth_rate, bn_size, dropout, act)
+        for i in range(num_layers)])
+    self.out_features = in_features + num_layers * growth_rate
+
+  def forward(self, x):
+    feats = [x]
+    for layer in self.layers:
+      feats.append(layer(torch.cat(feats, 1)))
+    return torch.cat(feats, 1)
+
+
+def _transition(in_features, out_features, dropout, act):
+  mods = [nn.BatchNorm2d(in_features, **_BN), _act(act),
+          nn.Conv2d(in_features, out_features, 1, bias=False)]
+  if dropout:
+    mods.append(nn.Dropout(dropout))
+  return nn.Sequential(*mods, nn.AvgPool2d(2, 2))
+
+
+def _normalize(x):
+  c = x.shape[1]
+  mean, std = {3: (L.IMAGENET_MEAN, L.IMAGENET_STD), 1: (L.GRAY_MEAN, L.GRAY_STD)}.get(
+      c, ((0.5,) * c, (0.25,) * c))
+  mean = torch.tensor(mean, dtype=x.dtype).view(1, c, 1, 1)
+  std = torch.tensor(std, dtype=x.dtype).view(1, c, 1, 1)
+  return (x - mean) / std
+
+
+def _mlp(dims, act, dropout, final_linear):
+  mods = []
+  for i, (a, b) in enumerate(zip(dims[:-1], dims[1:])):
+    mods.append(nn.Linear(a, b))
+    if i < len(dims) - 2 or not final_linear:
+      mods += [_act(act), nn.Dropout(dropout)]
+  return nn.Sequential(*mods)
+
+
+class VONet(nn.Module):
+  """`jtopo.models.VONet` in PyTorch: `(img_prev, img_cur) [B, C, H, W] -> [B, 4]`."""
+
+  def __init__(self, in_channels=3, *, stem_features=(32, 64), block_layers=(4, 4, 4),
+               fusion_layers=4, growth_rate=16, bn_size=None, compression=0.5,
+               spp_levels=(1, 2, 4), hidden=256, head_hidden=128, dropout=0.2, act="elu"):
+    super().__init__()
+    mods = [nn.Conv2d(in_channels, stem_features[0], 7, 2, 3, bias=False),
+            nn.BatchNorm2d(stem_features[0], **_BN), _act(act),
+            nn.Conv2d(stem_features[0], stem_features[1], 5, 2, 2, bias=False)]
+    c = stem_features[1]
+    for i, n in enumerate(block_layers):
+      block = DenseBlock(n, c, growth_rate, bn_size, dropout, act)
+      mods.append(block)
+      c = block.out_features
+      if i < len(block_layers) - 1:
+        out = max(1, int(c * compression))
+        mods.append(_transition(c, out, dropout, act))
+        c = out
+    self.stream = nn.Sequential(*mods)
+    self.fusion = DenseBlock(fusion_layers, 2 * c, growth_rate, bn_size, dropout, act)
+    c = self.fusion.out_features
+    self.norm = nn.BatchNorm2d(c, **_BN)
+    self.act = _act(act)
+    self.spp_levels = tuple(spp_levels)
+    self.fc = _mlp([c * sum(n * n for n in spp_levels), hidden], act, dropout, False)
+    self.translation_head = _mlp([hidden, head_hidden, 2], act, dropout, True)
+    self.rotation_head = _mlp([hidden, head_hidden, 2], act, dropout, True)
+
+  def forward(self, img_prev, img_cur):
+    b = img_prev.shape[0]
+    f = self.stream(_normalize(torch.cat([img_prev, img_cur], 0)))
+    f = self.act(self.norm(self.fusion(torch.cat([f[:b], f[b:]], 1))))
+    # jtopo flattens each level as [n, n, C]: the same numbers in another order.
+    v = torch.cat([F.adaptive_max_pool2d(f, n).flatten(1) for n in self.spp_levels], 1)
+    h = self.fc(v)
+    return torch.cat([self.translation_head(h), self.rotation_head(h)], 1)
+
+
+class LocNet(nn.Module):
+  """`jtopo.models.LocNet` in PyTorch: `img [B, C, H, W] -> logits [B, num_places]`."""
+
+  def __init__(self, num_places, depth=121, *, in_channels=3, hidden=1024, fuse=True,
+               dropout=0.2, dense_dropout=0.0, act="elu", growth_rate=None, block_layers=None,
+               init_features=None):
+    super().__init__()
+    std_blocks, std_growth, std_init = DENSENET_CONFIGS.get(depth, (None, 32, 64))
+    block_layers = block_layers or std_blocks
+    growth_rate = growth_rate or std_growth
+    c = init_features or std_init
+    self.stem = nn.Sequential(nn.Conv2d(in_channels, c, 7, 2, 3, bias=False),
+                              nn.BatchNorm2d(c, **_BN), _act(act), nn.MaxPool2d(3, 2, 1))
+    self.blocks, self.transitions = nn.ModuleList(), nn.ModuleList()
+    taps = 0
+    for i, n in enumerate(block_layers):
+      block = DenseBlock(n, c, growth_rate, 4, dense_dropout, act)
+      self.blocks.append(block)
+      c = block.out_features
+      if i < len(block_layers) - 1:
+        out = int(c * 0.5)
+        self.transitions.append(_transition(c, out, 0.0, act))
+        c = out
+        taps += out
+    self.norm5 = nn.BatchNorm2d(c, **_BN)
+    self.act = _act(act)
+    self.fuse = fuse
+    self.fc = nn.Linear(c + (taps if fuse else 0), hidden)
+    self.dropout = nn.Dropout(dropout)
+    self.classifier = nn.Linear(hidden, num_places)
+
+  def forward(self, img):
+    x = self.stem(_normalize(img))
+    pooled = []
+    for i, block in enumerate(self.blocks):
+      x = block(x)
+      if i < len(self.transitions):
+        x = self.transitions[i](x)
+        pooled.append(x.mean((2, 3)))
+    x = self.act(self.norm5(x))
+    pooled = [x.mean((2, 3))] + (pooled if self.fuse else [])
+    h = self.act(self.fc(torch.cat(pooled, 1)))
+    return self.classifier(self.dropout(h))
+
+
+def vo_loss(pred, target, beta):
+  """Eq. (1) as `jtopo.train.losses.vo_loss`."""
+  t = torch.linalg.vector_norm(pred[:, :2] - target[:, :2], dim=1).mean()
+  r = torch.linalg.vector_norm(pred[:, 2:] - target[:, 2:], dim=1).mean()
+  return t + beta * r
+
+
+def count_params(model: nn.Module) -> int:
+  return sum(p.numel() for p in model.parameters())
