@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import math
 import os
@@ -113,14 +114,20 @@ def test_query_jitter_is_smooth():
   plan = vizdoom.plan_route("freedoom2", "MAP01", seed=0)
   poses, s = vizdoom.run_trajectory(plan, vizdoom.QUERY_RUN, 40 / vizdoom.METRES_PER_UNIT,
                                     np.random.default_rng(0))
-  _, ref_yaw, _ = plan.at(s)
-  jitter = np.unwrap(poses[:, 2] - ref_yaw)
-  jitter -= jitter.mean()
-  assert np.std(jitter) > np.deg2rad(1.0)
-  # Lag-1 autocorrelation of white noise is 0; a walker's jitter is close to 1 (below 1
-  # here because turning corners at a capped rate adds its own lag).
-  rho = np.corrcoef(jitter[:-1], jitter[1:])[0, 1]
-  assert rho > 0.8, rho
+  ref_xy, ref_yaw, _ = plan.at(s)
+  jitter = np.angle(np.exp(1j * (poses[:, 2] - ref_yaw)))
+  # Robust spread (the few frames turning in place at a dead end would dominate a std).
+  spread = 1.4826 * np.median(np.abs(jitter - np.median(jitter)))
+  assert spread > np.deg2rad(2.0)  # the query run does look around ...
+  turn = np.abs(np.angle(np.exp(1j * np.diff(poses[:, 2]))))
+  # ... smoothly: white jitter of this size turns ~6 degrees between frames (measured with
+  # correlation_m=0.02), a walker's correlated jitter under 1.
+  assert np.median(turn) < np.deg2rad(2.0)
+  normal = np.stack([-np.sin(ref_yaw), np.cos(ref_yaw)], -1)
+  lateral = np.sum((poses[:, :2] - ref_xy) * normal, axis=1) * vizdoom.METRES_PER_UNIT
+  assert np.std(lateral) > 0.2  # metres off the mapped line (white noise: 0.06 m)
+  # White noise changes by ~1.1 std from frame to frame; a walker's offset barely moves.
+  assert np.median(np.abs(np.diff(lateral))) < 0.1 * np.std(lateral)
 
 
 def test_same_seed_same_bytes(tmp_path):
@@ -180,3 +187,20 @@ def test_cli_end_to_end(tmp_path):
                        capture_output=True, text=True, timeout=120)
   assert bad.returncode != 0
   assert "unknown map 'MAP99'" in bad.stderr and "Traceback" not in bad.stderr
+
+
+def test_pose_error_names_what_is_wrong():
+  good = vizdoom.Capture(rgb=np.zeros((2, 2, 3), np.uint8), depth_m=None,
+                         pose_units=(10.0, 20.0, 90.0), z_units=0.0, view_height_units=41.0,
+                         camera_z_units=41.0, tic=3, monsters_visible=None)
+  assert vizdoom.pose_error(good, (10, 20, 90.01), [0.0, 16.0]) is None
+  cases = [
+      (dict(pose_units=(11.0, 20.0, 90.0)), "camera at (11.00, 20.00) instead of (10, 20)"),
+      (dict(pose_units=(10.0, 20.0, 91.0)), "heading 91.000 deg instead of 90.000"),
+      (dict(view_height_units=4.0), "eye height 4.0 units"),  # grabbed too soon after a warp
+      (dict(camera_z_units=20.0), "camera at z=20.0"),  # a closing door clips the view
+      (dict(z_units=56.0, camera_z_units=97.0), "feet at z=56.0, not on a floor"),  # a lift
+  ]
+  for change, msg in cases:
+    bad = dataclasses.replace(good, **change)
+    assert msg in vizdoom.pose_error(bad, (10, 20, 90.0), [0.0, 16.0])

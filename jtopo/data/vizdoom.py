@@ -709,7 +709,9 @@ class Capture:
     rgb: `uint8 [H, W, 3]`.
     depth_m: `float32 [H, W]` planar depth (m; 0 = unknown) when the depth buffer is on.
     pose_units: `(x, y, angle_deg)` as reported (map units, degrees counter-clockwise).
-    z_units: the player's feet height; view_height_units: eye above the feet.
+    z_units: the player's feet height; view_height_units: eye above the feet;
+      camera_z_units: the height the frame is rendered from (feet + eye height unless a low
+      ceiling clips it).
     tic: the engine's episode time in tics.
     monsters_visible: number of monsters in the frame (None when monsters are off).
   """
@@ -718,6 +720,7 @@ class Capture:
   pose_units: tuple[float, float, float]
   z_units: float
   view_height_units: float
+  camera_z_units: float
   tic: int
   monsters_visible: int | None
 
@@ -764,7 +767,8 @@ class DoomCamera:
     g.set_sectors_info_enabled(False)
     g.set_available_buttons([vzd.Button.TURN_LEFT_RIGHT_DELTA])
     gv = vzd.GameVariable
-    self._vars = [gv.POSITION_X, gv.POSITION_Y, gv.POSITION_Z, gv.ANGLE, gv.VIEW_HEIGHT]
+    self._vars = [gv.POSITION_X, gv.POSITION_Y, gv.POSITION_Z, gv.ANGLE, gv.VIEW_HEIGHT,
+                  gv.CAMERA_POSITION_Z]
     g.set_available_game_variables(self._vars)
     g.set_episode_timeout(0)
     # Infinitely tall actors (Doom's original rule): a camera sent onto a monster stays on the
@@ -826,7 +830,7 @@ class DoomCamera:
     st = g.get_state()
     if st is None:
       raise RuntimeError("the ViZDoom episode ended unexpectedly")
-    x, y, z, a, vh = (float(v) for v in st.game_variables)
+    x, y, z, a, vh, cz = (float(v) for v in st.game_variables)
     self._angle = a
     rgb = st.screen_buffer
     dep = st.depth_buffer if self.depth else None
@@ -841,7 +845,7 @@ class DoomCamera:
         dep = cv2.resize(dep, (w, h), interpolation=cv2.INTER_NEAREST)
     return Capture(rgb=np.ascontiguousarray(rgb),
                    depth_m=None if dep is None else depth_to_metres(dep),
-                   pose_units=(x, y, a), z_units=z, view_height_units=vh,
+                   pose_units=(x, y, a), z_units=z, view_height_units=vh, camera_z_units=cz,
                    tic=int(g.get_episode_time()), monsters_visible=monsters)
 
   @property
@@ -879,7 +883,8 @@ def pose_error(cap: Capture, target_units: tuple[int, int, float],
   """Why a capture is not where it was sent (None when it is).
 
   Checks the reported position against the (whole-unit) target, the heading within 0.05
-  degrees, the eye height (41 units: not still rising after the warp or a step), and that the
+  degrees, the eye height (41 units: not still rising after the warp or a step; the camera not
+  clipped by a closing door or a crusher), and that the
   feet rest on one of `floors_units`, the floors of the sectors under the player's radius (a
   lift or door in motion puts them elsewhere).
   """
@@ -891,6 +896,9 @@ def pose_error(cap: Capture, target_units: tuple[int, int, float],
     return f"heading {a:.3f} deg instead of {ta:.3f}"
   if abs(cap.view_height_units - EYE_HEIGHT_UNITS) > 0.01:
     return f"eye height {cap.view_height_units:.1f} units instead of {EYE_HEIGHT_UNITS}"
+  if abs(cap.camera_z_units - cap.z_units - EYE_HEIGHT_UNITS) > 0.5:
+    return (f"camera at z={cap.camera_z_units:.1f}, not {EYE_HEIGHT_UNITS} above the feet "
+            f"(z={cap.z_units:.1f}): a low ceiling?")
   if floors_units is not None and not np.any(np.abs(np.asarray(floors_units) - cap.z_units)
                                              < 0.01):
     return (f"feet at z={cap.z_units:.1f}, not on a floor under the player "
