@@ -28,7 +28,7 @@ def _where(path, line=None, key=None, frame=None) -> str:
     where += f" (frame {frame})"
   if key is not None:
     where += f" [{key}]"
-  return where
+  return where.strip()
 
 
 class LocatedError(JtopoError):

@@ -1,0 +1,41 @@
+"""End to end (paper Section 3.3, Table 5): `python -m experiments.topometric
+--config experiments/configs/topometric.py:quick [--config.fusion.lambda_smooth=0.5 ...]`.
+
+VONet, LocNet and the VO baselines are the configs of `vonet.py`, `locnet.py` and
+`baselines.py` for the same variant (override them as `--config.vonet.beta=1`); `fusion`
+holds `jtopo.topometric.FusionParams` fields (the defaults are the tuned default-mode values).
+Networks train in `networks_dir/<name>-<config digest>` (default `<workdir>/../networks`), or
+in `vonet_workdir` / `locnet_workdir` when given, and are reused when finished: sweeping
+fusion parameters never retrains them.
+"""
+
+import dataclasses
+
+import ml_collections
+
+from jtopo import topometric
+
+from experiments.configs import baselines, common, locnet, vonet
+
+VO_BASELINES = ("deepvo", "cnnbspp")
+
+
+def get_config(arg: str = "quick"):
+  variant, rest = common.parse_arg(arg)
+  if rest:
+    raise ValueError(f"topometric config takes only a variant {common.VARIANTS}, got {arg!r}")
+  c = ml_collections.ConfigDict()
+  c.variant = variant
+  c.vonet = vonet.get_config(variant)
+  c.locnet = locnet.get_config(variant)
+  c.vo_baselines = VO_BASELINES
+  c.baseline_configs = ml_collections.ConfigDict(
+      {name: baselines.get_config(f"{name},{variant}") for name in VO_BASELINES})
+  c.networks_dir = ""
+  c.vonet_workdir = ""
+  c.locnet_workdir = ""
+  c.eval_lengths_m = ()
+  # jtopo.topometric.FusionParams, starting from its tuned default-mode values.
+  c.fusion = ml_collections.ConfigDict(
+      {f.name: f.default for f in dataclasses.fields(topometric.FusionParams)})
+  return c

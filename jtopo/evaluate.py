@@ -1,0 +1,229 @@
+"""End to end: trained networks on a query run, topometric fusion, the paper's Table 5, figures.
+
+`run_topometric(config, workdir)` is what `python -m experiments.topometric` calls:
+
+1. the route (`config.route`, else the default ViZDoom route) and its topological map;
+2. VONet, LocNet and the VO baselines, each trained by `jtopo.train.train_and_evaluate` in its
+   own workdir under `config.networks_dir` (default `<workdir>/../networks`), or reused when that
+   workdir already holds finished results for the same config: changing only fusion settings
+   never retrains a network;
+3. each VO method's query-run predictions (relative poses) fused with LocNet's place
+   probabilities by `jtopo.topometric.fuse_offline` in the default mode and in the paper's
+   literal procedure;
+4. the KITTI error of the metric (VO only) and topometric trajectories at segment lengths
+   scaled to the route, the improvement factor, `results.json` and the figures.
+
+The query run starts at its ground-truth first pose in the map's frame (the paper's setting:
+localization starts from a known place); after that only VO and place matches are used.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import pathlib
+import time
+
+import ml_collections
+import numpy as np
+
+from jtopo import configs, geometry, metrics, plots
+from jtopo.errors import ConfigError, RouteError
+
+VO_PREDICTIONS = "vo_predictions_{run}.csv"
+PLACE_PROBABILITIES = "place_probabilities_{run}.npy"
+
+
+def _config_key(config: ml_collections.ConfigDict) -> str:
+  """A short digest of a network config: its workdir name, so a changed config retrains."""
+  text = json.dumps(configs.to_dict(config), sort_keys=True)
+  return hashlib.sha256(text.encode()).hexdigest()[:10]
+
+
+def network_workdir(config, name: str, net_config) -> pathlib.Path:
+  """Where the network `name` of a topometric run trains (or was trained)."""
+  explicit = config.get(f"{name}_workdir", "")
+  if explicit:
+    return pathlib.Path(explicit).absolute()
+  return pathlib.Path(config.networks_dir).absolute() / f"{name}-{_config_key(net_config)}"
+
+
+def train_or_load(net_config, workdir: pathlib.Path, say=print) -> dict:
+  """`results.json` of a finished run in `workdir`, else trains (resuming any checkpoint)."""
+  res_path = workdir / "results.json"
+  cfg_path = workdir / "config.json"
+  if res_path.exists() and cfg_path.exists():
+    if json.loads(cfg_path.read_text()) == configs.to_dict(net_config):
+      say(f"reusing {workdir} ({net_config.method})")
+      return json.loads(res_path.read_text())
+  from jtopo.train import loop
+  say(f"training {net_config.method} in {workdir}")
+  return loop.train_and_evaluate(net_config, workdir)
+
+
+def _read_vo_predictions(workdir: pathlib.Path, run: str, num_frames: int) -> np.ndarray:
+  path = workdir / VO_PREDICTIONS.format(run=run)
+  if not path.exists():
+    raise RouteError(path, "missing: the VO run did not evaluate on this run")
+  data = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2)
+  if data.shape != (num_frames - 1, 5):
+    raise RouteError(path, f"expected {num_frames - 1} rows of frame,dx,dy,sin,cos for a run of "
+                     f"{num_frames} frames, got {data.shape}")
+  return data[:, 1:]
+
+
+def _read_place_probs(workdir: pathlib.Path, run: str, num_frames: int,
+                      num_nodes: int) -> np.ndarray:
+  path = workdir / PLACE_PROBABILITIES.format(run=run)
+  if not path.exists():
+    raise RouteError(path, "missing: the place network did not evaluate on this run")
+  probs = np.load(path)
+  if probs.shape != (num_frames, num_nodes):
+    raise RouteError(path, f"expected probabilities [{num_frames}, {num_nodes}] (frames x "
+                     f"nodes of the topological map), got {list(probs.shape)}")
+  return probs.astype(np.float64)
+
+
+def fusion_params(config):
+  from jtopo import topometric
+  fields = {f.name for f in dataclasses.fields(topometric.FusionParams)}
+  kw = dict(config.fusion)
+  unknown = sorted(set(kw) - fields)
+  if unknown:
+    raise ConfigError(None, f"unknown fusion parameter(s) {unknown}; known: {sorted(fields)}",
+                      key="fusion")
+  try:
+    return topometric.FusionParams(**kw).validate()
+  except ValueError as e:
+    raise ConfigError(None, str(e), key="fusion") from None
+
+
+def _row(name: str, gt, est, lengths) -> dict:
+  r = metrics.kitti_errors(gt, est, lengths=lengths)
+  return {"method": name, "t_err_percent": r.t_err_percent,
+          "r_err_deg_per_m": r.r_err_deg_per_m, "ate_m": metrics.ate(gt, est),
+          "max_error_m": float(np.max(np.linalg.norm(est[:, :2] - gt[:, :2], axis=1))),
+          "num_segments": r.num_segments}
+
+
+def format_table5(rows: list[dict]) -> str:
+  """The paper's Table 5: metric (VO) vs topometric, translation % and rotation deg/m."""
+  head = (f"{'method':<14} {'metric t_err_percent':>21} {'metric r_err_deg_per_m':>23} "
+          f"{'topometric t_err_percent':>25} {'topometric r_err_deg_per_m':>27} "
+          f"{'improvement_x':>14} {'paper-mode t_err_percent':>25}")
+  lines = [head, "-" * len(head)]
+  for r in rows:
+    lines.append(f"{r['method']:<14} {r['metric']['t_err_percent']:>21.3f} "
+                 f"{r['metric']['r_err_deg_per_m']:>23.5f} "
+                 f"{r['topometric']['t_err_percent']:>25.3f} "
+                 f"{r['topometric']['r_err_deg_per_m']:>27.5f} "
+                 f"{r['improvement_t']:>14.2f} {r['paper_mode']['t_err_percent']:>25.3f}")
+  return "\n".join(lines)
+
+
+def run_topometric(config: ml_collections.ConfigDict, workdir, say=print) -> dict:
+  """Trains or loads the networks, fuses, writes `results.json` and figures; returns results."""
+  from jtopo import topometric
+  from jtopo.data import keyframes
+  from jtopo.train import loop
+
+  t0 = time.time()
+  workdir = loop.prepare_workdir(workdir)
+  if not config.networks_dir:
+    config.networks_dir = os.fspath(workdir.parent / "networks")
+  configs.write_json(config, workdir / "config.json")
+  params = fusion_params(config)
+
+  vo_names = ["vonet"] + list(config.vo_baselines)
+  nets = {"vonet": config.vonet, "locnet": config.locnet}
+  for name in config.vo_baselines:
+    if name not in config.baseline_configs:
+      raise ConfigError(None, f"no config for the VO baseline {name!r}", key="vo_baselines")
+    nets[name] = config.baseline_configs[name]
+  # Every network sees the same route.
+  route = loop.resolve_route(config.vonet)
+  for net in nets.values():
+    net.route = os.fspath(route.root)
+
+  net_results, net_dirs = {}, {}
+  for name, net in nets.items():
+    net_dirs[name] = network_workdir(config, name, net)
+    net_results[name] = train_or_load(net, net_dirs[name], say)
+
+  run = route[config.vonet.eval_run]
+  gt = np.asarray(run.poses, np.float64)
+  n = len(gt)
+  topomap = keyframes.TopologicalMap.load(route)
+  probs = _read_place_probs(net_dirs["locnet"], run.name, n, topomap.num_nodes)
+  lengths = tuple(config.eval_lengths_m) or _lengths(gt)
+
+  rows, trajectories, accepted = [], {}, None
+  for name in vo_names:
+    pred = _read_vo_predictions(net_dirs[name], run.name, n)
+    inc = np.asarray(geometry.euler6_decode(pred.astype(np.float32)), np.float64)
+    local = np.asarray(geometry.accumulate(inc.astype(np.float32)), np.float64)
+    vo = np.array(geometry.compose(gt[0], local), np.float64)
+    vo[0] = gt[0]
+    fused = topometric.fuse_offline(inc, topomap.node_poses, place_probs=probs, origin=gt[0],
+                                    params=params, mode="default")
+    paper = topometric.fuse_offline(inc, topomap.node_poses, place_probs=probs, origin=gt[0],
+                                    params=params, mode="paper")
+    method = nets[name].method
+    row = {"method": method, "metric": _row("metric", gt, vo, lengths),
+           "topometric": _row("topometric", gt, fused.poses, lengths),
+           "paper_mode": _row("paper mode", gt, paper.poses, lengths),
+           "accepted_matches": int(np.sum(fused.accepted)),
+           "accepted_matches_paper_mode": int(np.sum(paper.accepted))}
+    row["improvement_t"] = row["metric"]["t_err_percent"] / max(
+        row["topometric"]["t_err_percent"], 1e-12)
+    row["improvement_r"] = row["metric"]["r_err_deg_per_m"] / max(
+        row["topometric"]["r_err_deg_per_m"], 1e-12)
+    rows.append(row)
+    trajectories[name] = {"metric": vo, "topometric": fused.poses, "paper": paper.poses}
+    if name == "vonet":
+      accepted = np.nonzero(fused.accepted)[0]
+      _save_csv(workdir / f"topometric_{run.name}.csv", run.frames, run.trajectory.timestamps_s,
+                fused.poses)
+
+  figs = {}
+  v = trajectories["vonet"]
+  figs["trajectories"] = plots.plot_trajectories(
+      workdir / "trajectories.png", gt, {"VO": v["metric"], "topometric": v["topometric"]},
+      keyframes=topomap.node_poses, title=f"{route.name}: {run.name} (VONet + LocNet)")
+  figs["error_vs_distance"] = plots.plot_error_vs_distance(
+      workdir / "error_vs_distance.png", gt,
+      {"VO": v["metric"], "topometric": v["topometric"], "paper mode": v["paper"]},
+      keyframe_frames=accepted, title="position error: bounded between accepted key-frames")
+
+  place = net_results["locnet"]
+  results = {
+      "route": os.fspath(route.root), "route_name": route.name, "run": run.name,
+      "num_frames": n, "path_length_m": float(metrics.trajectory_distances(gt)[-1]),
+      "lengths_m": list(lengths), "num_nodes": int(topomap.num_nodes),
+      "fusion": dict(config.fusion), "table5": rows,
+      "locnet_accuracy_1m_percent": place.get("accuracy_1m_percent"),
+      "networks": {k: os.fspath(d) for k, d in net_dirs.items()},
+      "figures": figs, "wall_time_s": time.time() - t0,
+  }
+  tmp = workdir / ".tmp-results.json"
+  tmp.write_text(json.dumps(results, indent=2, sort_keys=True, default=float) + "\n")
+  os.replace(tmp, workdir / "results.json")
+  say(f"\nTable 5 ({route.name}, {run.name}, {results['path_length_m']:.0f} m, lengths "
+      f"{', '.join(f'{x:g}' for x in lengths)} m; LocNet accuracy within 1 m: "
+      f"{place.get('accuracy_1m_percent', float('nan')):.1f} %)")
+  say(format_table5(rows))
+  say(f"\nwrote {workdir / 'results.json'}, {figs['trajectories']}, {figs['error_vs_distance']}")
+  return results
+
+
+def _lengths(gt) -> tuple[float, ...]:
+  from jtopo.train import evaluation
+  return evaluation.segment_lengths(float(metrics.trajectory_distances(gt)[-1]))
+
+
+def _save_csv(path, frames, stamps, poses):
+  from jtopo import poses as poses_lib
+  poses_lib.write_route_csv(path, poses_lib.RouteTrajectory(np.asarray(frames), np.asarray(
+      stamps), np.asarray(poses)))

@@ -1,0 +1,84 @@
+"""`python -m experiments.topometric` end to end on the smoke config, and the notebook."""
+
+import json
+import os
+import subprocess
+import sys
+
+import nbclient
+import nbformat
+import pytest
+
+from tests.conftest import REPO
+
+CONFIG = "experiments/configs/topometric.py:smoke"
+
+
+def _run(workdir, *overrides, check=True):
+  proc = subprocess.run([sys.executable, "-m", "experiments.topometric", "--config", CONFIG,
+                         "--workdir", str(workdir), *overrides], cwd=REPO, capture_output=True,
+                        text=True, timeout=900)
+  if check and proc.returncode != 0:
+    raise AssertionError(f"exit {proc.returncode}\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}")
+  return proc
+
+
+@pytest.fixture(scope="module")
+def finished_run(tmp_path_factory):
+  root = tmp_path_factory.mktemp("topometric")
+  proc = _run(root / "run")
+  return root, proc
+
+
+def test_end_to_end_writes_table5_results_and_figures(finished_run):
+  root, proc = finished_run
+  assert "Table 5" in proc.stdout and "topometric t_err_percent" in proc.stdout
+  res = json.loads((root / "run" / "results.json").read_text())
+  methods = [r["method"] for r in res["table5"]]
+  assert methods == ["VONet", "DeepVO", "cnnBspp"]
+  for row in res["table5"]:
+    for kind in ("metric", "topometric", "paper_mode"):
+      assert row[kind]["num_segments"] > 0
+      assert row[kind]["t_err_percent"] >= 0 and row[kind]["r_err_deg_per_m"] >= 0
+  for fig in ("trajectories.png", "error_vs_distance.png"):
+    assert (root / "run" / fig).stat().st_size > 10_000
+  # The fused trajectory of VONet is written as a route CSV, one row a query frame.
+  lines = (root / "run" / "topometric_query_run.csv").read_text().splitlines()
+  assert lines[0] == "frame,timestamp_s,x_m,y_m,yaw_rad" and len(lines) == res["num_frames"] + 1
+  assert set(res["networks"]) == {"vonet", "locnet", "deepvo", "cnnbspp"}
+
+
+def test_changing_fusion_settings_reuses_the_networks(finished_run):
+  root, first = finished_run
+  proc = _run(root / "run_delta", "--config.fusion.delta=0.2")
+  assert proc.stdout.count("reusing") == 4 and "training" not in proc.stdout
+  a = json.loads((root / "run" / "results.json").read_text())
+  b = json.loads((root / "run_delta" / "results.json").read_text())
+  assert b["fusion"]["delta"] == 0.2 and a["networks"] == b["networks"]
+  # The metric (VO-only) rows are the same networks' predictions: identical.
+  assert a["table5"][0]["metric"] == b["table5"][0]["metric"]
+
+
+def test_bad_fusion_setting_is_a_clear_error(finished_run):
+  root, _ = finished_run
+  proc = _run(root / "bad", "--config.fusion.stride=5", check=False)
+  assert proc.returncode == 2
+  assert "stride" in proc.stderr and "Traceback" not in proc.stderr
+  proc = _run(root / "bad", "--config.fusion.no_such_thing=1", check=False)
+  assert proc.returncode == 2 and "no_such_thing" in proc.stderr
+
+
+def test_notebook_runs_on_the_finished_run(finished_run):
+  root, _ = finished_run
+  nb = nbformat.read(REPO / "notebooks" / "topometric_demo.ipynb", as_version=4)
+  os.environ["JTOPO_RUN"] = str(root / "run")
+  try:
+    nbclient.NotebookClient(nb, timeout=600, kernel_name="python3",
+                            resources={"metadata": {"path": str(REPO)}}).execute()
+  finally:
+    del os.environ["JTOPO_RUN"]
+  text = "".join(o.get("text", "") for c in nb.cells if c.cell_type == "code"
+                 for o in c.get("outputs", []))
+  assert "max |streamed - offline|" in text and "topometric: t_err_percent" in text
+  images = [o for c in nb.cells for o in c.get("outputs", []) if "image/png" in o.get("data", {})]
+  assert len(images) == 2
