@@ -44,7 +44,7 @@ def _config_key(config: ml_collections.ConfigDict) -> str:
 
 def network_workdir(config, name: str, net_config) -> pathlib.Path:
   """Where the network `name` of a topometric run trains (or was trained)."""
-  explicit = config.get(f"{name}_workdir", "")
+  explicit = config.workdirs.get(name, "") if "workdirs" in config else ""
   if explicit:
     return pathlib.Path(explicit).absolute()
   return pathlib.Path(config.networks_dir).absolute() / f"{name}-{_config_key(net_config)}"

@@ -5,8 +5,8 @@ VONet, LocNet and the VO baselines are the configs of `vonet.py`, `locnet.py` an
 `baselines.py` for the same variant (override them as `--config.vonet.beta=1`); `fusion`
 holds `jtopo.topometric.FusionParams` fields (the defaults are the tuned default-mode values).
 Networks train in `networks_dir/<name>-<config digest>` (default `<workdir>/../networks`), or
-in `vonet_workdir` / `locnet_workdir` when given, and are reused when finished: sweeping
-fusion parameters never retrains them.
+in `workdirs.<name>` when given (e.g. `--config.workdirs.vonet=runs/vonet_quick`), and are
+reused when finished: sweeping fusion parameters never retrains them.
 """
 
 import dataclasses
@@ -32,8 +32,9 @@ def get_config(arg: str = "quick"):
   c.baseline_configs = ml_collections.ConfigDict(
       {name: baselines.get_config(f"{name},{variant}") for name in VO_BASELINES})
   c.networks_dir = ""
-  c.vonet_workdir = ""
-  c.locnet_workdir = ""
+  # Explicit workdirs of finished `experiments.vonet` / `locnet` / `baselines` runs to reuse.
+  c.workdirs = ml_collections.ConfigDict({name: "" for name in ("vonet", "locnet") +
+                                          VO_BASELINES})
   c.eval_lengths_m = ()
   # jtopo.topometric.FusionParams, starting from its tuned default-mode values.
   c.fusion = ml_collections.ConfigDict(
