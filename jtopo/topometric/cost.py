@@ -24,15 +24,18 @@ Angles enter only through `geometry.angle_diff`, so no term jumps where a yaw cr
 >>> params = FusionParams(window=8, stride=4)
 >>> w = Window.empty(jnp.zeros(3), params.window)
 >>> poses = chain(w.anchor, jnp.array([[1.0, 0, 0]] * 8))
->>> float(odometry_term(w.anchor, poses, jnp.array([[1.0, 0, 0]] * 8), 400.0, 4e4))
+>>> float(odometry_term(w.anchor, poses, jnp.array([[1.0, 0, 0]] * 8), 20.0, 4e3))
 0.0
 """
 
 from __future__ import annotations
 
+import functools
+
 import flax.struct
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from jtopo import geometry
 from jtopo.topometric import loess
@@ -74,8 +77,8 @@ class FusionParams:
   lambda_tr: float = 0.02
   lambda_theta: float = 0.02
   lambda_smooth: float = 0.1
-  odo_weight_tr: float = 400.0
-  odo_weight_theta: float = 4.0e4
+  odo_weight_tr: float = 20.0
+  odo_weight_theta: float = 4.0e3
   gate_m: float = 3.0
   gate_per_m: float = 0.1
   gate_yaw_rad: float = 0.35
@@ -83,9 +86,9 @@ class FusionParams:
   ambiguity_ratio: float = 0.8
   ambiguity_radius_m: float = 5.0
   learning_rate: float = 1.0
-  window: int = flax.struct.field(pytree_node=False, default=32)
-  stride: int = flax.struct.field(pytree_node=False, default=8)
-  iterations: int = flax.struct.field(pytree_node=False, default=6)
+  window: int = flax.struct.field(pytree_node=False, default=64)
+  stride: int = flax.struct.field(pytree_node=False, default=16)
+  iterations: int = flax.struct.field(pytree_node=False, default=3)
   method: str = flax.struct.field(pytree_node=False, default="sgd")
   memory_size: int = flax.struct.field(pytree_node=False, default=8)
   linesearch_steps: int = flax.struct.field(pytree_node=False, default=8)
@@ -130,25 +133,45 @@ class Window:
                jnp.zeros((window,), origin.dtype))
 
 
+def _cumsum(x):
+  """Cumulative sum over axis 0 (`jnp.cumsum`; a matrix product is slower on XLA:CPU)."""
+  return jnp.cumsum(x, axis=0)
+
+
 def chain(anchor, increments):
   """Composes `anchor ⊕ u_0 ⊕ u_1 ⊕ ...`: `[3]`, `[W, 3]` -> the `W` poses after the anchor.
 
   Vectorised (cumulative sums, no scan), so it is cheap to differentiate inside the solver.
   Equal to `geometry.accumulate(increments, anchor)[1:]` up to the yaw wrap.
   """
-  yaw = anchor[2] + jnp.cumsum(increments[:, 2])
+  yaw = anchor[2] + _cumsum(increments[:, 2])
   yaw_before = jnp.concatenate([anchor[2:3], yaw[:-1]])
   c, s = jnp.cos(yaw_before), jnp.sin(yaw_before)
-  dx = c * increments[:, 0] - s * increments[:, 1]
-  dy = s * increments[:, 0] + c * increments[:, 1]
-  return jnp.stack([anchor[0] + jnp.cumsum(dx), anchor[1] + jnp.cumsum(dy),
-                    geometry.wrap_angle(yaw)], axis=-1)
+  step = jnp.stack([c * increments[:, 0] - s * increments[:, 1],
+                    s * increments[:, 0] + c * increments[:, 1]], axis=-1)
+  xy = anchor[:2] + _cumsum(step)
+  return jnp.concatenate([xy, geometry.wrap_angle(yaw)[:, None]], axis=-1)
 
 
 def _node_errors(poses, targets):
   sq_tr = jnp.sum((poses[..., :2] - targets[..., :2]) ** 2, axis=-1)
   sq_theta = geometry.angle_diff(poses[..., 2], targets[..., 2]) ** 2
   return sq_tr, sq_theta
+
+
+def decay_weights(weights, lambda_tr, lambda_theta):
+  """Per-pose weights of F and B: `weights * exp(-lambda (t - tau))`, `[W]` -> two `[W]`.
+
+  The last row (tau = t) has age 0: its weights are F's; the others are B's.
+  """
+  age = jnp.arange(weights.shape[0] - 1, -1, -1, dtype=weights.dtype)
+  return weights * jnp.exp(-lambda_tr * age), weights * jnp.exp(-lambda_theta * age)
+
+
+def match_terms(poses, targets, weight_tr, weight_theta):
+  """F + B with precomputed per-pose weights (`decay_weights`): `[W, 3]`, `[W, 3]`, `[W]`, `[W]`."""
+  sq_tr, sq_theta = _node_errors(poses, targets)
+  return jnp.sum(weight_tr * sq_tr + weight_theta * sq_theta)
 
 
 def forward_term(pose, target, weight):
@@ -191,9 +214,14 @@ def odometry_term(anchor, poses, increments, weight_tr, weight_theta, mask=None)
   return jnp.sum(sq if mask is None else mask * sq)
 
 
+@functools.lru_cache(maxsize=32)
+def _window_smoother_np(window: int, span: float) -> np.ndarray:
+  return loess.smoother_matrix(np.arange(window + 1, dtype=np.float64), span)
+
+
 def window_smoother(params: FusionParams, dtype=jnp.float32):
-  """The LOESS matrix `[t_w + 1, t_w + 1]` over the window indices (anchor first)."""
-  return loess.smoother_matrix(jnp.arange(params.window + 1, dtype=dtype), params.span)
+  """The LOESS matrix `[t_w + 1, t_w + 1]` over the window indices (anchor first), a constant."""
+  return jnp.asarray(_window_smoother_np(params.window, params.span), dtype)
 
 
 def cost_terms(poses, window: Window, params: FusionParams, H=None):

@@ -11,7 +11,7 @@ weighted least-squares quadratic at x_i is `e_0ᵀ (Xᵀ W X)⁻¹ Xᵀ W y`. Th
 `skmisc.loess` to 1e-6 in tests/test_topometric.py).
 
 >>> import jax.numpy as jnp
->>> H = smoother_matrix(jnp.arange(9.0), span=0.75)
+>>> H = smoother_matrix(jnp.arange(9.0), span=0.75)  # or a numpy array: numpy float64 out
 >>> y = 2.0 + 0.5 * jnp.arange(9.0) - 0.1 * jnp.arange(9.0) ** 2  # a quadratic is kept as is
 >>> bool(jnp.allclose(H @ y, y, atol=1e-4))
 True
@@ -21,14 +21,21 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 Array = jax.Array
 
 
+def _xp(x):
+  """numpy for numpy inputs (float64 on the host, no compilation), jax.numpy otherwise."""
+  return np if isinstance(x, (np.ndarray, list, tuple)) else jnp
+
+
 def tricube(u):
   """Tricube kernel `(1 - |u|^3)^3` for |u| < 1, else 0."""
-  u = jnp.abs(jnp.asarray(u))
-  return jnp.where(u < 1.0, (1.0 - u**3) ** 3, 0.0)
+  xp = _xp(u)
+  u = xp.abs(xp.asarray(u))
+  return xp.where(u < 1.0, (1.0 - u**3) ** 3, 0.0)
 
 
 def num_neighbours(n: int, span: float, degree: int = 2) -> int:
@@ -50,6 +57,9 @@ def num_neighbours(n: int, span: float, degree: int = 2) -> int:
 def smoother_matrix(x, span: float = 0.75, degree: int = 2):
   """The LOESS hat matrix `H` `[n, n]` with `y_hat = H @ y` for abscissae `x` `[n]`.
 
+  numpy inputs give a numpy float64 matrix (no compilation: the solver's constant); jax inputs
+  a jax matrix (jit/vmap/grad-safe in `x`).
+
   Args:
     x: `[n]` abscissae (distinct, any order; the window index in the topometric cost).
     span: fraction of the points each local fit uses, in (0, 1].
@@ -62,21 +72,22 @@ def smoother_matrix(x, span: float = 0.75, degree: int = 2):
   >>> [round(float(v), 6) for v in H.sum(axis=1)]
   [1.0, 1.0, 1.0, 1.0, 1.0]
   """
-  x = jnp.asarray(x)
+  xp = _xp(x)
+  x = xp.asarray(x, np.float64) if xp is np else x
   if x.ndim != 1:
     raise ValueError(f"LOESS abscissae must be [n], got shape {x.shape}")
   n = x.shape[0]
   q = num_neighbours(n, span, degree)
   offsets = x[None, :] - x[:, None]  # [i, j]: x_j - x_i, the local coordinate of fit i
-  dist = jnp.abs(offsets)
-  h = jnp.sort(dist, axis=1)[:, q - 1]  # distance to the q-th nearest point (itself included)
+  dist = xp.abs(offsets)
+  h = xp.sort(dist, axis=1)[:, q - 1]  # distance to the q-th nearest point (itself included)
   w = tricube(dist / h[:, None])  # [n, n]
-  powers = jnp.arange(degree + 1)
+  powers = xp.arange(degree + 1)
   basis = offsets[..., None] ** powers  # [i, j, p]
-  xtw = jnp.swapaxes(basis, 1, 2) * w[:, None, :]  # [i, p, j]
+  xtw = xp.swapaxes(basis, 1, 2) * w[:, None, :]  # [i, p, j]
   gram = xtw @ basis  # [i, p, p]
   # Row i of H is the first row of (Xᵀ W X)⁻¹ Xᵀ W: the local polynomial's value at offset 0.
-  coef = jnp.linalg.solve(gram, xtw)  # [i, p, j]
+  coef = xp.linalg.solve(gram, xtw)  # [i, p, j]
   return coef[:, 0, :]
 
 

@@ -41,7 +41,7 @@ import optax
 
 from jtopo import geometry
 from jtopo.errors import NumericalError
-from jtopo.topometric import cost, inputs, loess, matching
+from jtopo.topometric import cost, inputs, matching
 from jtopo.topometric.cost import FusionParams, Window
 
 Array = jax.Array
@@ -99,17 +99,20 @@ def window_poses(window: Window, z, params: FusionParams):
   return cost.chain(window.anchor, window.increments + d)
 
 
-def objective(z, window: Window, params: FusionParams, H):
-  """C(z) = ||z||^2 (= O) + F + B + lambda * S, C of `cost.topometric_cost` in the unknowns z."""
+def objective(z, window: Window, params: FusionParams, H, match_weights=None):
+  """C(z) = ||z||^2 (= O) + F + B + lambda * S, C of `cost.topometric_cost` in the unknowns z.
+
+  `match_weights` are `cost.decay_weights(window.weights, ...)`, computed once per solve.
+  """
+  if match_weights is None:
+    match_weights = cost.decay_weights(window.weights, params.lambda_tr, params.lambda_theta)
   poses = window_poses(window, z, params)
-  f = cost.forward_term(poses[-1], window.targets[-1], window.weights[-1])
-  b = cost.backward_term(poses[:-1], window.targets[:-1], window.weights[:-1], params.lambda_tr,
-                         params.lambda_theta)
+  fb = cost.match_terms(poses, window.targets, *match_weights)
   translations = jnp.concatenate([window.anchor[None, :2], poses[:, :2]], axis=0)
   s_mask = jnp.concatenate([jnp.ones((1,), poses.dtype), window.valid])
   s = cost.smoothness_term(translations, H, s_mask)
   o = jnp.sum((z * window.valid[:, None]) ** 2)
-  return f + b + params.lambda_smooth * s + o
+  return fb + params.lambda_smooth * s + o
 
 
 def _smoother_gain(params: FusionParams) -> float:
@@ -118,9 +121,7 @@ def _smoother_gain(params: FusionParams) -> float:
   With the window's increment corrections rotated into the world frame, the translations are
   `C e`, so this bounds the curvature S adds per unit of translation variance, whatever the yaws.
   """
-  with jax.ensure_compile_time_eval():
-    H = np.asarray(loess.smoother_matrix(np.arange(params.window + 1, dtype=np.float64),
-                                         params.span))
+  H = cost._window_smoother_np(params.window, params.span)
   C = np.tril(np.ones((params.window + 1, params.window)), -1)
   return float(np.linalg.norm((np.eye(params.window + 1) - H) @ C, 2) ** 2)
 
@@ -138,13 +139,16 @@ def curvature_bound(window: Window, z, params: FusionParams):
   var_theta = 1.0 / params.odo_weight_theta
   poses = window_poses(window, z, params)
   dtype = poses.dtype
-  age = jnp.arange(W - 1, -1, -1, dtype=dtype)
-  a = window.weights * jnp.exp(-params.lambda_tr * age)
-  b = window.weights * jnp.exp(-params.lambda_theta * age)
-  before = jnp.concatenate([window.anchor[None, :2], poses[:-1, :2]], axis=0)  # p_{j-1}
-  lever_sq = jnp.sum((poses[:, None, :2] - before[None, :, :2]) ** 2, axis=-1)  # [k, j]
-  lever_sq = jnp.sum(jnp.tril(lever_sq), axis=1)
+  a, b = cost.decay_weights(window.weights, params.lambda_tr, params.lambda_theta)
+  # sum_{j <= k} ||p_k - p_{j-1}||^2 by prefix sums (O(t_w), no [t_w, t_w] array), positions
+  # taken relative to the anchor.
+  rel = poses[:, :2] - window.anchor[:2]
+  before = jnp.concatenate([jnp.zeros((1, 2), dtype), rel[:-1]], axis=0)  # p_{j-1}
   count = jnp.arange(1, W + 1, dtype=dtype)
+  sum_q = cost._cumsum(before)
+  sum_q_sq = cost._cumsum(jnp.sum(before**2, axis=-1))
+  lever_sq = count * jnp.sum(rel**2, axis=-1) - 2.0 * jnp.sum(rel * sum_q, axis=-1) + sum_q_sq
+  lever_sq = jnp.maximum(lever_sq, 0.0)
   l_match = 2.0 * jnp.sum(a * (var_tr * count + var_theta * lever_sq) + b * var_theta * count)
   pts = jnp.concatenate([window.anchor[None, :2], poses[:, :2]], axis=0)
   extent_sq = jnp.sum((pts.max(axis=0) - pts.min(axis=0)) ** 2)
@@ -161,7 +165,8 @@ def solve_window(window: Window, z0, params: FusionParams, H):
   `lr = 4 / (sqrt(L) + sqrt(2))^2`, `momentum = ((sqrt(L) - sqrt(2)) / (sqrt(L) + sqrt(2)))^2`.
   "lbfgs": `optax.lbfgs` with a zoom line search (fewer iterations, each several times dearer).
   """
-  fun = lambda z: objective(z, window, params, H)
+  match_weights = cost.decay_weights(window.weights, params.lambda_tr, params.lambda_theta)
+  fun = lambda z: objective(z, window, params, H, match_weights)
   if params.method == "sgd":
     root_l = jnp.sqrt(curvature_bound(window, z0, params))
     root_mu = jnp.sqrt(2.0)
@@ -212,7 +217,8 @@ def gate(predicted, targets, has_match, since_accept_m, step_m, params: FusionPa
   Returns:
     `(accepted [s] bool, since_accept_m after the frames)`.
   """
-  travelled = since_accept_m + jnp.cumsum(step_m)
+  cum = cost._cumsum(step_m)
+  travelled = since_accept_m + cum
   radius_m = params.gate_m + params.gate_per_m * travelled
   radius_yaw = params.gate_yaw_rad + params.gate_yaw_per_m * travelled
   err_m = jnp.linalg.norm(predicted[:, :2] - targets[:, :2], axis=-1)
@@ -220,7 +226,6 @@ def gate(predicted, targets, has_match, since_accept_m, step_m, params: FusionPa
   accepted = has_match & (err_m <= radius_m) & (err_yaw <= radius_yaw)
   idx = jnp.arange(accepted.shape[0])
   last = jnp.max(jnp.where(accepted, idx, -1))
-  cum = jnp.cumsum(step_m)
   since = jnp.where(last >= 0, cum[-1] - cum[jnp.maximum(last, 0)], since_accept_m + cum[-1])
   return accepted, since
 
