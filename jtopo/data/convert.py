@@ -4,12 +4,15 @@ Every converter reads a dataset in its own published layout and writes a route f
 `poses.csv` holds SE(2) poses in metres: the 6-DoF camera poses are projected onto the ground
 plane the way the paper treats FLOC ("drop z, keep yaw").
 
-| dataset | layout read | traversals |
-| --- | --- | --- |
-| KITTI odometry | `sequences/XX/image_0|image_2/*.png`, `sequences/XX/calib.txt`, `poses/XX.txt` (`times.txt` if present) | `map_run` = one sequence (frame range), `query_run` = another (or the same) |
-| TUM RGB-D | `<seq>/rgb.txt`, `depth.txt`, `groundtruth.txt`, `rgb/`, `depth/` | one per sequence folder |
-| Cambridge Landmarks | `<scene>/dataset_train.txt`, `dataset_test.txt`, `seqN/frameNNNNN.png` | `map_run` = train, `query_run` = test |
-| FLOC-like | `<root>/<run>/nodes.csv` (`image,x,y,z,qw,qx,qy,qz`) + images | one per run folder |
+* KITTI odometry: `sequences/XX/image_0|image_2/*.png`, `sequences/XX/calib.txt`,
+  `poses/XX.txt` (and `times.txt` if present), or a flat clip folder. `map_run` is one
+  sequence (a frame range), `query_run` optionally another (or the same).
+* TUM RGB-D: `<seq>/rgb.txt`, `depth.txt`, `groundtruth.txt`, `rgb/`, `depth/`; one
+  traversal a sequence folder.
+* Cambridge Landmarks: `<scene>/dataset_train.txt`, `dataset_test.txt`,
+  `seqN/frameNNNNN.png`; `map_run` from train, `query_run` from test.
+* FLOC-like: `<root>/<run>/nodes.csv` (`image,timestamp_s,x,y,z,qw,qx,qy,qz`) plus the
+  images; one traversal a run folder.
 
 Projections. KITTI poses are camera-to-world with the camera looking along +z and y down:
 `(x, y, yaw) = (t_z, t_x, atan2(R02, R22))` (`geometry.se3_to_se2(T, "kitti")`). TUM,

@@ -44,7 +44,7 @@ import pathlib
 import shutil
 import struct
 import tempfile
-from typing import Any, Iterable, Sequence
+from typing import Sequence
 
 import cv2
 import numpy as np
