@@ -520,24 +520,64 @@ class Conditions:
 
   def apply(self, rgb: np.ndarray, depth_m: np.ndarray | None,
             rng: np.random.Generator) -> np.ndarray:
-    """Applies the photometric change to `uint8 [H, W, 3]` RGB (depth `[H, W]` m for fog)."""
+    """Applies the photometric change to `uint8 [H, W, 3]` RGB (depth `[H, W]` m for fog).
+
+    Gain, colour and gamma act on each 8-bit value alone, so they are one lookup table a
+    channel; fog blends towards `fog_color` by `exp(-depth / fog_m)`; noise is added last.
+    """
     if not self.photometric:
       return rgb
-    img = rgb.astype(np.float32) * (np.asarray(self.color, np.float32) * self.brightness)
-    if self.gamma != 1.0:
-      img = 255.0 * np.power(np.clip(img / 255.0, 0.0, 1.0), self.gamma)
+    img = cv2.LUT(np.ascontiguousarray(rgb), _tone_lut(self.brightness, self.gamma,
+                                                       tuple(self.color)))
+    if self.fog_m is None and self.noise_std <= 0:
+      return img
+    out = img.astype(np.float32)
     if self.fog_m is not None:
       if depth_m is None:
         raise ValueError("fog needs the depth buffer")
       # Exponential fog: the fraction of the scene's light that survives the distance.
-      keep = np.exp(-np.where(depth_m > 0, depth_m, 1e3) / self.fog_m)[..., None]
-      img = img * keep + np.asarray(self.fog_color, np.float32) * (1.0 - keep)
+      keep = np.exp(np.where(depth_m > 0, depth_m, np.float32(1e3))
+                    * np.float32(-1.0 / self.fog_m)).astype(np.float32)
+      fog = np.empty_like(out)
+      fog[...] = np.asarray(self.fog_color, np.float32)
+      out = cv2.blendLinear(out, fog, keep, np.float32(1.0) - keep)
     if self.noise_std > 0:
-      img += np.float32(self.noise_std) * rng.standard_normal(img.shape, dtype=np.float32)
-    return np.clip(np.rint(img), 0, 255).astype(np.uint8)
+      out += _noise(rng, out.shape, self.noise_std)
+    np.rint(out, out=out)
+    np.clip(out, 0, 255, out=out)
+    return out.astype(np.uint8)
 
   def as_dict(self) -> dict:
     return dataclasses.asdict(self)
+
+
+@functools.lru_cache(maxsize=16)
+def _tone_lut(brightness: float, gamma: float, color: tuple[float, float, float]) -> np.ndarray:
+  """`uint8 [1, 256, 3]` table: 255 (min(1, v c b / 255))^gamma for each channel gain c."""
+  v = np.arange(256, dtype=np.float64)[:, None] * (np.asarray(color) * brightness)[None, :]
+  out = 255.0 * np.power(np.clip(v / 255.0, 0.0, 1.0), gamma)
+  return np.clip(np.rint(out), 0, 255).astype(np.uint8)[None]
+
+
+@functools.lru_cache(maxsize=4)
+def _noise_field(shape: tuple[int, ...]) -> np.ndarray:
+  """A fixed `float32 [2H, 2W, C]` field of unit Gaussian noise (drawn once per frame size)."""
+  h, w = shape[:2]
+  return np.random.default_rng(list(shape)).standard_normal((2 * h, 2 * w) + tuple(shape[2:]),
+                                                            dtype=np.float32)
+
+
+def _noise(rng: np.random.Generator, shape: tuple[int, ...], std: float) -> np.ndarray:
+  """`float32 shape` i.i.d.-looking Gaussian noise of standard deviation `std`.
+
+  A random window of a fixed field, with a random sign: a fresh draw per pixel costs more
+  than the rest of rendering at 512x384, and a window moved at random from frame to frame
+  leaves no fixed pattern for odometry to lock onto.
+  """
+  field = _noise_field(tuple(shape))
+  h, w = shape[:2]
+  dy, dx, sign = rng.integers(0, h + 1), rng.integers(0, w + 1), rng.integers(0, 2)
+  return field[dy:dy + h, dx:dx + w] * np.float32(std if sign else -std)
 
 
 _DUSK = dict(brightness=0.6, gamma=1.2, color=(1.1, 0.95, 0.75), fog_m=20.0,
