@@ -277,7 +277,8 @@ def load(workdir, *, step: int | None = None) -> Loaded:
     except (TypeError, ValueError, KeyError) as e:
       raise CheckpointError(directory / str(step) / "meta", f"cannot rebuild the model: {e}",
                             key="model") from None
-    model_def, params, model_state = pure.split_model(model, meta["task"])
+    model_def, params, model_state = pure.split_model(model, meta["task"],
+                                                      meta.get("inputs", "image"))
     ckpts.check(step, expected={"model": meta["model"], "task": meta["task"],
                                 "param_shapes": pure.flat_shapes(params)})
     params, model_state = ckpts.restore_model(params, model_state, step=step)

@@ -32,5 +32,5 @@ def get_config(arg: str = "quick"):
     c.image_hw = (32, 32)
   elif variant == "quick":
     c.image_hw = (48, 64)
-    c.num_epochs = 8
+    c.num_epochs = 10
   return c

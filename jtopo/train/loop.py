@@ -370,7 +370,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir) -> dict:
       f"{steps_per_epoch} steps/epoch, {total_steps} steps, batch {config.batch_size} on "
       f"{trainer.num_devices} device(s)")
   state_box = [state]
-  train_time = _train(config, trainer, state_box, train_iter, ckpts, log, say, total_steps,
+  train_time = train_loop(config, trainer, state_box, train_iter, ckpts, log, say, total_steps,
                       steps_per_epoch)
   state = state_box[0]
 
@@ -398,9 +398,19 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir) -> dict:
   return results
 
 
-def _train(config, trainer, state_box, train_iter, ckpts, log, say, total_steps,
-           steps_per_epoch) -> float:
-  """The training loop; `state_box[0]` holds the current state. Returns seconds spent."""
+def train_loop(config, trainer, state_box, train_iter, ckpts, log, say, total_steps,
+               steps_per_epoch) -> float:
+  """Steps `trainer` on batches of `train_iter` until `total_steps`; returns seconds spent.
+
+  `state_box[0]` holds the current `TrainState` (updated in place, so a caller sees the last
+  good state when this raises). Uses `config.{log_every_steps, checkpoint_every_steps,
+  batch_size, progress, method}`; `log` is a `MetricsLog`, `say` prints.
+
+  Raises:
+    NumericalError: a non-finite loss or gradient norm, naming the step; nothing is saved
+      after the last good checkpoint.
+    Interrupted: SIGTERM/SIGINT, after saving the state of the last completed step.
+  """
   from tqdm import tqdm
 
   state = state_box[0]

@@ -115,10 +115,13 @@ class Trainer:
     return self.mesh.devices.size
 
   def init_state(self, params, model_state) -> TrainState:
-    """A fresh `TrainState` at step 0, replicated over the mesh."""
+    """A fresh `TrainState` at step 0, replicated over the mesh.
+
+    The arrays are copied: the train step donates its input state, and `params` stays usable.
+    """
     state = TrainState(step=jnp.zeros((), jnp.int32), params=params, model_state=model_state,
                        opt_state=self.tx.init(params))
-    return jax.device_put(state, self.replicated)
+    return jax.device_put(state, self.replicated, may_alias=False)
 
   def abstract_state(self, params, model_state) -> TrainState:
     """The shapes, dtypes and shardings of `init_state(...)` (for restoring checkpoints)."""
@@ -163,7 +166,7 @@ class Trainer:
 
     (loss, (terms, new_model_state)), grads = jax.value_and_grad(
         objective, has_aux=True)(state.params)
-    grad_norm = optax.global_norm(grads)
+    grad_norm = optax.tree.norm(grads)
     updates, new_opt_state = self.tx.update(grads, state.opt_state, state.params)
     new_params = optax.apply_updates(state.params, updates)
     new = TrainState(step=state.step + 1, params=new_params, model_state=new_model_state,

@@ -1,0 +1,250 @@
+"""The train step (one compilation, determinism, NaN handling) and checkpoints (round trip,
+resume = uninterrupted run, restore errors)."""
+
+from __future__ import annotations
+
+import json
+import pathlib
+
+import chex
+import grain
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+import optax
+import pytest
+from flax import nnx
+
+from jtopo import checkpoints, configs, models, pure
+from jtopo.errors import CheckpointError, ConfigError, NumericalError
+from jtopo.train import loop, steps
+from tests import synthetic_routes
+
+REPO = pathlib.Path(__file__).resolve().parent.parent
+TINY_VONET = dict(stem_features=(4, 8), block_layers=(1, 1, 1), fusion_layers=1, growth_rate=4,
+                  spp_levels=(1, 2), hidden=16, head_hidden=8)
+HW = (24, 32)
+
+
+def make_trainer(kwargs=TINY_VONET, lr=1e-3, seed=0):
+  net = models.build_model("vonet", rngs=nnx.Rngs(seed), **kwargs)
+  model_def, params, model_state = pure.split_model(net, "vo")
+  trainer = steps.Trainer(model_def, optax.adam(lr), steps.make_loss_fn("vo"),
+                          learning_rate=lr)
+  return trainer, params, model_state
+
+
+def make_batch(i, b=2, hw=HW, nan=False):
+  rng = np.random.default_rng(i)
+  target = rng.normal(size=(b, 4)).astype(np.float32)
+  if nan:
+    target[0, 0] = np.nan
+  return {"img_prev": rng.random((b, *hw, 3), np.float32),
+          "img_cur": rng.random((b, *hw, 3), np.float32), "target": target,
+          "frame": np.arange(b, dtype=np.int32)}
+
+
+@pytest.fixture(scope="module")
+def tiny():
+  return make_trainer()
+
+
+def _equal(a, b):
+  return all(jax.tree.leaves(jax.tree.map(lambda x, y: bool(np.array_equal(x, y)), a, b)))
+
+
+def test_train_step_compiles_once_per_run(tiny):
+  trainer, params, model_state = tiny
+  state = trainer.init_state(params, model_state)
+  counted = jax.jit(chex.assert_max_traces(trainer._train_step, n=1))
+  for i in range(3):
+    state, m = trainer.train_step(state, trainer.shard_batch(make_batch(i)))
+    assert set(m) >= {"loss", "loss_translation", "loss_rotation", "grad_norm", "finite"}
+    counted(state, trainer.shard_batch(make_batch(i)))
+  assert trainer.num_traces["train_step"] == 2  # ours and the chex-wrapped copy, once each
+  assert int(state.step) == 3
+  # The counter would catch a retrace: another batch shape traces again.
+  trainer.train_step(state, trainer.shard_batch(make_batch(9, b=4)))
+  assert trainer.num_traces["train_step"] == 3
+
+
+def test_train_step_is_reproducible_and_dropout_follows_the_step():
+  t1, p1, s1 = make_trainer()
+  t2, p2, s2 = make_trainer()
+  a, b = t1.init_state(p1, s1), t2.init_state(p2, s2)
+  for i in range(2):
+    a, ma = t1.train_step(a, t1.shard_batch(make_batch(i)))
+    b, mb = t2.train_step(b, t2.shard_batch(make_batch(i)))
+  assert _equal(a.params, b.params) and float(ma["loss"]) == float(mb["loss"])
+  # The dropout keys are a function of the step: equal at one step, different at another.
+  data = lambda step: [np.asarray(jax.random.key_data(x)) for x in jax.tree.leaves(
+      pure.step_rngs(t1.model_def.rng_state, step)) if jax.dtypes.issubdtype(
+          x.dtype, jax.dtypes.prng_key)]
+  assert data(5) and all(np.array_equal(x, y) for x, y in zip(data(5), data(5)))
+  assert not any(np.array_equal(x, y) for x, y in zip(data(5), data(6)))
+
+
+def test_non_finite_step_keeps_state_and_reports(tiny):
+  trainer, params, model_state = tiny
+  state = trainer.init_state(params, model_state)
+  before = jax.device_get(state.params)
+  new, m = trainer.train_step(state, trainer.shard_batch(make_batch(0, nan=True)))
+  assert not bool(m["finite"])
+  assert int(new.step) == 0 and _equal(jax.device_get(new.params), before)
+
+
+class ListIterator:
+  """A checkpointable iterator over fixed batches (the data-iterator protocol of the loop)."""
+
+  def __init__(self, batches):
+    self.batches, self.i = batches, 0
+
+  def __next__(self):
+    b = self.batches[self.i]
+    self.i += 1
+    return b
+
+  def get_state(self):
+    return {"i": self.i}
+
+  def set_state(self, s):
+    self.i = int(s["i"])
+
+
+def _loop_config(**kw):
+  c = ml_collections.ConfigDict(dict(log_every_steps=1, checkpoint_every_steps=2, batch_size=2,
+                                     progress=False, method="VONet"))
+  c.update(kw)
+  return c
+
+
+def test_nan_stops_the_run_naming_the_step_and_keeps_the_last_good_checkpoint(tmp_path):
+  trainer, params, model_state = make_trainer()
+  meta = checkpoints.checkpoint_meta("vonet", TINY_VONET, "vo", params)
+  ckpts = checkpoints.Checkpoints(tmp_path / "ckpt", meta=meta, max_to_keep=5)
+  batches = [make_batch(i, nan=(i == 4)) for i in range(8)]  # step 5 sees a NaN target
+  box = [trainer.init_state(params, model_state)]
+  log = loop.MetricsLog(tmp_path, enabled=True)
+  with pytest.raises(NumericalError, match=r"step 5: non-finite loss.*last good checkpoint is "
+                     r"step 4"):
+    loop.train_loop(_loop_config(), trainer, box, ListIterator(batches), ckpts, log,
+                    lambda *a: None, total_steps=8, steps_per_epoch=4)
+  assert ckpts.all_steps() == [2, 4]
+  restored = ckpts.restore(trainer.abstract_state(params, model_state))
+  assert int(restored.step) == 4
+  assert all(np.all(np.isfinite(x)) for x in jax.tree.leaves(restored.params))
+  assert _equal(jax.device_get(restored.params), jax.device_get(box[0].params))
+  rows = [json.loads(l) for l in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+  assert [r["step"] for r in rows] == [1, 2, 3, 4]
+
+
+def _grain_iterator(n=32):
+  ds = grain.MapDataset.range(n).map(lambda i: make_batch(int(i)))
+  return iter(ds.to_iter_dataset())
+
+
+def test_checkpoint_round_trip_with_optimizer_and_grain_position(tmp_path):
+  trainer, params, model_state = make_trainer()
+  meta = checkpoints.checkpoint_meta("vonet", TINY_VONET, "vo", params)
+  ckpts = checkpoints.Checkpoints(tmp_path, meta=meta, max_to_keep=1)
+  it = _grain_iterator()
+  state = trainer.init_state(params, model_state)
+  losses_seen = []
+  for step in range(1, 4):
+    state, m = trainer.train_step(state, trainer.shard_batch(next(it)))
+    # Step 1 has the lowest recorded metric: kept as the best beside the latest one.
+    ckpts.save(step, state, data_iter=it, metrics={"loss": -1.0 if step == 1 else 1.0 * step})
+    losses_seen.append(float(m["loss"]))
+  assert ckpts.all_steps() == [1, 3]
+  expected_next = next(it)
+  it2 = _grain_iterator()
+  restored = ckpts.restore(trainer.abstract_state(params, model_state), data_iter=it2)
+  assert int(restored.step) == 3
+  assert _equal(jax.device_get(restored.params), jax.device_get(state.params))
+  assert _equal(jax.device_get(restored.opt_state), jax.device_get(state.opt_state))
+  assert _equal(jax.device_get(restored.model_state), jax.device_get(state.model_state))
+  np.testing.assert_array_equal(next(it2)["target"], expected_next["target"])
+  saved_params = jax.device_get(state.params)
+  # Continuing from the restored state equals continuing from the original.
+  b = trainer.shard_batch(expected_next)
+  s1, _ = trainer.train_step(restored, b)
+  s2, _ = trainer.train_step(state, trainer.shard_batch(expected_next))
+  assert _equal(jax.device_get(s1.params), jax.device_get(s2.params))
+  ckpts.close()
+  # Inference loads only the model part.
+  net = checkpoints.load(tmp_path)
+  assert net.step == 3 and _equal(net.params, saved_params)
+
+
+def test_restoring_another_architecture_names_the_key(tmp_path):
+  trainer, params, model_state = make_trainer()
+  meta = checkpoints.checkpoint_meta("vonet", TINY_VONET, "vo", params)
+  ckpts = checkpoints.Checkpoints(tmp_path, meta=meta)
+  ckpts.save(1, trainer.init_state(params, model_state))
+  wider = dict(TINY_VONET, growth_rate=6)
+  t2, p2, s2 = make_trainer(wider)
+  other = checkpoints.Checkpoints(tmp_path, meta=checkpoints.checkpoint_meta(
+      "vonet", wider, "vo", p2))
+  with pytest.raises(CheckpointError, match=r"\[params/[^\]]+\].*shape"):
+    other.restore(t2.abstract_state(p2, s2))
+  deepvo = models.build_model("deepvo", rngs=nnx.Rngs(0), widths=(4, 8, 8, 8, 8),
+                              hidden=(16, 8), pool_size=2)
+  _, p3, s3 = pure.split_model(deepvo, "vo")
+  third = checkpoints.Checkpoints(tmp_path, meta=checkpoints.checkpoint_meta(
+      "deepvo", {}, "vo", p3))
+  with pytest.raises(CheckpointError, match=r"params/.*holds model 'vonet', this run builds "
+                     r"'deepvo'"):
+    third.check(1)
+
+
+def test_restoring_a_newer_format_names_the_key(tmp_path):
+  trainer, params, model_state = make_trainer()
+  meta = checkpoints.checkpoint_meta("vonet", TINY_VONET, "vo", params)
+  ckpts = checkpoints.Checkpoints(tmp_path, meta=meta)
+  ckpts.save(1, trainer.init_state(params, model_state))
+  ckpts.close()
+  meta_file = tmp_path / "1" / "meta" / "metadata"
+  obj = json.loads(meta_file.read_text())
+  obj["format_version"] = checkpoints.FORMAT_VERSION + 1
+  meta_file.write_text(json.dumps(obj))
+  with pytest.raises(CheckpointError, match=r"\[format_version\].*newer"):
+    checkpoints.Checkpoints(tmp_path, meta=meta).restore(
+        trainer.abstract_state(params, model_state))
+  with pytest.raises(CheckpointError, match="format_version"):
+    checkpoints.load(tmp_path)
+
+
+@pytest.fixture(scope="module")
+def smoke_route(tmp_path_factory):
+  root = tmp_path_factory.mktemp("route") / "route"
+  return synthetic_routes.make_route(root, n_map=24, n_query=16, step_m=0.5, hw=(48, 64))
+
+
+def _smoke_config(route, **overrides):
+  c = configs.load(str(REPO / "experiments/configs/vonet.py") + ":smoke",
+                   [f"route={route}"] + [f"{k}={v}" for k, v in overrides.items()])
+  return c
+
+
+def test_resumed_run_equals_uninterrupted_run(smoke_route, tmp_path):
+  full = loop.train_and_evaluate(_smoke_config(smoke_route, num_steps=4), tmp_path / "full")
+  loop.train_and_evaluate(_smoke_config(smoke_route, num_steps=2), tmp_path / "split")
+  resumed = loop.train_and_evaluate(_smoke_config(smoke_route, num_steps=4), tmp_path / "split")
+  assert full["train_steps"] == resumed["train_steps"] == 4
+  a, b = checkpoints.load(tmp_path / "full"), checkpoints.load(tmp_path / "split")
+  assert a.step == b.step == 4
+  assert _equal(a.params, b.params) and _equal(a.model_state, b.model_state)
+  assert full["t_err_percent"] == resumed["t_err_percent"]
+  assert json.loads((tmp_path / "full" / "config.json").read_text())["num_steps"] == 4
+
+
+def test_bad_config_fields_are_config_errors(smoke_route, tmp_path):
+  with pytest.raises(ConfigError, match=r"\[batch_szie\].*unknown config field"):
+    _smoke_config(smoke_route, batch_szie=2)
+  with pytest.raises(ConfigError, match=r"\[batch_size\].*expected a value of type int"):
+    _smoke_config(smoke_route, batch_size="two")
+  with pytest.raises(ConfigError, match=r"\[model\].*unknown model"):
+    loop.train_and_evaluate(_smoke_config(smoke_route, model="vonet2"), tmp_path)
+  with pytest.raises(ConfigError, match=r"\[loss\]"):
+    loop.train_and_evaluate(_smoke_config(smoke_route, loss="xent"), tmp_path)
