@@ -225,3 +225,17 @@ def test_densenet_backbone_has_torchvision_counts(depth, expected):
 def test_resnet_parameter_counts_are_torchvision(depth, expected):
   net = nnx.eval_shape(lambda: models.ResNet(1000, depth, rngs=nnx.Rngs(0)))
   assert n_params(net) == expected
+
+
+def test_rbg_dropout_keeps_nnx_dropout_semantics():
+  drop = L.Dropout(0.25, rngs=nnx.Rngs(dropout=3))
+  x = jnp.ones((200, 100))
+  y = np.asarray(drop(x))
+  kept = y != 0
+  assert abs(kept.mean() - 0.75) < 0.01
+  np.testing.assert_allclose(y[kept], 1 / 0.75, rtol=1e-6)
+  assert not np.array_equal(y, np.asarray(drop(x)))  # the stream advances
+  again = L.Dropout(0.25, rngs=nnx.Rngs(dropout=3))
+  np.testing.assert_array_equal(np.asarray(again(x)), y)  # a function of the seed
+  drop.eval()
+  np.testing.assert_array_equal(np.asarray(drop(x)), np.asarray(x))

@@ -57,7 +57,7 @@ class DenseLayer(nnx.Module):
     else:
       self.norm = L.batch_norm(in_features, rngs)
       self.conv = L.conv(in_features, growth_rate, 3, rngs=rngs)
-    self.dropout = nnx.Dropout(dropout, rngs=rngs)
+    self.dropout = L.Dropout(dropout, rngs=rngs)
 
   def __call__(self, x: jax.Array) -> jax.Array:
     act = L.activation(self.act)
@@ -120,7 +120,7 @@ class TransitionLayer(nnx.Module):
     self.act = act
     self.norm = L.batch_norm(in_features, rngs)
     self.conv = L.Conv1x1(in_features, out_features, rngs=rngs)
-    self.dropout = nnx.Dropout(dropout, rngs=rngs)
+    self.dropout = L.Dropout(dropout, rngs=rngs)
 
   def __call__(self, x: jax.Array) -> jax.Array:
     x = self.dropout(self.conv(L.activation(self.act)(self.norm(x))))

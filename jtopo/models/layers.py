@@ -108,6 +108,40 @@ def avg_pool(x: jax.Array, window: int, stride: int) -> jax.Array:
   return s / (window * window)
 
 
+class Dropout(nnx.Dropout):
+  """`nnx.Dropout` whose masks come from XLA's RngBitGenerator instead of threefry.
+
+  Same interface, statistics and train/eval behaviour as `nnx.Dropout` (keep with probability
+  `1 - rate`, scale by `1 / (1 - rate)`, identity in eval mode), and still a deterministic
+  function of the NNX "dropout" stream: its threefry key is spent on 4 words that seed an "rbg"
+  key. Why: threefry's bit generation is expanded into large fused loops, and on XLA's CPU
+  backend it tripled the compile time of the VONet train step (150 s against 52 s measured on
+  the loaded 2-core machine, 13 dropout sites). Masks differ from `nnx.Dropout`'s for the same
+  seed; nothing else does.
+  """
+
+  def __call__(self, inputs, *, deterministic: bool | None = None, rngs=None):
+    deterministic = self.deterministic if deterministic is None else deterministic
+    if self.rate == 0.0 or deterministic:
+      return inputs
+    if self.rate == 1.0:
+      return jnp.zeros_like(inputs)
+    stream = self.rngs if rngs is None else rngs
+    if isinstance(stream, nnx.Rngs):
+      key = stream[self.rng_collection]()
+    elif isinstance(stream, nnx.RngStream):
+      key = stream()
+    elif stream is None:
+      raise ValueError("Dropout in training mode needs rngs (pass rngs= at construction)")
+    else:
+      key = stream
+    seed = jax.random.bits(key, (4,), jnp.uint32)
+    rbg = jax.random.wrap_key_data(seed, impl="rbg")
+    keep = 1.0 - self.rate
+    mask = jax.random.bernoulli(rbg, keep, inputs.shape)
+    return jax.lax.select(mask, inputs / keep, jnp.zeros_like(inputs))
+
+
 class MLP(nnx.Module):
   """Fully connected layers with activation and dropout: `[B, D] -> [B, widths[-1]]`.
 
@@ -119,7 +153,7 @@ class MLP(nnx.Module):
     dims = [in_features, *widths]
     self.layers = nnx.List(
         [nnx.Linear(a, b, rngs=rngs) for a, b in zip(dims[:-1], dims[1:])])
-    self.dropout = nnx.Dropout(dropout, rngs=rngs)
+    self.dropout = Dropout(dropout, rngs=rngs)
     self.act = act
     self.final_linear = final_linear
 

@@ -56,7 +56,7 @@ class LocNet(nnx.Module):
     if fuse:
       width += sum(self.backbone.tap_features)
     self.fc = nnx.Linear(width, hidden, rngs=rngs)
-    self.dropout = nnx.Dropout(dropout, rngs=rngs)
+    self.dropout = L.Dropout(dropout, rngs=rngs)
     self.classifier = nnx.Linear(hidden, num_places, rngs=rngs)
 
   def __call__(self, img: jax.Array) -> jax.Array:
