@@ -75,7 +75,8 @@ def test_poses_match_the_engine(clean_route):
   t = clean_route.map_run
   mpu = clean_route.metres_per_unit
   renders = []
-  with vizdoom.DoomCamera("freedoom2", "MAP01", size=SIZE) as cam:
+  assert clean_route.meta["renderer"]["open_doors"]
+  with vizdoom.DoomCamera("freedoom2", "MAP01", size=SIZE, open_doors=True) as cam:
     for i in range(len(t)):
       x, y, yaw = t.poses[i]
       target = (int(round(x / mpu)), int(round(y / mpu)), math.degrees(yaw))
@@ -204,3 +205,23 @@ def test_pose_error_names_what_is_wrong():
   for change, msg in cases:
     bad = dataclasses.replace(good, **change)
     assert msg in vizdoom.pose_error(bad, (10, 20, 90.0), [0.0, 16.0])
+
+
+def test_open_doors_wad(tmp_path):
+  """The doors-open map differs from the shipped one only in door ceilings and specials."""
+  shipped = vizdoom.load_map("freedoom2", "MAP01")
+  opened = vizdoom.load_map("freedoom2", "MAP01", open_doors=True)
+  changed = np.nonzero(shipped.ceiling != opened.ceiling)[0]
+  assert len(changed) >= 3
+  # Closed doors (ceiling on the floor) become passable; nothing else moves.
+  assert np.all(shipped.ceiling[changed] - shipped.floor[changed] < 56)
+  assert np.all(opened.ceiling[changed] - opened.floor[changed] >= 56)
+  np.testing.assert_array_equal(shipped.floor, opened.floor)
+  np.testing.assert_array_equal(shipped.vertices, opened.vertices)
+  assert not np.isin(opened.line_special, list(vizdoom._MANUAL_DOORS)).any()
+  pwad = vizdoom.open_doors_wad("freedoom2", "MAP01")
+  assert pwad.read_bytes()[:4] == b"PWAD"
+  # The open area the planner can use grows (rooms behind doors join the route).
+  a0 = (vizdoom.free_space(shipped).clearance >= 40).sum()
+  a1 = (vizdoom.free_space(opened).clearance >= 40).sum()
+  assert a1 > a0

@@ -55,7 +55,7 @@ from jtopo.data import route as route_lib
 from jtopo.errors import ConfigError, RouteError
 
 # Renderer version: part of the `default_route` cache key, bump it when the output changes.
-RENDERER_VERSION = 1
+RENDERER_VERSION = 2
 
 METRES_PER_UNIT = 1.0 / 32.0
 TICRATE = 35  # Doom's fixed game clock, tics per second
@@ -170,31 +170,109 @@ class MapGeometry:
   player_start: tuple[float, float, float]
 
 
-def load_map(wad: str = "freedoom2", map_name: str = "MAP01") -> MapGeometry:
-  """Reads a map's VERTEXES, LINEDEFS, SIDEDEFS, SECTORS and THINGS lumps from the WAD."""
+def _map_lumps(wad: str, map_name: str) -> list[tuple[str, bytes]]:
+  """The lumps after a map's marker, in WAD order (THINGS, LINEDEFS, ... BLOCKMAP)."""
   path = wad_path(wad)
   m = _check_map(wad, map_name)
   data, lumps = _wad_directory(os.fspath(path))
   start = [name for name, _, _ in lumps].index(m)
-  lump = {}
+  out = []
   for name, pos, size in lumps[start + 1:start + 12]:
-    if name in lump:
+    if name not in _MAP_LUMPS or any(name == n for n, _ in out):
       break
-    lump[name] = data[pos:pos + size]
+    out.append((name, data[pos:pos + size]))
+  return out
+
+
+_MAP_LUMPS = ("THINGS", "LINEDEFS", "SIDEDEFS", "VERTEXES", "SEGS", "SSECTORS", "NODES",
+              "SECTORS", "REJECT", "BLOCKMAP", "BEHAVIOR", "TEXTMAP")
+# Doors a player opens by pressing USE on them (the door is the line's back sector):
+# DR (open, wait, close) 1, 26-28, 117 and D1 (open, stay) 31-34, 118.
+_MANUAL_DOORS = frozenset({1, 26, 27, 28, 31, 32, 33, 34, 117, 118})
+_SECTOR_DTYPE = np.dtype([("floor", "<i2"), ("ceil", "<i2"), ("ftex", "S8"), ("ctex", "S8"),
+                          ("light", "<i2"), ("special", "<i2"), ("tag", "<i2")])
+_LINEDEF_DTYPE = np.dtype([("v1", "<u2"), ("v2", "<u2"), ("flags", "<u2"), ("special", "<u2"),
+                           ("tag", "<u2"), ("front", "<u2"), ("back", "<u2")])
+_SIDEDEF_DTYPE = np.dtype([("xo", "<i2"), ("yo", "<i2"), ("up", "S8"), ("lo", "S8"),
+                           ("mid", "S8"), ("sector", "<u2")])
+
+
+def _open_doors(lump: dict[str, bytes]) -> tuple[bytes, bytes, int]:
+  """SECTORS and LINEDEFS lumps with every manual door open for good, and the door count.
+
+  A door sector's ceiling goes to where Doom opens it (4 units under the lowest neighbouring
+  ceiling) and its lines lose their special, so neither the camera nor a monster closes it.
+  """
+  secs = np.frombuffer(lump["SECTORS"], _SECTOR_DTYPE).copy()
+  ldefs = np.frombuffer(lump["LINEDEFS"], _LINEDEF_DTYPE).copy()
+  side_sector = np.frombuffer(lump["SIDEDEFS"], _SIDEDEF_DTYPE)["sector"].astype(np.int64)
+
+  def sector_of(side):
+    side = side.astype(np.int64)
+    return np.where(side == 0xFFFF, -1, side_sector[np.minimum(side, len(side_sector) - 1)])
+
+  front, back = sector_of(ldefs["front"]), sector_of(ldefs["back"])
+  is_door = np.isin(ldefs["special"], list(_MANUAL_DOORS)) & (back >= 0)
+  doors = sorted(set(back[is_door].tolist()))
+  for d in doors:
+    touching = ((front == d) | (back == d)) & (front >= 0) & (back >= 0)
+    around = set(front[touching].tolist()) | set(back[touching].tolist())
+    around.discard(d)
+    if not around:
+      continue
+    top = min(int(secs["ceil"][s]) for s in around) - 4
+    secs["ceil"][d] = max(int(secs["ceil"][d]), top)
+  ldefs["special"][is_door] = 0
+  ldefs["tag"][is_door] = 0
+  return secs.tobytes(), ldefs.tobytes(), len(doors)
+
+
+def open_doors_wad(wad: str, map_name: str) -> pathlib.Path:
+  """A PWAD replacing `map_name` with its manual doors open (see `_open_doors`), cached."""
+  m = _check_map(wad, map_name)
+  lumps = _map_lumps(wad, map_name)
+  d = dict(lumps)
+  secs, ldefs, _ = _open_doors(d)
+  d["SECTORS"], d["LINEDEFS"] = secs, ldefs
+  body = [(m, b"")] + [(name, d[name]) for name, _ in lumps]
+  blob = b"".join(data for _, data in body)
+  digest = hashlib.sha256(blob).hexdigest()[:12]
+  out = pathlib.Path(tempfile.gettempdir()) / "jtopo-vizdoom" / f"{wad}-{m}-doors-{digest}.wad"
+  if out.exists():
+    return out
+  out.parent.mkdir(parents=True, exist_ok=True)
+  offset, directory, payload = 12, [], []
+  for name, data in body:
+    directory.append(struct.pack("<ii8s", offset if data else 0, len(data),
+                                 name.encode("ascii")))
+    payload.append(data)
+    offset += len(data)
+  tmp = out.with_name(f".{out.name}.{os.getpid()}")
+  tmp.write_bytes(struct.pack("<4sii", b"PWAD", len(body), offset) + b"".join(payload)
+                  + b"".join(directory))
+  os.replace(tmp, out)
+  return out
+
+
+def load_map(wad: str = "freedoom2", map_name: str = "MAP01", *,
+             open_doors: bool = False) -> MapGeometry:
+  """Reads a map's VERTEXES, LINEDEFS, SIDEDEFS, SECTORS and THINGS lumps from the WAD.
+
+  With `open_doors`, the geometry of `open_doors_wad` (manual doors open).
+  """
+  path = wad_path(wad)
+  m = _check_map(wad, map_name)
+  lump = dict(_map_lumps(wad, map_name))
+  if open_doors and "SECTORS" in lump and "LINEDEFS" in lump and "SIDEDEFS" in lump:
+    lump["SECTORS"], lump["LINEDEFS"], _ = _open_doors(lump)
   need = ("THINGS", "LINEDEFS", "SIDEDEFS", "VERTEXES", "SECTORS")
   missing = [n for n in need if n not in lump]
   if missing or "TEXTMAP" in lump:
     raise ConfigError(path, f"map {m} is not in the Doom format (missing {missing})", key="map")
   verts = np.frombuffer(lump["VERTEXES"], np.dtype([("x", "<i2"), ("y", "<i2")]))
-  ldefs = np.frombuffer(lump["LINEDEFS"], np.dtype(
-      [("v1", "<u2"), ("v2", "<u2"), ("flags", "<u2"), ("special", "<u2"), ("tag", "<u2"),
-       ("front", "<u2"), ("back", "<u2")]))
-  sides = np.frombuffer(lump["SIDEDEFS"], np.dtype(
-      [("xo", "<i2"), ("yo", "<i2"), ("up", "S8"), ("lo", "S8"), ("mid", "S8"),
-       ("sector", "<u2")]))
-  secs = np.frombuffer(lump["SECTORS"], np.dtype(
-      [("floor", "<i2"), ("ceil", "<i2"), ("ftex", "S8"), ("ctex", "S8"), ("light", "<i2"),
-       ("special", "<i2"), ("tag", "<i2")]))
+  ldefs = np.frombuffer(lump["LINEDEFS"], _LINEDEF_DTYPE)
+  sides = np.frombuffer(lump["SIDEDEFS"], _SIDEDEF_DTYPE)
+  secs = np.frombuffer(lump["SECTORS"], _SECTOR_DTYPE)
   things = np.frombuffer(lump["THINGS"], np.dtype(
       [("x", "<i2"), ("y", "<i2"), ("angle", "<i2"), ("type", "<i2"), ("flags", "<i2")]))
   side_sector = sides["sector"].astype(np.int64)
@@ -371,7 +449,8 @@ def _resample_closed(xy: np.ndarray, step: float) -> np.ndarray:
 
 def plan_route(wad: str = "freedoom2", map_name: str = "MAP01", *, seed: int = 0,
                min_clearance_units: float = 40.0, waypoints: int | None = None,
-               smooth_units: float = 96.0, step: float = 1.0) -> RoutePlan:
+               smooth_units: float = 96.0, step: float = 1.0,
+               open_doors: bool = True) -> RoutePlan:
   """Plans a long collision-free loop through a map's open space.
 
   On a 16-unit grid of cells at least `min_clearance_units` from every wall, the largest
@@ -388,11 +467,12 @@ def plan_route(wad: str = "freedoom2", map_name: str = "MAP01", *, seed: int = 0
     waypoints: number of waypoints (default: grows with the free area, 6..24).
     smooth_units: smoothing scale along the path (map units).
     step: arc-length spacing of the returned samples (map units).
+    open_doors: plan through the manual doors (rendered open, see `open_doors_wad`).
 
   Returns:
     The `RoutePlan`.
   """
-  g = load_map(wad, map_name)
+  g = load_map(wad, map_name, open_doors=open_doors)
   fs = free_space(g)
   free = fs.clearance >= min_clearance_units
   labels, n = ndimage.label(free)
@@ -775,10 +855,12 @@ class DoomCamera:
     monsters: spawn the map's monsters (seeded; the player is invulnerable).
     seed: the engine's random seed (monster behaviour).
     skill: Doom skill 1..5 (more monsters at 4 and 5).
+    open_doors: load the map with its manual doors open for good (`open_doors_wad`).
   """
 
   def __init__(self, wad: str = "freedoom2", map_name: str = "MAP01", *, size=(128, 96),
-               depth: bool = False, monsters: bool = False, seed: int = 0, skill: int = 4):
+               depth: bool = False, monsters: bool = False, seed: int = 0, skill: int = 4,
+               open_doors: bool = False):
     import vizdoom as vzd
 
     self.size = _parse_size(size)
@@ -788,6 +870,8 @@ class DoomCamera:
     self._res = _engine_resolution(self.size[0])
     g = vzd.DoomGame()
     g.set_doom_game_path(os.fspath(wad_path(wad)))
+    if open_doors:
+      g.set_doom_scenario_path(os.fspath(open_doors_wad(wad, self.map_name)))
     g.set_doom_map(self.map_name)
     # The engine writes its settings file where it is told: keep it out of the caller's cwd.
     g.set_doom_config_path(os.path.join(tempfile.gettempdir(), f"jtopo_vizdoom_{os.getpid()}.ini"))
@@ -963,7 +1047,8 @@ def _resolve_conditions(c) -> Conditions:
 
 def _render_run(writer: route_lib.RouteWriter, name: str, *, wad: str, map_name: str,
                 geom: MapGeometry, fs: FreeSpace, poses_units: np.ndarray, spec: RunSpec,
-                cond: Conditions, size, depth: bool, seed: int, bar) -> dict:
+                cond: Conditions, size, depth: bool, seed: int, bar,
+                open_doors: bool) -> dict:
   """Renders one traversal; returns its statistics for route.json."""
   rng = np.random.default_rng([seed, 7])
   t = writer.traversal(name, depth=depth)
@@ -977,7 +1062,7 @@ def _render_run(writer: route_lib.RouteWriter, name: str, *, wad: str, map_name:
   t0 = None
   try:
     with DoomCamera(wad, map_name, size=size, depth=need_depth, monsters=cond.monsters,
-                    seed=seed) as cam:
+                    seed=seed, open_doors=open_doors) as cam:
       for k, (x, y, yaw) in enumerate(poses_units):
         target = (int(round(x)), int(round(y)), float(np.rad2deg(yaw)))
         floors = floors_under(geom, fs, *target[:2])
@@ -1033,8 +1118,8 @@ def make_route(out_dir, *, wad: str = "freedoom2", map_name: str = "MAP01",
                frames: int | None = None, length_m: float | None = None, size=(128, 96),
                depth: bool = False, seed: int = 0, query_conditions="both",
                map_conditions="clean", map_run: RunSpec = MAP_RUN,
-               query_run: RunSpec = QUERY_RUN, overwrite: bool = False,
-               progress: bool = True) -> route_lib.Route:
+               query_run: RunSpec = QUERY_RUN, open_doors: bool = True,
+               overwrite: bool = False, progress: bool = True) -> route_lib.Route:
   """Renders a route folder with a `map_run` and a `query_run` of one loop through a map.
 
   Args:
@@ -1050,6 +1135,8 @@ def make_route(out_dir, *, wad: str = "freedoom2", map_name: str = "MAP01",
       seed and settings give byte-identical folders.
     query_conditions, map_conditions: a name of `CONDITIONS` or a `Conditions`.
     map_run, query_run: how each run moves (`MAP_RUN`, `QUERY_RUN`).
+    open_doors: render the map with its manual doors open for good (`open_doors_wad`), so
+      the route can pass between rooms; False renders the map as shipped.
     overwrite: replace an existing route folder.
     progress: show a tqdm progress bar.
 
@@ -1069,9 +1156,9 @@ def make_route(out_dir, *, wad: str = "freedoom2", map_name: str = "MAP01",
       raise ConfigError(None, f"tics_per_frame={spec.tics_per_frame}: at least {SETTLE_TICS} "
                         "so the camera settles after each teleport", key="tics_per_frame")
   map_name = _check_map(wad, map_name)
-  geom = load_map(wad, map_name)
+  geom = load_map(wad, map_name, open_doors=open_doors)
   fs = free_space(geom)
-  plan = plan_route(wad, map_name, seed=seed)
+  plan = plan_route(wad, map_name, seed=seed, open_doors=open_doors)
   if frames is not None:
     length_units = (int(frames) - 1) * map_run.spacing_m / METRES_PER_UNIT
   elif length_m is not None:
@@ -1086,6 +1173,7 @@ def make_route(out_dir, *, wad: str = "freedoom2", map_name: str = "MAP01",
   meta = {
       "renderer": {"name": "jtopo.data.vizdoom", "version": RENDERER_VERSION,
                    "wad": str(wad), "map": map_name, "seed": int(seed),
+                   "open_doors": bool(open_doors),
                    "size": list(size), "depth": bool(depth),
                    "loop_length_m": round(plan.length_units * METRES_PER_UNIT, 3),
                    "route_length_m": round(length_units * METRES_PER_UNIT, 3),
@@ -1111,7 +1199,7 @@ def make_route(out_dir, *, wad: str = "freedoom2", map_name: str = "MAP01",
         (("map_run", map_poses, map_run, mc), ("query_run", query_poses, query_run, qc))):
       stats = _render_run(writer, name, wad=wad, map_name=map_name, geom=geom, fs=fs,
                           poses_units=poses, spec=spec, cond=cond, size=size, depth=depth,
-                          seed=int(seed) * 2 + i, bar=bar)
+                          seed=int(seed) * 2 + i, bar=bar, open_doors=open_doors)
       writer.meta["runs"][name]["stats"] = stats
     writer.finish()
   finally:
@@ -1145,7 +1233,8 @@ def default_route(*, wad: str = DEFAULT_MAP[0], map_name: str = DEFAULT_MAP[1],
                   frames: int | None = None,
                   length_m: float | None = None, size=(128, 96), depth: bool = False,
                   seed: int = 0, query_conditions="both", map_conditions="clean",
-                  cache_dir=None, progress: bool = True) -> route_lib.Route:
+                  open_doors: bool = True, cache_dir=None,
+                  progress: bool = True) -> route_lib.Route:
   """The cached default route: rendered on first use, opened (quickly) afterwards.
 
   The folder is `<cache_dir>/<route_key(...)>`, the key a hash of every argument, so two
@@ -1156,7 +1245,7 @@ def default_route(*, wad: str = DEFAULT_MAP[0], map_name: str = DEFAULT_MAP[1],
   mc, qc = _resolve_conditions(map_conditions), _resolve_conditions(query_conditions)
   key = route_key(wad=str(wad), map_name=str(map_name).upper(), frames=frames,
                   length_m=length_m, size=size, depth=bool(depth), seed=int(seed),
-                  query_conditions=qc, map_conditions=mc)
+                  query_conditions=qc, map_conditions=mc, open_doors=bool(open_doors))
   cache = pathlib.Path(cache_dir) if cache_dir is not None else routes_cache_dir()
   final = cache / key
   if (final / route_lib.ROUTE_JSON).exists():
@@ -1169,7 +1258,7 @@ def default_route(*, wad: str = DEFAULT_MAP[0], map_name: str = DEFAULT_MAP[1],
   try:
     make_route(tmp / "route", wad=wad, map_name=map_name, frames=frames, length_m=length_m,
                size=size, depth=depth, seed=seed, query_conditions=qc, map_conditions=mc,
-               progress=progress)
+               open_doors=open_doors, progress=progress)
     try:
       os.rename(tmp / "route", final)
     except OSError:
@@ -1181,7 +1270,7 @@ def default_route(*, wad: str = DEFAULT_MAP[0], map_name: str = DEFAULT_MAP[1],
 
 
 def survey_map(wad: str = "freedoom2", map_name: str = "MAP01", *, frames: int = 48,
-               seed: int = 0) -> dict:
+               seed: int = 0, open_doors: bool = True) -> dict:
   """Measures what a map offers a route: loop length, open area and brightness.
 
   Renders `frames` clean frames spread evenly over the planned loop at 128x96.
@@ -1190,13 +1279,13 @@ def survey_map(wad: str = "freedoom2", map_name: str = "MAP01", *, frames: int =
     `{"wad", "map", "loop_length_m", "open_area_m2", "mean_brightness", "refused_fraction"}`;
     brightness is the mean 8-bit luma (0..255) of the frames.
   """
-  geom = load_map(wad, map_name)
+  geom = load_map(wad, map_name, open_doors=open_doors)
   fs = free_space(geom)
-  plan = plan_route(wad, map_name, seed=seed)
+  plan = plan_route(wad, map_name, seed=seed, open_doors=open_doors)
   s = np.linspace(0.0, plan.length_units, frames, endpoint=False)
   xy, yaw, _ = plan.at(s)
   luma, refused = [], 0
-  with DoomCamera(wad, map_name, size=(128, 96), seed=seed) as cam:
+  with DoomCamera(wad, map_name, size=(128, 96), seed=seed, open_doors=open_doors) as cam:
     for (x, y), th in zip(xy, yaw):
       target = (int(round(x)), int(round(y)), float(np.rad2deg(th)))
       cap = cam.capture(*target)
