@@ -32,6 +32,8 @@ def parse_args(argv=None) -> argparse.Namespace:
   p.add_argument("--conditions", default="both",
                  help=f"query-run conditions: {', '.join(vizdoom.CONDITIONS)}")
   p.add_argument("--map-conditions", default="clean", help="mapping-run conditions")
+  p.add_argument("--closed-doors", action="store_true",
+                 help="render the map as shipped (default: manual doors open for good)")
   p.add_argument("--overwrite", action="store_true", help="replace an existing route folder")
   p.add_argument("--no-progress", action="store_true")
   return p.parse_args(argv)
@@ -46,7 +48,8 @@ def main(argv=None) -> int:
         args.out, wad=args.wad, map_name=args.map_name, frames=args.frames,
         length_m=args.length_m, size=args.size, depth=args.depth, seed=args.seed,
         query_conditions=args.conditions, map_conditions=args.map_conditions,
-        overwrite=args.overwrite, progress=not args.no_progress)
+        open_doors=not args.closed_doors, overwrite=args.overwrite,
+        progress=not args.no_progress)
   except JtopoError as e:
     print(f"error: {e}", file=sys.stderr)
     return 2
