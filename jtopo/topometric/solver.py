@@ -40,7 +40,7 @@ import numpy as np
 import optax
 
 from jtopo import geometry
-from jtopo.errors import NumericalError
+from jtopo.errors import FusionInputError, NumericalError
 from jtopo.topometric import cost, inputs, matching
 from jtopo.topometric.cost import FusionParams, Window
 
@@ -385,6 +385,49 @@ def fuse_batch(increments, targets, has_match, origin, params: FusionParams,
       increments, targets, has_match, origin)
 
 
+def prepare_inputs(increments, node_poses, *, place_probs=None, detections=None, origin=None,
+                   params: FusionParams = FusionParams(), mode: str = "default"):
+  """Validates `fuse_offline`'s inputs and extracts the per-frame matches (numpy, no jit).
+
+  Returns:
+    `(increments [N - 1, 3] float64, matching.Matches of N frames, origin [3])`.
+
+  Raises:
+    FusionInputError: for any malformed input (never another exception for array inputs).
+  """
+  _check_mode(mode)
+  params.validate()
+  inc = inputs.check_increments(increments)
+  n = inc.shape[0] + 1
+  nodes = inputs.check_poses(node_poses, "node_poses")
+  if nodes.shape[0] == 0 and (place_probs is not None or detections is not None):
+    raise FusionInputError(None, "the map has no nodes", key="node_poses")
+  if origin is None:
+    origin = np.zeros(3)
+  else:
+    o = np.asarray(origin)
+    if o.shape != (3,):
+      raise FusionInputError(None, f"must have shape [3], got {o.shape}", key="origin")
+    origin = inputs.check_poses(o[None], "origin", "[3]")[0]
+  literal = mode == "paper"
+  if place_probs is not None and detections is not None:
+    raise FusionInputError(None, "pass place_probs or detections, not both", key="place_probs")
+  if place_probs is not None:
+    probs = inputs.check_probabilities(place_probs, n, nodes.shape[0])
+    m = matching.matches_from_probs(probs, nodes, params, literal)
+    m = jax.tree.map(np.asarray, m)
+  else:
+    if detections is None:
+      fi, ni, p = np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0)
+    else:
+      if not isinstance(detections, (tuple, list)) or len(detections) != 3:
+        raise FusionInputError(None, "must be (frame_index, node_index, probabilities)",
+                               key="detections")
+      fi, ni, p = inputs.check_detections(*detections, n, nodes.shape[0])
+    m = matching.matches_from_detections(fi, ni, p, nodes, n, params, literal)
+  return inc, m, origin
+
+
 def fuse_offline(increments, node_poses, *, place_probs=None, detections=None, origin=None,
                  params: FusionParams = FusionParams(), mode: str = "default") -> FusionResult:
   """Fuses a whole sequence's VO with place recognition: the entry point for any pipeline.
@@ -416,23 +459,8 @@ def fuse_offline(increments, node_poses, *, place_probs=None, detections=None, o
   >>> r.poses.shape, bool(r.accepted[5]), bool(0.0 < r.poses[5, 1] < 1.0)
   ((10, 3), True, True)
   """
-  _check_mode(mode)
-  params.validate()
-  inc = inputs.check_increments(increments)
-  n = inc.shape[0] + 1
-  nodes = inputs.check_poses(node_poses, "node_poses")
-  origin = np.zeros(3) if origin is None else inputs.check_poses(
-      np.reshape(np.asarray(origin), (1, -1)), "origin", "[3]")[0]
-  literal = mode == "paper"
-  if place_probs is not None and detections is not None:
-    raise ValueError("pass place_probs or detections, not both")
-  if place_probs is not None:
-    probs = inputs.check_probabilities(place_probs, n, nodes.shape[0])
-    m = matching.matches_from_probs(probs, nodes, params, literal)
-  else:
-    fi, ni, p = (np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0)) \
-        if detections is None else inputs.check_detections(*detections, n, nodes.shape[0])
-    m = matching.matches_from_detections(fi, ni, p, nodes, n, params, literal)
+  inc, m, origin = prepare_inputs(increments, node_poses, place_probs=place_probs,
+                                  detections=detections, origin=origin, params=params, mode=mode)
   out = fuse_matches(jnp.asarray(inc, jnp.float32), jnp.asarray(m.targets, jnp.float32),
                      jnp.asarray(m.has_match), jnp.asarray(origin, jnp.float32), params, mode)
   poses = np.asarray(out.poses, np.float64)
