@@ -73,16 +73,16 @@ DEPTH_MAX_LEVEL = 150  # the buffer is linear up to here; deeper levels are unre
 
 WADS = ("freedoom1", "freedoom2")
 
-# Mean 8-bit luma of clean 128x96 frames over each map's loop, measured with
+# Mean 8-bit luma of clean 128x96 frames over each map's loop (doors open), measured with
 # `python -m experiments.benchmarks.maps` (vizdoom 1.3.2). Bright maps suit feature-based
-# baselines; dark ones (the paper's night-time case) starve them.
-BRIGHT_MAPS = (("freedoom1", "E1M6"),  # 66.1, 269 m loop through many distinct rooms
-               ("freedoom2", "MAP04"),  # 70.5, 130 m loop around a pillared hall
-               ("freedoom1", "E1M5"),  # 75.9, 129 m
-               ("freedoom1", "E1M9"))  # 57.5, 188 m
-DARK_MAPS = (("freedoom2", "MAP02"),  # 23.8, 395 m
-             ("freedoom2", "MAP22"),  # 14.2, 121 m
+# baselines; dark ones (like the paper's night-time runs) starve them.
+BRIGHT_MAPS = (("freedoom1", "E1M6"),  # 65.7, 292 m loop through many distinct rooms
+               ("freedoom1", "E1M5"),  # 69.9, 731 m
+               ("freedoom1", "E1M9"),  # 54.7, 372 m
+               ("freedoom2", "MAP29"))  # 50.4, 223 m
+DARK_MAPS = (("freedoom2", "MAP02"),  # 23.9, 482 m
              ("freedoom2", "MAP18"),  # 16.5, 408 m
+             ("freedoom1", "E3M7"),  # 16.8, 247 m
              ("freedoom1", "E3M2"))  # 10.3, 164 m
 DEFAULT_MAP = BRIGHT_MAPS[0]  # what `default_route` renders when a config names no route
 
