@@ -191,3 +191,31 @@ def test_jitter_known_answers():
   np.testing.assert_allclose(flat, np.full_like(img, img.mean()), atol=1e-6)
   cast = pipeline.apply_jitter(img, dict(ident, gains=np.array([2.0, 1.0, 0.5])))
   np.testing.assert_allclose(cast, np.clip(img * [2.0, 1.0, 0.5], 0, 1), atol=1e-6)
+
+
+@pytest.mark.slow
+def test_end_to_end_on_a_vizdoom_route(tmp_path):
+  # The renderer's real output through key-frames, both TFDS builds and the pipelines.
+  vizdoom = pytest.importorskip("jtopo.data.vizdoom")
+  route = vizdoom.make_route(tmp_path / "route", frames=40, size=(64, 48), depth=True,
+                             progress=False)
+  ds = tb.build_datasets(route.root, tmp_path / "data")
+  tm = ds.topomap
+  if tm.num_nodes > 1:
+    assert np.min(np.linalg.norm(tm.node_poses[:, None, :2] - tm.node_poses[None, :, :2],
+                                 axis=-1)[~np.eye(tm.num_nodes, dtype=bool)]) >= 1.0
+  b = next(pipeline.make_iterator(pipeline.vo_dataset(
+      ds.vo["map_run"], batch_size=4, image_hw=(48, 64), seed=0, train=True, depth=True)))
+  poses = route.map_run.poses
+  for f, target in zip(b["frame"], b["target"]):
+    i = int(np.flatnonzero(route.map_run.frames == f)[0])
+    rel = poses[i] - poses[i - 1]
+    c, s = np.cos(poses[i - 1, 2]), np.sin(poses[i - 1, 2])
+    want = [c * rel[0] + s * rel[1], -s * rel[0] + c * rel[1], np.sin(rel[2]), np.cos(rel[2])]
+    np.testing.assert_allclose(target, want, atol=1e-5)
+  assert b["depth_cur"].max() > 0
+  n = len(route.query_run)
+  seen = [f for b in pipeline.make_iterator(pipeline.place_eval_dataset(
+      ds.places["query_run"], batch_size=8, image_hw=(48, 64)))
+          for f, v in zip(b["frame"], b["valid"]) if v]
+  assert seen == list(route.query_run.frames) and len(seen) == n
