@@ -398,8 +398,9 @@ def build_datasets(route_dir, data_dir, *, kinds=("vo", "places"), keyframe_kwar
     route_dir: the route folder.
     data_dir: the TFDS data_dir (created if absent).
     kinds: which datasets: `"vo"`, `"places"`.
-    keyframe_kwargs: arguments of `keyframes.select_keyframes` (the places dataset uses the
-      route's `topomap.json`, selected anew when missing, stale or made with other arguments).
+    keyframe_kwargs: arguments of `keyframes.select_keyframes`. The places dataset uses the
+      route's `topomap.json`, selected anew when it is missing, stale, or was made with values
+      other than those given here (None: any valid map of this route is kept).
     rebuild: build even when an intact build of the unchanged route exists.
     progress: show TFDS's progress bars.
     shuffle_buffer_bytes: TFDS writer memory (see the module docstring).
