@@ -225,3 +225,10 @@ def test_open_doors_wad(tmp_path):
   a0 = (vizdoom.free_space(shipped).clearance >= 40).sum()
   a1 = (vizdoom.free_space(opened).clearance >= 40).sum()
   assert a1 > a0
+
+
+def test_bright_and_dark_maps():
+  bright = vizdoom.survey_map(*vizdoom.BRIGHT_MAPS[0], frames=8)
+  dark = vizdoom.survey_map(*vizdoom.DARK_MAPS[-1], frames=8)
+  assert bright["mean_brightness"] > 45 > 20 > dark["mean_brightness"]
+  assert bright["refused_fraction"] == 0 and bright["loop_length_m"] > 100
