@@ -77,11 +77,11 @@ def fuse_files(odometry, nodes, detections, out, mode: str = "default",
                params: topometric.FusionParams = _DEFAULTS) -> topometric.FusionResult:
   """Reads the three files, fuses, writes `out`; returns the `FusionResult`."""
   vo = poses.read_route_csv(odometry)
+  if len(vo) < 2:
+    raise FusionInputError(odometry, "needs at least 2 poses to fuse")
   node_map = topometric.read_nodes_csv(nodes)
   det = topometric.read_detections_csv(detections)
   frame_index, node_index, probs = topometric.inputs.resolve_detections(det, vo.frames, node_map)
-  if len(vo) < 2:
-    raise FusionInputError(odometry, "needs at least 2 poses to fuse")
   increments = np.asarray(geometry.increments(vo.poses), np.float64)
   result = topometric.fuse_offline(increments, node_map.poses,
                                    detections=(frame_index, node_index, probs),

@@ -101,6 +101,8 @@ def _int(path, lineno, name, text):
     raise FusionInputError(path, f"{name}: {text!r} is not an integer", line=lineno) from None
   if not math.isfinite(v) or v != int(v):
     raise FusionInputError(path, f"{name}: {text!r} is not an integer", line=lineno)
+  if abs(v) >= 2**53:
+    raise FusionInputError(path, f"{name}: {text!r} is out of range", line=lineno)
   return int(v)
 
 
