@@ -56,10 +56,12 @@ class SolverState:
     window: the current `cost.Window`.
     z: `[t_w, 3]` whitened increment corrections (the warm start of the next solve).
     since_accept_m: VO metres travelled since the last accepted match (widens the gate).
+    poses: `[t_w, 3]` the window's poses for `z` (`window_poses(window, z, params)`).
   """
   window: Window
   z: Array
   since_accept_m: Array
+  poses: Array
 
 
 @flax.struct.dataclass
@@ -126,18 +128,20 @@ def _smoother_gain(params: FusionParams) -> float:
   return float(np.linalg.norm((np.eye(params.window + 1) - H) @ C, 2) ** 2)
 
 
-def curvature_bound(window: Window, z, params: FusionParams):
+def curvature_bound(window: Window, z, params: FusionParams, poses=None):
   """An upper bound L of the Hessian of C(z) (Gauss-Newton part); C's lower bound is 2 (O).
 
   A match of weight a at window pose k pulls k + 1 increments: its Hessian has norm
   2 a (sigma_tr^2 (k + 1) + sigma_theta^2 sum_j ||p_k - p_{j-1}||^2) for the translation and
   2 b sigma_theta^2 (k + 1) for the yaw (b its yaw weight); S adds at most
   2 lambda ||(I - H) C||^2 (sigma_tr^2 + sigma_theta^2 D^2), D the window's extent.
+  `poses` may pass `window_poses(window, z, params)` when the caller has them.
   """
   W = params.window
   var_tr = 1.0 / params.odo_weight_tr
   var_theta = 1.0 / params.odo_weight_theta
-  poses = window_poses(window, z, params)
+  if poses is None:
+    poses = window_poses(window, z, params)
   dtype = poses.dtype
   a, b = cost.decay_weights(window.weights, params.lambda_tr, params.lambda_theta)
   # sum_{j <= k} ||p_k - p_{j-1}||^2 by prefix sums (O(t_w), no [t_w, t_w] array), positions
@@ -157,18 +161,19 @@ def curvature_bound(window: Window, z, params: FusionParams):
   return 2.0 + l_match + l_smooth
 
 
-def solve_window(window: Window, z0, params: FusionParams, H):
+def solve_window(window: Window, z0, params: FusionParams, H, poses0=None):
   """`params.iterations` steps of optax on C(z) from the warm start `z0` `[t_w, 3]`.
 
   `params.method` "sgd" (default): `optax.sgd` with heavy-ball momentum, the rate and momentum
   being the optimal ones for a quadratic with curvature in [2, L], L from `curvature_bound`:
   `lr = 4 / (sqrt(L) + sqrt(2))^2`, `momentum = ((sqrt(L) - sqrt(2)) / (sqrt(L) + sqrt(2)))^2`.
   "lbfgs": `optax.lbfgs` with a zoom line search (fewer iterations, each several times dearer).
+  `poses0` may pass the warm start's poses (saves recomputing them for the bound).
   """
   match_weights = cost.decay_weights(window.weights, params.lambda_tr, params.lambda_theta)
   fun = lambda z: objective(z, window, params, H, match_weights)
   if params.method == "sgd":
-    root_l = jnp.sqrt(curvature_bound(window, z0, params))
+    root_l = jnp.sqrt(curvature_bound(window, z0, params, poses0))
     root_mu = jnp.sqrt(2.0)
     lr = params.learning_rate * 4.0 / (root_l + root_mu) ** 2
     momentum = ((root_l - root_mu) / (root_l + root_mu)) ** 2
@@ -202,7 +207,7 @@ def init_state(origin, params: FusionParams) -> SolverState:
     origin = origin.astype(jnp.float32)
   window = Window.empty(origin, params.window)
   return SolverState(window, jnp.zeros((params.window, 3), origin.dtype),
-                     jnp.zeros((), origin.dtype))
+                     jnp.zeros((), origin.dtype), jnp.tile(origin[None], (params.window, 1)))
 
 
 def gate(predicted, targets, has_match, since_accept_m, step_m, params: FusionParams):
@@ -246,7 +251,7 @@ def block_update(state: SolverState, increments, targets, has_match, params: Fus
   """
   s = params.stride
   w = state.window
-  poses = window_poses(w, state.z, params)
+  poses = state.poses
   finalized = poses[:s]
   anchor = poses[s - 1]
   predicted = cost.chain(poses[-1], increments)
@@ -257,16 +262,19 @@ def block_update(state: SolverState, increments, targets, has_match, params: Fus
   window = Window(anchor, shift(w.increments, increments), shift(w.targets, targets),
                   shift(w.weights, accepted), shift(w.valid, jnp.ones((s,), dtype)))
   z0 = shift(state.z, jnp.zeros((s, 3), dtype))
-  z = solve_window(window, z0, params, H)
-  solved_last = window_poses(window, z, params)[-1]
-  filtered = predicted.at[-1].set(solved_last)
-  return SolverState(window, z, since), {"finalized": finalized, "filtered": filtered,
-                                         "accepted": accepted}
+  # The shifted window's poses before solving: the kept poses and the VO predictions.
+  poses0 = jnp.concatenate([poses[s:], predicted], axis=0)
+  z = solve_window(window, z0, params, H, poses0)
+  solved = window_poses(window, z, params)
+  filtered = predicted.at[-1].set(solved[-1])
+  return SolverState(window, z, since, solved), {"finalized": finalized, "filtered": filtered,
+                                                 "accepted": accepted}
 
 
 def window_trajectory(state: SolverState, params: FusionParams):
   """The poses `[t_w, 3]` currently in the window (virtual slots included)."""
-  return window_poses(state.window, state.z, params)
+  del params
+  return state.poses
 
 
 def init_paper_state(origin, params: FusionParams) -> PaperState:
