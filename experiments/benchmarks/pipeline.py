@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import pathlib
 import platform
 import resource
@@ -22,6 +23,7 @@ import tempfile
 import time
 
 import numpy as np
+import psutil
 
 from jtopo.data import pipeline
 from jtopo.data import tfds_builders
@@ -51,6 +53,20 @@ def peak_rss_mb() -> float:
   return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
+def cpu_seconds() -> float:
+  """CPU time of this process and its live children (the worker processes)."""
+  me = psutil.Process()
+  procs = [me] + me.children(recursive=True)
+  total = 0.0
+  for proc in procs:
+    try:
+      t = proc.cpu_times()
+      total += t.user + t.system
+    except psutil.NoSuchProcess:
+      pass
+  return total
+
+
 def time_pipeline(ds, batch_size: int, batches: int, workers: int, warmup: int) -> dict:
   it = pipeline.make_iterator(ds, worker_count=workers)
   t0 = time.perf_counter()
@@ -58,7 +74,7 @@ def time_pipeline(ds, batch_size: int, batches: int, workers: int, warmup: int) 
   first_s = time.perf_counter() - t0
   for _ in range(warmup):  # workers fill their buffers: time the steady state only
     next(it)
-  t0 = time.perf_counter()
+  t0, c0 = time.perf_counter(), cpu_seconds()
   n = 0
   for _ in range(batches):
     try:
@@ -66,11 +82,15 @@ def time_pipeline(ds, batch_size: int, batches: int, workers: int, warmup: int) 
     except StopIteration:
       break
     n += 1
-  dt = time.perf_counter() - t0
+  dt, cpu = time.perf_counter() - t0, cpu_seconds() - c0
   if workers:
     it.close()
+  # On a shared machine wall-clock rates depend on the load; examples per CPU-second do not
+  # (much), and say what a free core would deliver. Prefetching workers may run ahead of
+  # the timed window, so with workers the CPU figure is approximate.
   return {"first_batch_s": first_s, "batches": n,
-          "examples_per_s": n * batch_size / dt if dt > 0 else float("nan")}
+          "examples_per_s": n * batch_size / dt if dt > 0 else float("nan"),
+          "examples_per_cpu_s": n * batch_size / cpu if cpu > 0 else float("nan")}
 
 
 def main(argv=None) -> int:
@@ -124,17 +144,21 @@ def main(argv=None) -> int:
   print(f"route: {made}, {len(route.map_run)} + {len(route.query_run)} frames at "
         f"{frame_w}x{frame_h} (made in {make_s:.1f} s); TFDS build {build_s:.1f} s for "
         f"{n_examples} examples; batches {args.batch_size}x{hw[0]}x{hw[1]}")
-  print(f"{'pipeline':<14} {'workers':>7} {'first batch s':>13} {'examples/s':>11}")
+  print(f"{'pipeline':<14} {'workers':>7} {'first batch s':>13} {'examples/s':>11} "
+        f"{'examples/CPU-s':>14}")
   for r in rows:
     print(f"{r['pipeline']:<14} {r['workers']:>7} {r['first_batch_s']:>13.2f} "
-          f"{r['examples_per_s']:>11.1f}")
+          f"{r['examples_per_s']:>11.1f} {r['examples_per_cpu_s']:>14.1f}")
+  load = os.getloadavg()
+  print(f"load average during the run: {load[0]:.1f} on {os.cpu_count()} CPUs")
   print(f"peak RSS of this process: {peak_rss_mb():.0f} MB")
   if args.json:
     out = {"route": {"made": made, "frames": [len(t) for t in route.traversals.values()],
                      "size": [frame_w, frame_h]},
            "image_hw": list(hw), "batch_size": args.batch_size, "build_s": build_s,
            "examples_built": n_examples, "results": rows, "peak_rss_mb": peak_rss_mb(),
-           "machine": platform.platform(), "cpus": __import__("os").cpu_count()}
+           "machine": platform.platform(), "cpus": os.cpu_count(),
+           "load_average_1min": os.getloadavg()[0]}
     pathlib.Path(args.json).write_text(json.dumps(out, indent=2) + "\n")
   return 0
 
