@@ -18,7 +18,8 @@ from jtopo.topometric.cost import FusionParams, Window, cost_terms, topometric_c
 from jtopo.topometric.inputs import Detections, Nodes, read_detections_csv, read_nodes_csv
 from jtopo.topometric.loess import loess_smooth, smoother_matrix
 from jtopo.topometric.matching import Matches, matches_from_detections, matches_from_probs
-from jtopo.topometric.solver import FusionResult, fuse_batch, fuse_matches, fuse_offline
+from jtopo.topometric.solver import (FusionResult, fuse_batch, fuse_matches, fuse_offline,
+                                     prepare_inputs)
 from jtopo.topometric.streaming import StreamingLocalizer
 
 __all__ = [
@@ -27,6 +28,6 @@ __all__ = [
     "Detections", "Nodes", "read_detections_csv", "read_nodes_csv",
     "loess_smooth", "smoother_matrix",
     "Matches", "matches_from_detections", "matches_from_probs",
-    "FusionResult", "fuse_batch", "fuse_matches", "fuse_offline",
+    "FusionResult", "fuse_batch", "fuse_matches", "fuse_offline", "prepare_inputs",
     "StreamingLocalizer",
 ]

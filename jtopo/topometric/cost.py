@@ -70,7 +70,8 @@ class FusionParams:
   Solver (static):
     stride: frames the window slides between two solves (1 = every frame; must divide window).
     iterations: fixed gradient-descent budget per solve.
-    method: "sgd" (heavy-ball gradient descent) or "lbfgs" (static), see `solver`.
+    method: "sgd" (heavy-ball gradient descent, default) or "lbfgs" (static), see `solver`.
+    memory_size, linesearch_steps: of `optax.lbfgs` and its zoom line search (static).
     learning_rate: a factor on the sgd rate the solver derives from the window's curvature.
   """
   delta: float = 0.5
