@@ -207,6 +207,15 @@ def run_topometric(config: ml_collections.ConfigDict, workdir, say=print) -> dic
       "networks": {k: os.fspath(d) for k, d in net_dirs.items()},
       "figures": figs, "wall_time_s": time.time() - t0,
   }
+  # Headline numbers (VONet + LocNet) at the top level, for sweep tables.
+  head = rows[0]
+  results.update(
+      t_err_percent_metric=head["metric"]["t_err_percent"],
+      r_err_deg_per_m_metric=head["metric"]["r_err_deg_per_m"],
+      t_err_percent_topometric=head["topometric"]["t_err_percent"],
+      r_err_deg_per_m_topometric=head["topometric"]["r_err_deg_per_m"],
+      t_err_percent_paper_mode=head["paper_mode"]["t_err_percent"],
+      improvement_t=head["improvement_t"], accepted_matches=head["accepted_matches"])
   tmp = workdir / ".tmp-results.json"
   tmp.write_text(json.dumps(results, indent=2, sort_keys=True, default=float) + "\n")
   os.replace(tmp, workdir / "results.json")

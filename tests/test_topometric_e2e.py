@@ -59,6 +59,20 @@ def test_changing_fusion_settings_reuses_the_networks(finished_run):
   assert a["table5"][0]["metric"] == b["table5"][0]["metric"]
 
 
+def test_fusion_sweep_without_retraining(finished_run):
+  root, _ = finished_run
+  proc = subprocess.run(
+      [sys.executable, "-m", "experiments.sweep", "--config", CONFIG, "--sweep",
+       "fusion.lambda_smooth=0.01,1.0", f"--config.networks_dir={root / 'networks'}",
+       "--workdir", str(root / "sweep")], cwd=REPO, capture_output=True, text=True, timeout=900)
+  assert proc.returncode == 0, proc.stderr[-3000:]
+  assert "training" not in proc.stdout and proc.stdout.count("reusing") == 8
+  out = json.loads((root / "sweep" / "sweep.json").read_text())
+  assert [r["overrides"]["fusion.lambda_smooth"] for r in out["runs"]] == ["0.01", "1.0"]
+  assert all("t_err_percent_topometric" in r["results"] for r in out["runs"])
+  assert "t_err_percent_topometric" in proc.stdout  # the comparison table
+
+
 def test_bad_fusion_setting_is_a_clear_error(finished_run):
   root, _ = finished_run
   proc = _run(root / "bad", "--config.fusion.stride=5", check=False)
