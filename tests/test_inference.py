@@ -1,0 +1,120 @@
+"""The inference API: a loaded workdir gives pure functions a user's own jit/vmap/grad can call."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+from flax import nnx
+
+from jtopo import checkpoints, inference, models, pure
+from jtopo.train import steps
+
+TINY_VONET = dict(stem_features=(4, 8), block_layers=(1, 1, 1), fusion_layers=1, growth_rate=4,
+                  spp_levels=(1, 2), hidden=16, head_hidden=8)
+TINY_LOCNET = dict(block_layers=(1, 1, 1, 1), growth_rate=4, init_features=8, hidden=16,
+                   num_places=5)
+
+
+def _save_workdir(tmp_path, name, kwargs, task, batch):
+  """Trains two steps (so BatchNorm statistics move) and checkpoints like the loop does."""
+  net = models.build_model(name, rngs=nnx.Rngs(0), **kwargs)
+  model_def, params, model_state = pure.split_model(net, task)
+  loss = steps.make_loss_fn(task, "eq1" if task == "vo" else "xent")
+  trainer = steps.Trainer(model_def, optax.adam(1e-2), loss)
+  state = trainer.init_state(params, model_state)
+  for _ in range(2):
+    state, _ = trainer.train_step(state, trainer.shard_batch(batch))
+  meta = checkpoints.checkpoint_meta(name, kwargs, task, params, extra={"inputs": "image",
+                                                                       "image_hw": [24, 32]})
+  ck = checkpoints.Checkpoints(tmp_path / "checkpoints", meta=meta)
+  ck.save(2, state)
+  ck.close()
+  expected = jax.device_get({"params": state.params, "model_state": state.model_state})
+  return tmp_path, expected, model_def
+
+
+@pytest.fixture(scope="module")
+def vo_workdir(tmp_path_factory):
+  rng = np.random.default_rng(0)
+  batch = {"img_prev": rng.random((2, 24, 32, 3), np.float32),
+           "img_cur": rng.random((2, 24, 32, 3), np.float32),
+           "target": rng.normal(size=(2, 4)).astype(np.float32)}
+  return _save_workdir(tmp_path_factory.mktemp("vo"), "vonet", TINY_VONET, "vo", batch)
+
+
+@pytest.fixture(scope="module")
+def place_workdir(tmp_path_factory):
+  rng = np.random.default_rng(1)
+  batch = {"image": rng.random((4, 32, 32, 3), np.float32),
+           "label": np.array([0, 1, 2, 3], np.int32)}
+  return _save_workdir(tmp_path_factory.mktemp("loc"), "locnet121", TINY_LOCNET, "place", batch)
+
+
+def _images(n, b=3, hw=(24, 32), seed=2):
+  rng = np.random.default_rng(seed)
+  return jnp.asarray(rng.random((n, b, *hw, 3), np.float32))
+
+
+def test_predict_vo_inside_a_users_jit_and_vmap(vo_workdir):
+  workdir, expected, _ = vo_workdir
+  net = inference.load(workdir)
+  assert net.task == "vo" and net.step == 2 and net.image_hw == (24, 32)
+  for a, b in zip(jax.tree.leaves(net.state), jax.tree.leaves(expected)):
+    np.testing.assert_array_equal(a, b)
+  predict_vo = net.predict_vo
+
+  @jax.jit
+  def users_odometry(state, prev, cur):
+    # A user's own function: the net's output, decoded, plus something of their own.
+    out = predict_vo(state, prev, cur)
+    return out, inference.relative_pose(out)
+
+  prev, cur = _images(2, seed=2), _images(2, seed=3)
+  out, rel = users_odometry(net.state, prev[0], cur[0])
+  assert out.shape == (3, 4) and rel.shape == (3, 3)
+  # The same as the NNX module itself in eval mode, built from the saved variables.
+  module = pure.merge(net.model_def, net.state["params"], net.state["model_state"], train=False)
+  np.testing.assert_allclose(out, module(prev[0], cur[0]), rtol=1e-5, atol=1e-6)
+  # vmap over a leading axis of image batches, state shared.
+  batched = jax.jit(jax.vmap(predict_vo, in_axes=(None, 0, 0)))(net.state, prev, cur)
+  assert batched.shape == (2, 3, 4)
+  np.testing.assert_allclose(batched[0], out, rtol=1e-5, atol=1e-6)
+  # Eval mode is deterministic (no dropout): the same input twice gives the same output.
+  np.testing.assert_array_equal(users_odometry(net.state, prev[0], cur[0])[0], out)
+
+
+def test_predict_vo_is_differentiable_wrt_images(vo_workdir):
+  predict_vo, state = inference.load_vo(vo_workdir[0])
+  prev, cur = _images(1, seed=2), _images(1, seed=3)
+  g = jax.jit(jax.grad(lambda x: jnp.sum(predict_vo(state, x, cur[0])[:, 0])))(prev[0])
+  assert g.shape == prev[0].shape and np.all(np.isfinite(g)) and np.any(g != 0)
+
+
+def test_predict_places_inside_a_users_jit_and_vmap(place_workdir):
+  workdir, _, _ = place_workdir
+  predict_places, state = inference.load_places(workdir)
+  imgs = _images(2, b=4, hw=(32, 32))
+
+  @jax.jit
+  def users_top_place(state, img):
+    p = predict_places(state, img)
+    return p, jnp.argmax(p, axis=-1)
+
+  p, top = users_top_place(state, imgs[0])
+  assert p.shape == (4, 5) and top.shape == (4,)
+  np.testing.assert_allclose(jnp.sum(p, axis=-1), 1.0, rtol=1e-5)
+  pv = jax.vmap(predict_places, in_axes=(None, 0))(state, imgs)
+  assert pv.shape == (2, 4, 5)
+  np.testing.assert_allclose(pv[0], p, rtol=1e-5, atol=1e-6)
+
+
+def test_wrong_task_and_missing_workdir(vo_workdir, tmp_path):
+  net = inference.load(vo_workdir[0])
+  with pytest.raises(ValueError, match="not a place classifier"):
+    net.predict_places
+  from jtopo.errors import CheckpointError
+  with pytest.raises(CheckpointError, match="not a trained workdir"):
+    inference.load(tmp_path / "nothing")
