@@ -101,10 +101,15 @@ def _read_checked(path: pathlib.Path, hw: tuple[int, int], depth: bool) -> bytes
     data = path.read_bytes()
   except FileNotFoundError:
     raise ImageError(path, "missing frame: file not found") from None
-  flag = cv2.IMREAD_UNCHANGED if depth else cv2.IMREAD_COLOR
-  img = cv2.imdecode(np.frombuffer(data, np.uint8), flag)
+  # IMREAD_UNCHANGED for RGB too: IMREAD_COLOR would silently squeeze a 16-bit frame to 8 bits,
+  # which `Route.open(validate_images=True)` refuses; the build must refuse it as well.
+  img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
   if img is None:
     raise ImageError(path, "cannot decode the image (corrupt or truncated file?)")
+  channels = 1 if img.ndim == 2 else img.shape[2]
+  if not depth and (img.dtype != np.uint8 or channels not in (1, 3, 4)):
+    raise ImageError(path, f"expected an 8-bit grey, RGB or RGBA frame, got {img.dtype} with "
+                     f"{channels} channel(s)")
   if img.shape[:2] != tuple(hw):
     raise ImageError(path, f"frame is {img.shape[1]}x{img.shape[0]} (WxH), expected "
                      f"{hw[1]}x{hw[0]} like the rest of the route")
