@@ -164,6 +164,16 @@ def test_buffered_dense_block_equals_concatenation(bn_size):
   for a, b in zip(jax.tree.leaves(gf), jax.tree.leaves(gp)):
     scale = float(np.max(np.abs(b))) + 1e-6  # float32 sums in another order
     np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6 * scale)
+  # The shared batch statistics update every layer's running averages as its own would.
+  stats_f = jax.tree.leaves(nnx.state(fast, nnx.BatchStat))
+  stats_p = jax.tree.leaves(nnx.state(plain, nnx.BatchStat))
+  assert len(stats_f) == len(stats_p) == (12 if bn_size else 6)
+  for a, b in zip(stats_f, stats_p):
+    np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+  assert not np.allclose(stats_f[0], 0.0)  # they did move (training mode)
+  # Eval mode: running averages, no statistics of the batch.
+  fast.eval(), plain.eval()
+  np.testing.assert_allclose(fast(x), plain(x), rtol=1e-5, atol=1e-5)
 
 
 def test_conv1x1_is_a_1x1_convolution():
