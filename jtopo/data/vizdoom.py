@@ -44,6 +44,7 @@ import pathlib
 import shutil
 import struct
 import tempfile
+import threading
 from typing import Sequence
 
 import cv2
@@ -845,6 +846,9 @@ class Capture:
   monsters_visible: int | None
 
 
+_ENGINE_LOCK = threading.Lock()
+
+
 class DoomCamera:
   """A ViZDoom game used as a camera that is teleported from pose to pose.
 
@@ -899,7 +903,8 @@ class DoomCamera:
     # floor instead of landing on its head.
     g.add_game_args("+sv_cheats 1 +compat_nopassover 1" + ("" if monsters else " -nomonsters"))
     g.set_seed(int(seed) % (2 ** 31))
-    g.init()
+    with _ENGINE_LOCK:  # two engines starting at once in one process deadlock
+      g.init()
     if monsters:
       g.send_game_command("god")  # monsters shoot at the camera; it must not die or flinch
     self.game = g
@@ -916,7 +921,8 @@ class DoomCamera:
     self._angle = float(g.get_state().game_variables[3])
 
   def close(self):
-    self.game.close()
+    with _ENGINE_LOCK:
+      self.game.close()
 
   def __enter__(self):
     return self
@@ -1045,13 +1051,12 @@ def _resolve_conditions(c) -> Conditions:
   return CONDITIONS[c]
 
 
-def _render_run(writer: route_lib.RouteWriter, name: str, *, wad: str, map_name: str,
+def _render_run(t: route_lib.TraversalWriter, *, wad: str, map_name: str,
                 geom: MapGeometry, fs: FreeSpace, poses_units: np.ndarray, spec: RunSpec,
                 cond: Conditions, size, depth: bool, seed: int, bar,
-                open_doors: bool) -> dict:
-  """Renders one traversal; returns its statistics for route.json."""
+                open_doors: bool, stop: threading.Event) -> dict:
+  """Renders one traversal into `t` (own engine, own RNG); returns its route.json stats."""
   rng = np.random.default_rng([seed, 7])
-  t = writer.traversal(name, depth=depth)
   # One writer thread: PNG encoding and file writes overlap with the engine's rendering.
   pool = concurrent.futures.ThreadPoolExecutor(max_workers=1)
   pending: list[concurrent.futures.Future] = []
@@ -1064,6 +1069,8 @@ def _render_run(writer: route_lib.RouteWriter, name: str, *, wad: str, map_name:
     with DoomCamera(wad, map_name, size=size, depth=need_depth, monsters=cond.monsters,
                     seed=seed, open_doors=open_doors) as cam:
       for k, (x, y, yaw) in enumerate(poses_units):
+        if stop.is_set():  # the other run failed or the user interrupted: give up quietly
+          return stats
         target = (int(round(x)), int(round(y)), float(np.rad2deg(yaw)))
         floors = floors_under(geom, fs, *target[:2])
         # The first try waits the run's frame interval. A camera still rising after a step
@@ -1195,12 +1202,22 @@ def make_route(out_dir, *, wad: str = "freedoom2", map_name: str = "MAP01",
         out_dir, name=f"vizdoom-{wad}-{map_name}-s{seed}", source=f"vizdoom:{wad}/{map_name}",
         metres_per_unit=METRES_PER_UNIT, intrinsics=doom_intrinsics(*size),
         overwrite=overwrite, meta=meta)
-    for i, (name, poses, spec, cond) in enumerate(
-        (("map_run", map_poses, map_run, mc), ("query_run", query_poses, query_run, qc))):
-      stats = _render_run(writer, name, wad=wad, map_name=map_name, geom=geom, fs=fs,
-                          poses_units=poses, spec=spec, cond=cond, size=size, depth=depth,
-                          seed=int(seed) * 2 + i, bar=bar, open_doors=open_doors)
-      writer.meta["runs"][name]["stats"] = stats
+    runs = (("map_run", map_poses, map_run, mc), ("query_run", query_poses, query_run, qc))
+    # The two runs are independent (own engine, own seeds): rendered side by side, one engine
+    # process each, so both CPU cores work. The output does not depend on the interleaving.
+    tws = [writer.traversal(name, depth=depth) for name, *_ in runs]
+    stop = threading.Event()
+    with concurrent.futures.ThreadPoolExecutor(max_workers=2) as ex:
+      futures = [ex.submit(_render_run, tw, wad=wad, map_name=map_name, geom=geom, fs=fs,
+                           poses_units=poses, spec=spec, cond=cond, size=size, depth=depth,
+                           seed=int(seed) * 2 + i, bar=bar, open_doors=open_doors, stop=stop)
+                 for i, (tw, (name, poses, spec, cond)) in enumerate(zip(tws, runs))]
+      try:
+        for (name, *_), f in zip(runs, futures):
+          writer.meta["runs"][name]["stats"] = f.result()
+      except BaseException:
+        stop.set()
+        raise
     writer.finish()
   finally:
     if bar is not None:
