@@ -222,7 +222,12 @@ class Checkpoints:
     step = self.latest_step() if step is None else step
     if step is None:
       raise CheckpointError(self.directory, "no checkpoint to restore")
-    abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype),
+    # Replicated over this program's devices: without a target sharding Orbax would use the
+    # saving run's topology, and a checkpoint written by a 2-process run would not load here.
+    replicated = jax.sharding.NamedSharding(
+        jax.sharding.Mesh(np.asarray(jax.devices()), ("replica",)), jax.sharding.PartitionSpec())
+    abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype,
+                                                           sharding=replicated),
                             {"params": params_like, "model_state": model_state_like})
     try:
       out = self.manager.restore(step, args=ocp.args.Composite(
