@@ -18,6 +18,7 @@ import os
 import pathlib
 import platform
 import resource
+import shutil
 import sys
 import tempfile
 import time
@@ -152,6 +153,7 @@ def main(argv=None) -> int:
   load = os.getloadavg()
   print(f"load average during the run: {load[0]:.1f} on {os.cpu_count()} CPUs")
   print(f"peak RSS of this process: {peak_rss_mb():.0f} MB")
+  shutil.rmtree(tmp, ignore_errors=True)  # the made route and build (a given one is kept)
   if args.json:
     out = {"route": {"made": made, "frames": [len(t) for t in route.traversals.values()],
                      "size": [frame_w, frame_h]},
