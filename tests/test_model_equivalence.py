@@ -1,0 +1,86 @@
+"""The CPU-optimised model code computes what the plain textbook code computes (issue 6).
+
+Speed work may change how a network is computed (a preallocated dense-block buffer instead of
+repeated concatenation, 1x1 convolutions as matrix products), never what: on tiny networks in
+training mode (BatchNorm batch statistics, dropout on) the optimised and the plain forms must
+give the same outputs, the same new BatchNorm statistics and the same gradients.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import nnx
+
+from jtopo import models, pure
+from jtopo.models import layers as L
+
+TINY = {
+    "vonet": dict(block_layers=(2, 1, 2), fusion_layers=2, growth_rate=4, stem_features=(8, 8),
+                  hidden=16, head_hidden=8, spp_levels=(1, 2), dropout=0.2),
+    "locnet121": dict(num_places=5, block_layers=(2, 1, 2, 1), growth_rate=4, init_features=8,
+                      hidden=16, dense_dropout=0.1),
+}
+
+
+def _inputs(name, b=2, hw=(64, 96)):
+  # Not smaller: at 32x48 the deepest maps are 2x3 (VONet /16) or 1x1 (LocNet /32), BatchNorm
+  # divides by a near-zero batch variance and float32 rounding alone changes the gradients by
+  # tens of percent (even between jit and no-jit of one implementation).
+  rng = np.random.default_rng(0)
+  img = lambda: jnp.asarray(rng.uniform(0, 1, (b, *hw, 3)), jnp.float32)
+  return (img(), img()) if name == "vonet" else (img(),)
+
+
+def _split(name, impl):
+  net = models.build_model(name, impl=impl, seed=3, **TINY[name])
+  return pure.split_model(net, models.MODEL_KINDS[name])
+
+
+@pytest.mark.parametrize("name", ["vonet", "locnet121"])
+def test_buffer_and_concat_dense_blocks_agree_on_outputs_and_gradients(name):
+  fast_def, params, model_state = _split(name, "buffer")
+  plain_def, plain_params, _ = _split(name, "concat")
+  # Same seed, same module tree: the parameters are the same arrays.
+  jax.tree.map(np.testing.assert_array_equal, params, plain_params)
+  inputs = _inputs(name)
+
+  def loss(p, model_def):
+    out, new_state = pure.apply_model(model_def, p, model_state, inputs, train=True, step=5)
+    return jnp.sum(jnp.sin(out)), (out, new_state)
+
+  results = {}
+  for key, model_def in (("fast", fast_def), ("plain", plain_def)):
+    fn = jax.jit(jax.value_and_grad(lambda p, d=model_def: loss(p, d), has_aux=True))
+    results[key] = fn(params)
+  (l_fast, (out_fast, st_fast)), g_fast = results["fast"]
+  (l_plain, (out_plain, st_plain)), g_plain = results["plain"]
+  np.testing.assert_allclose(out_fast, out_plain, rtol=1e-5, atol=1e-5)
+  np.testing.assert_allclose(l_fast, l_plain, rtol=1e-5, atol=1e-5)
+  def close(a, b):  # float32 sums in another order: tolerance relative to the leaf's scale
+    np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5 * (float(np.max(np.abs(b))) + 1))
+
+  jax.tree.map(close, st_fast, st_plain)
+  jax.tree.map(close, g_fast, g_plain)
+  # The gradients are not all zero (the test could not fail otherwise).
+  assert max(float(jnp.max(jnp.abs(g))) for g in jax.tree.leaves(g_fast)) > 1e-3
+
+
+def test_conv1x1_matmul_equals_lax_convolution_with_gradients():
+  graphdef, state = nnx.split(L.Conv1x1(6, 5, rngs=nnx.Rngs(0)))
+  x = jnp.asarray(np.random.default_rng(1).normal(size=(2, 7, 9, 6)), jnp.float32)
+
+  def fast(x, state):
+    return nnx.merge(graphdef, state)(x)
+
+  def ref(x, state):  # the same kernel [1, 1, C_in, C_out] as a 1x1 convolution
+    return jax.lax.conv_general_dilated(x, state["kernel"][...], (1, 1), "VALID",
+                                        dimension_numbers=("NHWC", "HWIO", "NHWC"))
+
+  np.testing.assert_allclose(fast(x, state), ref(x, state), rtol=1e-5, atol=1e-5)
+  grads = [jax.grad(lambda x, s, f=f: jnp.sum(jnp.tanh(f(x, s))), argnums=(0, 1))(x, state)
+           for f in (fast, ref)]
+  for a, b in zip(jax.tree.leaves(grads[0]), jax.tree.leaves(grads[1])):
+    np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
