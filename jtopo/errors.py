@@ -53,6 +53,10 @@ class RouteError(LocatedError):
   """A malformed, incomplete or inconsistent route folder."""
 
 
+class DataDirError(RouteError):
+  """A TFDS data_dir that is missing, incomplete, corrupt or built from another route."""
+
+
 class ImageError(LocatedError):
   """An image that cannot be decoded or has the wrong size or channel count."""
 

@@ -19,6 +19,10 @@ _LAZY = {
     "convert_kitti": "jtopo.data.convert", "convert_tum": "jtopo.data.convert",
     "convert_cambridge": "jtopo.data.convert", "convert_floc": "jtopo.data.convert",
     "TopologicalMap": "jtopo.data.keyframes", "select_keyframes": "jtopo.data.keyframes",
+    "build_datasets": "jtopo.data.tfds_builders", "open_datasets": "jtopo.data.tfds_builders",
+    "vo_dataset": "jtopo.data.pipeline", "place_dataset": "jtopo.data.pipeline",
+    "vo_eval_dataset": "jtopo.data.pipeline", "place_eval_dataset": "jtopo.data.pipeline",
+    "make_iterator": "jtopo.data.pipeline",
 }
 
 __all__ = ["Route", "RouteWriter", "Traversal", "read_depth_m", "read_rgb", *_LAZY]

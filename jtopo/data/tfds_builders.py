@@ -54,7 +54,7 @@ from tensorflow_datasets.core import shuffle as tfds_shuffle
 from jtopo import geometry
 from jtopo.data import keyframes as keyframes_lib
 from jtopo.data import route as route_lib
-from jtopo.errors import ImageError, RouteError
+from jtopo.errors import DataDirError, ImageError, RouteError
 
 VO_NAME = "jtopo_vo_pairs"
 PLACES_NAME = "jtopo_places"
@@ -63,10 +63,6 @@ STAMP_VERSION = 1
 # TFDS's shuffler keeps examples in memory up to this many bytes before spilling to disk.
 SHUFFLE_BUFFER_BYTES = 64 << 20
 _HKEY_SPACE = 2 ** 128  # TFDS's key space: keys are bucketed by key * buckets / 2**128
-
-
-class DataDirError(RouteError):
-  """A TFDS data_dir that is missing, incomplete, corrupt or built from another route."""
 
 
 @dataclasses.dataclass
