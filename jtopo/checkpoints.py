@@ -27,6 +27,8 @@ import dataclasses
 import json
 import os
 import pathlib
+import shutil
+import threading
 from typing import Any
 
 import jax
@@ -40,6 +42,22 @@ from jtopo.errors import CheckpointError
 FORMAT_VERSION = 1
 CHECKPOINT_DIR = "checkpoints"
 ITEMS = ("model", "train", "meta", "data")
+# Orbax writes step N into `N<TMP_SUFFIX>` and renames it when complete.
+TMP_SUFFIX = ".orbax-checkpoint-tmp"
+
+
+def _remove_partial_steps(directory: pathlib.Path, step: int | None = None) -> None:
+  """Deletes the temporary folders of unfinished saves (of `step`, or of every step).
+
+  A save that failed (full disk) or was killed leaves `N.orbax-checkpoint-tmp`; Orbax does not
+  remove it on the next start, and a later save of the same step then fails on it. Only
+  process 0 deletes: the folder is shared by all processes.
+  """
+  if jax.process_index() != 0 or not directory.is_dir():
+    return
+  pattern = f"{step}{TMP_SUFFIX}*" if step is not None else f"*{TMP_SUFFIX}*"
+  for tmp in directory.glob(pattern):
+    shutil.rmtree(tmp, ignore_errors=True)
 
 
 def checkpoint_meta(model_name: str, model_kwargs: dict, task: str, params,
@@ -91,6 +109,7 @@ class Checkpoints:
     try:
       if not read_only:
         self.directory.mkdir(parents=True, exist_ok=True)
+        _remove_partial_steps(self.directory)
       self.manager = ocp.CheckpointManager(self.directory, options=options, item_names=ITEMS)
     except OSError as e:
       raise CheckpointError(self.directory, f"cannot open the checkpoint folder: "
@@ -121,11 +140,18 @@ class Checkpoints:
       items["data"] = self._data_save(data_iter)
     if metrics is not None:
       metrics = {k: float(v) for k, v in metrics.items()}
+    _remove_partial_steps(self.directory, int(step))
+    before = set(threading.enumerate())
     try:
       saved = self.manager.save(int(step), args=ocp.args.Composite(**items), metrics=metrics,
                                 force=True)
       self.manager.wait_until_finished()
     except OSError as e:
+      # The first failing item raises while Orbax's threads still write the others: let them
+      # end before deleting what they wrote, else they recreate the half-written step.
+      for t in set(threading.enumerate()) - before:
+        t.join(timeout=30)
+      _remove_partial_steps(self.directory, int(step))
       raise CheckpointError(self.directory / str(step), f"writing the checkpoint failed: "
                             f"{e.strerror or e}; the earlier checkpoints "
                             f"{self.all_steps()} are intact") from None
