@@ -7,7 +7,9 @@ the same command four times over:
      folder but the folder is not yet renamed (the last moment a save can be lost);
   2. rerun: resumes from step 2, SIGKILL between two checkpoints (step 7, the last save is 6);
   3. rerun: resumes from step 6, SIGTERM at step 9: saves step 9 and exits 143, no traceback;
-  4. rerun: resumes from step 9 and finishes.
+  4. rerun: resumes from step 9 and finishes;
+  5. rerun with another architecture: a one-line `CheckpointError` naming the parameter, and
+     the finished checkpoint still loads unchanged.
 
 The final parameters, BatchNorm statistics and every step's loss (which depends on the batch,
 so on the data order restored from the Grain iterator state) equal the reference run's.
@@ -23,6 +25,7 @@ from __future__ import annotations
 import json
 import os
 import pathlib
+import re
 import signal
 import subprocess
 import sys
@@ -152,3 +155,17 @@ def test_killed_and_terminated_runs_resume_to_the_uninterrupted_result(route, tm
   assert sorted(_losses(ref_dir)) == list(range(1, STEPS + 1))
   assert (json.loads((work / "results.json").read_text())["t_err_percent"]
           == json.loads((ref_dir / "results.json").read_text())["t_err_percent"])
+
+  # 5. The same workdir with another architecture: refused naming the parameter, one line,
+  # exit 2, and the trained checkpoint is untouched.
+  kept = _complete_steps(work)
+  p = subprocess.run([sys.executable, "-m", "experiments.vonet", *_args(route, work),
+                      "--config.model_kwargs.growth_rate=6"], cwd=REPO, capture_output=True,
+                     text=True, timeout=300, env=dict(os.environ, JAX_PLATFORMS="cpu"))
+  assert p.returncode == 2, p.stderr[-3000:]
+  assert "Traceback" not in p.stderr
+  assert re.search(r"^error: .*checkpoints/12/meta \[params/[^\]]+\]: parameter has shape",
+                   p.stderr, re.M), p.stderr[-2000:]
+  assert _complete_steps(work) == kept
+  c = checkpoints.load(work)
+  _assert_trees_equal(c.params, b.params)
