@@ -21,7 +21,7 @@ from typing import Callable, Sequence
 
 from absl import app, flags, logging
 
-from jtopo.errors import JtopoError
+from jtopo.errors import ConfigError, JtopoError
 
 _CLUSTER_VARS = ("JAX_COORDINATOR_ADDRESS", "COORDINATOR_ADDRESS")
 
@@ -46,9 +46,17 @@ def maybe_initialize_distributed() -> bool:
 
   if env == "jax":
     addr = os.environ.get("JAX_COORDINATOR_ADDRESS") or os.environ["COORDINATOR_ADDRESS"]
+    ids = {}
+    for var in ("JAX_NUM_PROCESSES", "JAX_PROCESS_ID"):
+      try:
+        ids[var] = int(os.environ[var])
+      except (KeyError, ValueError):
+        # A half-set cluster environment would otherwise end in a KeyError traceback.
+        raise ConfigError(None, f"the coordinator address is set ({addr}), so {var} must be "
+                          f"an integer, got {os.environ.get(var)!r}", key=var) from None
     jax.distributed.initialize(coordinator_address=addr,
-                               num_processes=int(os.environ["JAX_NUM_PROCESSES"]),
-                               process_id=int(os.environ["JAX_PROCESS_ID"]))
+                               num_processes=ids["JAX_NUM_PROCESSES"],
+                               process_id=ids["JAX_PROCESS_ID"])
   else:
     jax.distributed.initialize()  # SLURM / Open MPI are detected by JAX itself
   return True

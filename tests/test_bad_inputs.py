@@ -128,8 +128,8 @@ def test_full_disk_while_writing_a_checkpoint(tmp_path, monkeypatch):
 
 # ------------------------------------------------------------------------------- CLIs
 
-def _cli(*args, timeout=240):
-  env = dict(os.environ, JAX_PLATFORMS="cpu")
+def _cli(*args, timeout=240, env=None):
+  env = dict(os.environ, JAX_PLATFORMS="cpu", **(env or {}))
   return subprocess.run([sys.executable, "-m", *args], cwd=REPO, env=env, capture_output=True,
                         text=True, timeout=timeout)
 
@@ -140,7 +140,7 @@ def _vonet(*args):
 
 @pytest.mark.parametrize("case", [
     "unknown_field", "wrong_type", "missing_config", "unwritable_workdir", "missing_route",
-    "locnet_group_override", "make_routes_size"])
+    "locnet_group_override", "make_routes_size", "half_set_cluster_env"])
 def test_cli_prints_one_line_and_exits_2(case, tmp_path):
   blocker = tmp_path / "a_file"
   blocker.write_text("")
@@ -163,8 +163,12 @@ def test_cli_prints_one_line_and_exits_2(case, tmp_path):
       "make_routes_size": (("experiments.make_routes", "--out", str(tmp_path / "r"),
                             "--size", "100x100"),
                            r"\[size\]: size 100x100: ViZDoom frames are 4:3"),
+      "half_set_cluster_env": (_vonet(f"--workdir={tmp_path}/w"),
+                               r"\[JAX_NUM_PROCESSES\]: the coordinator address is set "
+                               r"\(127.0.0.1:1\), so JAX_NUM_PROCESSES must be an integer"),
   }[case]
-  p = _cli(*args)
+  env = {"JAX_COORDINATOR_ADDRESS": "127.0.0.1:1"} if case == "half_set_cluster_env" else {}
+  p = _cli(*args, env=env)
   assert p.returncode == 2, (p.returncode, p.stderr[-2000:])
   assert "Traceback" not in p.stderr
   errors = [l for l in p.stderr.splitlines() if l.startswith("error:")]
