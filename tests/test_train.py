@@ -248,3 +248,43 @@ def test_bad_config_fields_are_config_errors(smoke_route, tmp_path):
     loop.train_and_evaluate(_smoke_config(smoke_route, model="vonet2"), tmp_path)
   with pytest.raises(ConfigError, match=r"\[loss\]"):
     loop.train_and_evaluate(_smoke_config(smoke_route, loss="xent"), tmp_path)
+
+
+_DATA_PARALLEL_SCRIPT = r"""
+import jax, numpy as np, optax
+from flax import nnx
+import jtopo
+jtopo.enable_compilation_cache()
+from jtopo import models, pure
+from jtopo.train import steps
+from tests.test_train import TINY_VONET, make_batch
+assert jax.device_count() == 4, jax.devices()
+finals = []
+for devices in (jax.devices()[:1], jax.devices()):
+  net = models.build_model("vonet", rngs=nnx.Rngs(0), **TINY_VONET)
+  model_def, params, model_state = pure.split_model(net, "vo")
+  trainer = steps.Trainer(model_def, optax.adam(1e-3), steps.make_loss_fn("vo"),
+                          mesh=steps.make_mesh(devices))
+  state = trainer.init_state(params, model_state)
+  for i in range(3):
+    batch = trainer.shard_batch(make_batch(i, b=8))
+    assert len(batch["img_prev"].sharding.device_set) == len(devices)
+    state, m = trainer.train_step(state, batch)
+  assert trainer.num_traces["train_step"] == 1
+  finals.append(jax.device_get((state.params, state.model_state)))
+diffs = [float(np.max(np.abs(a - b))) for a, b in zip(jax.tree.leaves(finals[0]),
+                                                       jax.tree.leaves(finals[1]))]
+print("max abs diff", max(diffs))
+assert max(diffs) < 1e-4, max(diffs)
+"""
+
+
+def test_four_devices_equal_one_device_on_the_same_global_batch():
+  import subprocess
+  import sys
+  env = dict(__import__("os").environ,
+             XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu")
+  r = subprocess.run([sys.executable, "-c", _DATA_PARALLEL_SCRIPT], cwd=REPO, env=env,
+                     capture_output=True, text=True, timeout=600)
+  assert r.returncode == 0, r.stderr[-3000:]
+  assert "max abs diff" in r.stdout

@@ -1,0 +1,133 @@
+"""The command-line entry points end to end on the `smoke` configs (real subprocesses)."""
+
+from __future__ import annotations
+
+import json
+import os
+import pathlib
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+from tests import synthetic_routes
+
+REPO = pathlib.Path(__file__).resolve().parent.parent
+
+
+@pytest.fixture(scope="module")
+def route(tmp_path_factory):
+  root = tmp_path_factory.mktemp("cli") / "route"
+  synthetic_routes.make_route(root, n_map=24, n_query=16, step_m=0.5, hw=(48, 64))
+  return root
+
+
+def _cmd(module, config, workdir, *overrides):
+  return [sys.executable, "-m", f"experiments.{module}", "--config", str(config),
+          "--workdir", str(workdir), *overrides]
+
+
+def _run(cmd, timeout=600):
+  env = dict(os.environ, PYTHONUNBUFFERED="1")
+  return subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=timeout, env=env)
+
+
+def _steps(workdir) -> list[int]:
+  path = pathlib.Path(workdir) / "metrics.jsonl"
+  if not path.exists():
+    return []
+  return [json.loads(l)["step"] for l in path.read_text().splitlines()
+          if l.strip() and json.loads(l)["kind"] == "train"]
+
+
+def test_vonet_smoke_then_rerun_resumes_and_continues_the_step_count(route, tmp_path):
+  wd = tmp_path / "vonet"
+  cfg = "experiments/configs/vonet.py:smoke"
+  r = _run(_cmd("vonet", cfg, wd, f"--config.route={route}"))
+  assert r.returncode == 0, r.stderr[-3000:]
+  assert "Tables 1-2" in r.stdout and "VONet" in r.stdout
+  res = json.loads((wd / "results.json").read_text())
+  assert res["train_steps"] == 4 and res["compiles_train_step"] == 1
+  assert res["t_err_percent"] >= 0 and res["r_err_deg_per_m"] >= 0 and res["num_segments"] > 0
+  assert json.loads((wd / "config.json").read_text())["model"] == "vonet"
+  assert (wd / "vo_predictions_query_run.csv").exists()
+  assert _steps(wd) == [1, 2, 3, 4]
+  # The same command with more steps resumes from the last checkpoint (step 4).
+  r = _run(_cmd("vonet", cfg, wd, f"--config.route={route}", "--config.num_steps=6"))
+  assert r.returncode == 0, r.stderr[-3000:]
+  assert "resumed from step 4" in r.stdout
+  assert _steps(wd) == [1, 2, 3, 4, 5, 6]
+  assert json.loads((wd / "results.json").read_text())["train_steps"] == 6
+
+
+def test_locnet_smoke(route, tmp_path):
+  wd = tmp_path / "locnet"
+  r = _run(_cmd("locnet", "experiments/configs/locnet.py:smoke", wd, f"--config.route={route}"))
+  assert r.returncode == 0, r.stderr[-3000:]
+  assert "Tables 3-4" in r.stdout and "LocNet-121" in r.stdout
+  res = json.loads((wd / "results.json").read_text())
+  assert res["task"] == "place" and 0.0 <= res["accuracy_1m"] <= 1.0
+  assert res["num_frames"] == 16 and res["train_steps"] == 4
+
+
+def test_baselines_smoke_deepvo(route, tmp_path):
+  wd = tmp_path / "deepvo"
+  r = _run(_cmd("baselines", "experiments/configs/baselines.py:deepvo,smoke", wd,
+                f"--config.route={route}"))
+  assert r.returncode == 0, r.stderr[-3000:]
+  res = json.loads((wd / "results.json").read_text())
+  assert res["method"] == "DeepVO" and res["model"] == "deepvo" and res["train_steps"] == 4
+
+
+def test_sweep_smoke_two_values(route, tmp_path):
+  wd = tmp_path / "sweep"
+  r = _run([sys.executable, "-m", "experiments.sweep", "--config",
+            "experiments/configs/vonet.py:smoke", "--sweep", "beta=1,100",
+            f"--config.route={route}", "--config.num_steps=2", "--workdir", str(wd)])
+  assert r.returncode == 0, r.stderr[-3000:]
+  sweep = json.loads((wd / "sweep.json").read_text())
+  assert [run["overrides"] for run in sweep["runs"]] == [{"beta": "1"}, {"beta": "100"}]
+  assert all(run["results"]["train_steps"] == 2 for run in sweep["runs"])
+  assert json.loads((wd / "beta-100" / "config.json").read_text())["beta"] == 100.0
+  table = r.stdout[r.stdout.rindex("beta  method"):]
+  assert len([l for l in table.splitlines() if l.startswith(("1 ", "100 "))]) == 2
+
+
+@pytest.mark.parametrize("override,key", [("--config.batch_szie=2", "batch_szie"),
+                                          ("--config.beta=ten", "beta"),
+                                          ("--config.model=vonet9", "model")])
+def test_bad_config_prints_the_key_without_traceback(route, tmp_path, override, key):
+  r = _run(_cmd("vonet", "experiments/configs/vonet.py:smoke", tmp_path / "bad",
+                f"--config.route={route}", override), timeout=300)
+  assert r.returncode == 2
+  assert f"[{key}]" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_sigterm_saves_a_checkpoint_and_the_rerun_resumes(route, tmp_path):
+  wd = tmp_path / "term"
+  cfg = "experiments/configs/vonet.py:smoke"
+  env = dict(os.environ, PYTHONUNBUFFERED="1")
+  proc = subprocess.Popen(_cmd("vonet", cfg, wd, f"--config.route={route}",
+                               "--config.num_steps=100000", "--config.checkpoint_every_steps=1000"),
+                          cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                          env=env)
+  try:
+    deadline = time.time() + 500
+    while len(_steps(wd)) < 3 and time.time() < deadline and proc.poll() is None:
+      time.sleep(0.5)
+    assert proc.poll() is None, proc.communicate()[1][-3000:]
+    proc.send_signal(signal.SIGTERM)
+    out, err = proc.communicate(timeout=300)
+  finally:
+    if proc.poll() is None:
+      proc.kill()
+  assert proc.returncode == 128 + signal.SIGTERM, err[-3000:]
+  assert "stopped by SIGTERM" in err and "Traceback" not in err
+  done = _steps(wd)[-1]
+  ckpts = sorted(int(p.name) for p in (wd / "checkpoints").iterdir() if p.name.isdigit())
+  assert ckpts[-1] >= done >= 3
+  r = _run(_cmd("vonet", cfg, wd, f"--config.route={route}", f"--config.num_steps={ckpts[-1] + 1}"))
+  assert r.returncode == 0, r.stderr[-3000:]
+  assert f"resumed from step {ckpts[-1]}" in r.stdout
