@@ -158,7 +158,7 @@ def test_killed_and_terminated_runs_resume_to_the_uninterrupted_result(route, tm
 
   # 5. The same workdir with another architecture: refused naming the parameter, one line,
   # exit 2, and the trained checkpoint is untouched.
-  kept = _complete_steps(work)
+  kept, config_json = _complete_steps(work), (work / "config.json").read_bytes()
   p = subprocess.run([sys.executable, "-m", "experiments.vonet", *_args(route, work),
                       "--config.model_kwargs.growth_rate=6"], cwd=REPO, capture_output=True,
                      text=True, timeout=300, env=dict(os.environ, JAX_PLATFORMS="cpu"))
@@ -167,5 +167,6 @@ def test_killed_and_terminated_runs_resume_to_the_uninterrupted_result(route, tm
   assert re.search(r"^error: .*checkpoints/12/meta \[params/[^\]]+\]: parameter has shape",
                    p.stderr, re.M), p.stderr[-2000:]
   assert _complete_steps(work) == kept
+  assert (work / "config.json").read_bytes() == config_json
   c = checkpoints.load(work)
   _assert_trees_equal(c.params, b.params)

@@ -3,7 +3,6 @@ evaluation on the query run.
 
 The run, in order:
   1. checks the config (`ConfigError` naming the key) and the workdir (absolute, writable);
-     writes the resolved `config.json`;
   2. opens the route (the default ViZDoom route, rendered on first use, when `config.route` is
      empty), builds or reuses its TFDS datasets and makes the Grain iterator of the training run
      (`map_run`), shuffled with a seed derived from `jax.random.key(config.seed)`;
@@ -11,6 +10,7 @@ The run, in order:
      (`jtopo.pure`) and compiles one `Trainer` step for the device mesh;
   4. resumes from the latest checkpoint of the workdir if there is one (parameters, optimiser,
      step and the data iterator's position), so rerunning the same command continues the run;
+     then writes the resolved `config.json` (a config the checkpoint refuses leaves it alone);
   5. trains with a progress bar (loss, examples/s), writing `metrics.jsonl` (and TensorBoard
      event files when a writer is installed); checkpoints every `checkpoint_every_steps` and at
      the end; a NaN/inf loss or gradient stops the run with `NumericalError` naming the step,
@@ -312,8 +312,6 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir) -> dict:
   check_config(config)
   workdir = prepare_workdir(workdir)
   main = is_main_process()
-  if main:
-    configs.write_json(config, workdir / "config.json")
   log = MetricsLog(workdir, enabled=main)
   say = print if main else (lambda *a, **k: None)
 
@@ -364,6 +362,10 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir) -> dict:
     state = ckpts.restore(trainer.abstract_state(params, model_state), data_iter=train_iter)
     say(f"resumed from step {int(state.step)} (checkpoint {ckpts.directory / str(start)})")
   del params, model_state
+  # Written only now: a rerun whose config does not fit the workdir's checkpoint (refused
+  # above) must leave the config.json that describes that checkpoint as it was.
+  if main:
+    configs.write_json(config, workdir / "config.json")
 
   say(f"{config.method}: {config.model} ({evaluation.format_params(num_params)} parameters), "
       f"{len(train_source)} training examples of {route.name}:{config.train_run}, "
