@@ -206,7 +206,7 @@ def matmul_peak(n: int = 1024, repeats: int = 7, torch_too: bool = True) -> dict
   if torch_too:
     try:
       import torch  # pylint: disable=g-import-not-at-top
-      ta, tb = torch.from_numpy(np.asarray(a)), torch.from_numpy(np.asarray(b))
+      ta, tb = torch.from_numpy(np.array(a)), torch.from_numpy(np.array(b))
       fns["torch"] = lambda: torch.mm(ta, tb)
     except ImportError:
       pass

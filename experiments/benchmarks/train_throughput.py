@@ -123,7 +123,7 @@ def torch_side(name: str, hw, batch: int, kw: dict, cfg, threads: int):
     loss = loss_fn(net(*inputs))
     loss.backward()
     opt.step()
-    return float(loss)
+    return float(loss.detach())
 
   return step, {"params": tm.count_params(net)}
 

@@ -1,0 +1,69 @@
+"""Smoke runs of issue 6's benchmarks: each `main(["--quick", ...])` runs and writes valid JSON.
+
+Speed is never asserted here (STYLE.md point 12): a shared CI machine cannot promise a number.
+These only check that the scripts a user runs still work end to end on tiny sizes.
+"""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from experiments.benchmarks import (common, compile_time, data_vs_train, localizer_latency,
+                                    suite, train_throughput)
+
+
+def _read(path):
+  out = json.loads(path.read_text())
+  assert out["machine"]["cpus"] >= 1
+  assert out["results"], out
+  return out
+
+
+def test_train_throughput_quick_writes_ratios(tmp_path):
+  pytest.importorskip("torch")
+  path = tmp_path / "tt.json"
+  assert train_throughput.main(["--quick", "--models", "vonet_smoke", "--repeats", "1",
+                                "--json", str(path)]) == 0
+  row = _read(path)["results"][0]
+  assert row["jtopo_params"] == row["torch_params"]  # the same architecture on both sides
+  for key in ("ratio_jtopo_over_torch", "flops_per_step", "jtopo_peak_fraction",
+              "jtopo_rss_mb", "torch_rss_mb"):
+    assert row[key] == row[key] and row[key] is not None, key  # present, not NaN
+
+
+def test_localizer_latency_quick(tmp_path):
+  path = tmp_path / "ll.json"
+  assert localizer_latency.main(["--quick", "--frames", "2", "--places", "8",
+                                 "--json", str(path)]) == 0
+  row = _read(path)["results"][0]
+  assert row["frame_ms"] >= row["vonet_ms"] > 0
+
+
+def test_data_vs_train_quick(tmp_path):
+  path = tmp_path / "dvt.json"
+  assert data_vs_train.main(["--quick", "--repeats", "1", "--json", str(path)]) == 0
+  assert _read(path)["results"][0]["data_over_train"] > 0
+
+
+def test_suite_targets_table_from_partial_results(tmp_path):
+  # The summary copes with benchmarks that did not run (None, never a crash or a false "met").
+  rows = suite.targets({"localizer_latency": {"results": [{"frame_ms": 12.0}]}})
+  met = {r["target"]: r["met"] for r in rows}
+  assert met["localizer latency 128x96 (ms/frame)"] is True
+  assert met["VONet quick cold compile (s)"] is None
+
+
+def test_compile_time_child_reports_phases():
+  # The parent's subprocess plumbing runs in the suite; here the child's measurement only.
+  res = compile_time.child("vonet_smoke")
+  assert res["compile_s"] > 0 and res["first_step_s"] >= res["compile_s"]
+
+
+def test_table_and_json_helpers(tmp_path, capsys):
+  common.print_table([{"a": "x", "b": 1.5}, {"a": "yy", "b": float("nan")}],
+                     [("a", "A", "s"), ("b", "B", ".1f")])
+  assert "1.5" in capsys.readouterr().out
+  out = common.write_json(tmp_path / "sub" / "x.json", {"results": [1]})
+  assert json.loads(out.read_text())["results"] == [1]
