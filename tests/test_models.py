@@ -18,7 +18,7 @@ from jtopo.models import layers as L
 
 TINY_DENSE = dict(block_layers=(1, 1, 1, 1), growth_rate=4, init_features=8, hidden=16)
 TINY = {
-    "vonet": dict(stem_features=(8, 8), block_layers=(1, 2, 1), fusion_layers=1, growth_rate=4,
+    "vonet": dict(stem_features=(8, 8), block_layers=(1, 1, 1), fusion_layers=1, growth_rate=4,
                   hidden=16, head_hidden=8),
     "deepvo": dict(widths=(8, 8, 8, 8, 8), hidden=(16, 8), pool_size=2),
     "cnnbspp": dict(widths=(8, 8, 8, 8, 8), hidden=16, head_hidden=8),
@@ -62,21 +62,22 @@ def test_model_kinds_cover_every_builder():
 
 @pytest.mark.parametrize("name", sorted(TINY))
 def test_output_shapes_at_two_resolutions(name):
+  """Runs (compiled) at the first resolution; the second only traces (`jax.eval_shape`), which
+  is enough for shapes and saves a compile per model."""
   model = models.build_model(name, rngs=nnx.Rngs(0), **TINY[name])
   apply, state = pure_apply(model)
   rng = np.random.default_rng(0)
   channels = 1 if models.MODEL_INPUTS[name] == "depth" else 3
-  for h, w in RESOLUTIONS.get(name, DEFAULT_RESOLUTIONS):
-    b = 2
-    x = rng.uniform(0, 1, (b, h, w, channels)).astype(np.float32)
-    if models.MODEL_KINDS[name] == "vo":
-      y = rng.uniform(0, 1, x.shape).astype(np.float32)
-      out, _ = apply(state, x, y)
-      assert out.shape == (b, 4)
+  b, want = 2, (2, 4) if models.MODEL_KINDS[name] == "vo" else (2, 5)
+  n_inputs = 2 if models.MODEL_KINDS[name] == "vo" else 1
+  for i, (h, w) in enumerate(RESOLUTIONS.get(name, DEFAULT_RESOLUTIONS)):
+    xs = [rng.uniform(0, 1, (b, h, w, channels)).astype(np.float32) for _ in range(n_inputs)]
+    if i == 0:
+      out, _ = apply(state, *xs)
+      assert np.all(np.isfinite(np.asarray(out))), name
     else:
-      out, _ = apply(state, x)
-      assert out.shape == (b, 5)
-    assert np.all(np.isfinite(np.asarray(out))), name
+      out, _ = jax.eval_shape(apply, state, *xs)
+    assert out.shape == want, (name, (h, w), out.shape)
 
 
 def test_vonet_shares_one_stream_and_is_order_sensitive():
@@ -90,11 +91,15 @@ def test_vonet_shares_one_stream_and_is_order_sensitive():
   rng = np.random.default_rng(1)
   a = jnp.asarray(rng.uniform(0, 1, (2, 32, 48, 3)), jnp.float32)
   b = jnp.asarray(rng.uniform(0, 1, (2, 32, 48, 3)), jnp.float32)
-  ab, ba = net(a, b), net(b, a)
+
+  @nnx.jit
+  def run(net, a, b):
+    return (net(a, b), net(b, a), net.stream(L.normalize_image(a)),
+            net.stream(L.normalize_image(jnp.concatenate([a, b]))))
+
+  ab, ba, feats, both = run(net, a, b)
   assert float(jnp.max(jnp.abs(ab - ba))) > 1e-4
   # Each image's stream features are those of the stream module applied to it alone.
-  feats = net.stream(L.normalize_image(a))
-  both = net.stream(L.normalize_image(jnp.concatenate([a, b])))
   np.testing.assert_allclose(both[:2], feats, rtol=1e-5, atol=1e-5)
 
 
@@ -106,7 +111,8 @@ def test_vo_baselines_are_siamese():
     net.eval()
     rng = np.random.default_rng(2)
     a, b = (jnp.asarray(rng.uniform(0, 1, (1, 64, 64, 3)), jnp.float32) for _ in range(2))
-    assert float(jnp.max(jnp.abs(net(a, b) - net(b, a)))) > 1e-6, name
+    ab, ba = nnx.jit(lambda net, a, b: (net(a, b), net(b, a)))(net, a, b)
+    assert float(jnp.max(jnp.abs(ab - ba))) > 1e-6, name
 
 
 def test_train_and_eval_modes_through_the_pure_boundary():
@@ -156,8 +162,9 @@ def test_buffered_dense_block_equals_concatenation(bn_size):
     y = block(x)
     return jnp.sum(jnp.sin(y) * jnp.arange(y.shape[-1])), y
 
-  (lf, yf), gf = nnx.value_and_grad(loss, has_aux=True, argnums=(0, 1))(fast, x)
-  (lp, yp), gp = nnx.value_and_grad(loss, has_aux=True, argnums=(0, 1))(plain, x)
+  grad_fn = nnx.jit(nnx.value_and_grad(loss, has_aux=True, argnums=(0, 1)))
+  (lf, yf), gf = grad_fn(fast, x)
+  (lp, yp), gp = grad_fn(plain, x)
   assert yf.shape == (2, 8, 6, 6 + 3 * 4)
   np.testing.assert_allclose(yf, yp, rtol=1e-6, atol=1e-6)
   np.testing.assert_allclose(lf, lp, rtol=1e-6)
@@ -173,7 +180,8 @@ def test_buffered_dense_block_equals_concatenation(bn_size):
   assert not np.allclose(stats_f[0], 0.0)  # they did move (training mode)
   # Eval mode: running averages, no statistics of the batch.
   fast.eval(), plain.eval()
-  np.testing.assert_allclose(fast(x), plain(x), rtol=1e-5, atol=1e-5)
+  apply = nnx.jit(lambda block, x: block(x))
+  np.testing.assert_allclose(apply(fast, x), apply(plain, x), rtol=1e-5, atol=1e-5)
 
 
 def test_conv1x1_is_a_1x1_convolution():
@@ -214,20 +222,24 @@ def test_vonet_rejects_mismatched_pair():
 
 
 # Full-size parameter counts, abstractly (no compile, no memory).
+TORCHVISION_DENSENET = {121: 7_978_856, 169: 14_149_480, 201: 20_013_928}  # 1000 classes
+
+
 @pytest.mark.parametrize("depth,paper_m", [(121, 9.0), (169, 15.0), (201, 20.0)])
 def test_locnet_parameter_counts_near_paper(depth, paper_m):
   net = nnx.eval_shape(lambda: models.LocNet(100, depth, rngs=nnx.Rngs(0)))
   millions = n_params(net) / 1e6
   assert abs(millions - paper_m) / paper_m < 0.10, millions
+  # Its backbone is torchvision's DenseNet (which adds a 1000-class classifier).
+  c = net.backbone.out_features
+  assert n_params(net.backbone) + c * 1000 + 1000 == TORCHVISION_DENSENET[depth]
 
 
-@pytest.mark.parametrize("depth,expected", [(121, 7_978_856), (169, 14_149_480),
-                                            (201, 20_013_928)])
-def test_densenet_backbone_has_torchvision_counts(depth, expected):
-  blocks, growth, init = models.densenet.DENSENET_CONFIGS[depth]
+def test_densenet_with_classifier_has_torchvision_count():
+  blocks, growth, init = models.densenet.DENSENET_CONFIGS[121]
   net = nnx.eval_shape(lambda: models.DenseNet(blocks, growth, init_features=init,
                                                num_classes=1000, rngs=nnx.Rngs(0)))
-  assert n_params(net) == expected
+  assert n_params(net) == TORCHVISION_DENSENET[121]
 
 
 @pytest.mark.parametrize("depth,expected", [(34, 21_797_672), (50, 25_557_032),

@@ -69,7 +69,8 @@ def test_densenet_import_matches_torch(tmp_path, fmt):
   assert report["skipped"] == []
   net.eval()
   x = _images(0)
-  err = np.max(np.abs(np.asarray(net(x)) - _torch_logits(torch, ref, x)))
+  err = np.max(np.abs(np.asarray(nnx.jit(lambda m, x: m(x))(net, x)) -
+                      _torch_logits(torch, ref, x)))
   assert err < 1e-4, err
 
 
@@ -86,7 +87,8 @@ def test_resnet_import_matches_torch(tmp_path, depth):
   pretrained.load_torch_weights(net, st)
   net.eval()
   x = _images(1, (2, 64, 64, 3))
-  err = np.max(np.abs(np.asarray(net(x)) - _torch_logits(torch, ref, x)))
+  err = np.max(np.abs(np.asarray(nnx.jit(lambda m, x: m(x))(net, x)) -
+                      _torch_logits(torch, ref, x)))
   assert err < 1e-4, err
 
 
