@@ -24,6 +24,8 @@ from experiments.benchmarks import common
 
 BENCHMARKS = ("train_throughput", "compile_time", "localizer_latency", "data_vs_train",
               "fusion_speed")
+# fusion_speed.py (the topometric code's) has its own flags: no --quick, a size limit instead.
+QUICK_ARGS = {"fusion_speed": ["--max-poses", "1e4", "--repeats", "1"]}
 
 
 def _get(results, model, key):
@@ -54,9 +56,9 @@ def targets(res: dict) -> list[dict]:
   ]
   fs = res.get("fusion_speed") or {}
   fusion_s = None
-  for r in fs.get("results", []):
-    if int(r.get("poses", 0)) == 10**6:
-      fusion_s = r.get("seconds", r.get("fuse_s"))
+  for r in fs.get("offline", fs.get("results", [])):  # fusion_speed.py's rows
+    if int(r.get("poses", 0)) == 10**6 and r.get("config", "default") == "default":
+      fusion_s = r.get("seconds")
   out.append(("offline fusion of 1e6 poses (s)", "< 5", fusion_s, lambda v: v < 5))
   return [{"target": n, "goal": g, "measured": v, "met": None if v is None else bool(ok(v))}
           for n, g, v, ok in out]
@@ -81,8 +83,8 @@ def main(argv=None) -> int:
       continue
     print(f"== {name}", flush=True)
     t0 = time.perf_counter()
-    r = common.run_module(module, ["--json", str(path.resolve())] +
-                          (["--quick"] if args.quick else []))
+    quick = QUICK_ARGS.get(name, ["--quick"]) if args.quick else []
+    r = common.run_module(module, ["--json", str(path.resolve()), *quick])
     dt = time.perf_counter() - t0
     print(r.stdout, end="")
     ok = r.returncode == 0 and path.exists()

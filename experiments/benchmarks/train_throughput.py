@@ -60,8 +60,12 @@ def _batch(kind: str, hw, batch: int, channels: int = 3, seed: int = 0) -> dict:
   return {"image": img(), "label": rng.integers(0, NUM_PLACES, batch).astype(np.int32)}
 
 
-def jtopo_side(name: str, hw, batch: int, kw: dict, cfg):
-  """Builds jtopo's train step; returns `(step_fn, info)` where `step_fn()` runs one update."""
+def jtopo_side(name: str, hw, batch: int, kw: dict, cfg, impl: str | None = None):
+  """Builds jtopo's train step; returns `(step_fn, info)` where `step_fn()` runs one update.
+
+  `impl` picks the dense blocks' implementation (`"buffer"`, the default, or the textbook
+  `"concat"`), for measuring what the preallocated buffer gains.
+  """
   import jax  # pylint: disable=g-import-not-at-top
   import optax  # pylint: disable=g-import-not-at-top
   from jtopo import models, pure  # pylint: disable=g-import-not-at-top
@@ -69,6 +73,8 @@ def jtopo_side(name: str, hw, batch: int, kw: dict, cfg):
   task = models.MODEL_KINDS[name]
   if task == "place":
     kw = dict(kw, num_places=NUM_PLACES)
+  if impl:
+    kw = dict(kw, impl=impl)
   model = models.build_model(name, seed=0, **kw)
   model_def, params, model_state = pure.split_model(model, task)
   del model
@@ -128,7 +134,8 @@ def torch_side(name: str, hw, batch: int, kw: dict, cfg, threads: int):
   return step, {"params": tm.count_params(net)}
 
 
-def bench_model(key: str, spec, repeats: int, threads: int, peak: dict) -> dict:
+def bench_model(key: str, spec, repeats: int, threads: int, peak: dict, *,
+                with_torch: bool = True, concat: bool = False) -> dict:
   """One row: both frameworks' step times (interleaved), their ratio, FLOPs, RSS."""
   name, config_spec, hw, batch = spec
   kw, cfg = model_kwargs(config_spec)
@@ -142,7 +149,10 @@ def bench_model(key: str, spec, repeats: int, threads: int, peak: dict) -> dict:
   row.update(jtopo_params=info["params"], flops_per_step=info["flops_per_step"],
              jtopo_compile_s=info["compile_s"], jtopo_rss_mb=s.peak_mb - base)
   fns = {"jtopo": j_step}
-  have_torch = True
+  if concat:  # the same network with textbook concatenating dense blocks
+    fns["jtopo_concat"], _ = jtopo_side(name, hw, batch, kw, cfg, impl="concat")
+    fns["jtopo_concat"]()
+  have_torch = with_torch
   try:
     import torch  # pylint: disable=g-import-not-at-top,unused-import
   except ImportError:
@@ -163,6 +173,8 @@ def bench_model(key: str, spec, repeats: int, threads: int, peak: dict) -> dict:
     row[f"{k}_examples_per_s"] = batch / t
     row[f"{k}_gflops"] = row["flops_per_step"] / t / 1e9
     row[f"{k}_peak_fraction"] = row[f"{k}_gflops"] / peak["peak_gflops"]
+  if concat:
+    row["speedup_buffer_over_concat"] = row["jtopo_concat_step_s"] / row["jtopo_step_s"]
   if have_torch:
     row["ratio_jtopo_over_torch"] = row["jtopo_examples_per_s"] / row["torch_examples_per_s"]
   row["process_peak_rss_mb"] = common.peak_rss_mb()
@@ -177,7 +189,8 @@ COLUMNS = [("model", "model", "s"), ("image_hw", "HxW", "s"), ("batch", "batch",
            ("jtopo_peak_fraction", "jtopo %peak", ".0%"),
            ("torch_peak_fraction", "torch %peak", ".0%"),
            ("jtopo_rss_mb", "jtopo RSS MB", ".0f"), ("torch_rss_mb", "torch RSS MB", ".0f"),
-           ("jtopo_compile_s", "compile s", ".1f")]
+           ("jtopo_compile_s", "compile s", ".1f"),
+           ("speedup_buffer_over_concat", "buffer/concat", ".2f")]
 
 
 def print_rows(rows, peak):
@@ -195,6 +208,9 @@ def main(argv=None) -> int:
   p.add_argument("--threads", type=int, default=None, help="torch threads (default: all cores)")
   p.add_argument("--in-process", action="store_true",
                  help="run every model in this process (default with --quick)")
+  p.add_argument("--no-torch", action="store_true", help="time the jtopo side only")
+  p.add_argument("--compare-concat", action="store_true",
+                 help="also time jtopo with textbook concatenating dense blocks")
   p.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
   args = p.parse_args(argv)
   import jtopo  # pylint: disable=g-import-not-at-top
@@ -212,11 +228,13 @@ def main(argv=None) -> int:
   rows = []
   for key in keys:
     if args.in_process or args.quick or args.child:
-      rows.append(bench_model(key, specs[key], repeats, threads, peak))
+      rows.append(bench_model(key, specs[key], repeats, threads, peak,
+                              with_torch=not args.no_torch, concat=args.compare_concat))
     else:
       # One subprocess per model: its RSS and allocator state are its own.
       out = common.DEFAULT_DIR / f".train_throughput.{key}.json"
       extra = ["--threads", str(args.threads)] if args.threads else []
+      extra += ["--no-torch"] * args.no_torch + ["--compare-concat"] * args.compare_concat
       r = common.run_module("experiments.benchmarks.train_throughput",
                             ["--child", "--models", key, "--repeats", str(repeats),
                              "--json", str(out), *extra])
