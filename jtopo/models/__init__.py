@@ -22,11 +22,13 @@ from __future__ import annotations
 
 from flax import nnx
 
+from jtopo.models import classical, pretrained
 from jtopo.models.baselines import (AlexNetStream, BasicBlock, Bottleneck, CnnBspp, DeepVO,
                                     DepthVONet, ResNet)
 from jtopo.models.densenet import DenseBlock, DenseLayer, DenseNet, TransitionLayer
 from jtopo.models.layers import Conv1x1, normalize_image
 from jtopo.models.locnet import LocNet
+from jtopo.models.pretrained import load_torch_weights, read_state_dict, to_torch_state_dict
 from jtopo.models.spp import SpatialPyramidPooling, adaptive_pool
 from jtopo.models.vonet import VONet, VONetStream
 
@@ -88,4 +90,5 @@ __all__ = [
     "VONet", "VONetStream", "LocNet", "DeepVO", "CnnBspp", "DepthVONet", "ResNet",
     "DenseNet", "DenseBlock", "DenseLayer", "TransitionLayer", "SpatialPyramidPooling",
     "AlexNetStream", "BasicBlock", "Bottleneck", "Conv1x1", "adaptive_pool", "normalize_image",
+    "load_torch_weights", "read_state_dict", "to_torch_state_dict", "classical", "pretrained",
 ]

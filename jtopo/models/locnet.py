@@ -9,7 +9,7 @@ the final features are each global-average-pooled and concatenated, so the class
 low-level texture and layout cues beside the deep features. With the extra 1024-wide layer this
 puts the parameter counts (for 100 places) at 9.0M / 15.3M / 21.5M, near the paper's 9M / 15M /
 20M. The backbone keeps torchvision's layout, so ImageNet DenseNet weights import into it
-(`jtopo.models.pretrained.load_torchvision_densenet(model.backbone, path)`).
+(`jtopo.models.load_torch_weights(model, path)` fills `model.backbone`).
 """
 
 from __future__ import annotations
