@@ -501,9 +501,11 @@ def _gather_eval(trainer, state, eval_ds, keys):
   return np.concatenate(outs)[v], {k: np.concatenate(x)[v] for k, x in extra.items()}
 
 
-def _evaluate(config, trainer, state, eval_source, ds, route, workdir, task, depth) -> dict:
+def _evaluate(config, trainer, state, eval_source, ds, route, workdir, task, depth,
+              node_poses=None, tag: str = "") -> dict:
   from jtopo.data import pipeline
 
+  tag = tag or config.eval_run
   hw = tuple(config.image_hw)
   run = route[config.eval_run]
   gt = np.asarray(run.poses, np.float64)
@@ -519,9 +521,9 @@ def _evaluate(config, trainer, state, eval_source, ds, route, workdir, task, dep
       raise RuntimeError("the evaluation pairs do not cover the query run's frames in order")
     out, est = evaluation.vo_results(pred, gt, tuple(config.eval_lengths_m) or None)
     if is_main_process():
-      _write_csv(workdir / f"vo_predictions_{config.eval_run}.csv",
+      _write_csv(workdir / f"vo_predictions_{tag}.csv",
                  "frame,dx_m,dy_m,sin_dyaw,cos_dyaw", np.column_stack([fr, pred]))
-      _write_csv(workdir / f"vo_trajectory_{config.eval_run}.csv", "frame,x_m,y_m,yaw_rad",
+      _write_csv(workdir / f"vo_trajectory_{tag}.csv", "frame,x_m,y_m,yaw_rad",
                  np.column_stack([frames, est]))
     return out
   eval_ds = pipeline.place_eval_dataset(eval_source, batch_size=config.eval_batch_size,
@@ -531,14 +533,79 @@ def _evaluate(config, trainer, state, eval_source, ds, route, workdir, task, dep
   order = np.argsort(extra["frame"], kind="stable")
   probs = probs[order]
   extra = {k: v[order] for k, v in extra.items()}
-  out = evaluation.place_results(probs, extra["pose"], ds.topomap.node_poses, extra["label"])
+  # The classes are the training route's nodes: their poses come from its topological map.
+  node_poses = ds.topomap.node_poses if node_poses is None else node_poses
+  out = evaluation.place_results(probs, extra["pose"], node_poses, extra["label"])
   if is_main_process():
     top = np.argmax(probs, axis=-1)
-    _write_csv(workdir / f"place_predictions_{config.eval_run}.csv",
+    _write_csv(workdir / f"place_predictions_{tag}.csv",
                "frame,node,probability,x_m,y_m,yaw_rad",
                np.column_stack([extra["frame"], top, probs[np.arange(len(top)), top],
-                                ds.topomap.node_poses[top]]))
-    np.save(workdir / f"place_probabilities_{config.eval_run}.npy", probs.astype(np.float32))
+                                node_poses[top]]))
+    np.save(workdir / f"place_probabilities_{tag}.npy", probs.astype(np.float32))
+  return out
+
+
+def evaluate_workdir(workdir, *, route=None, eval_run: str = "query_run",
+                     query_conditions: str | None = None) -> dict:
+  """Evaluates a trained workdir's latest checkpoint on another run, route or condition.
+
+  Args:
+    workdir: a finished (or checkpointed) training workdir.
+    route: a route folder; default: the training route, or with `query_conditions` the default
+      ViZDoom route of the run's `route_kwargs` rendered with that query condition
+      (`"clean"`, `"monsters"`, `"light"`, `"both"`).
+    eval_run: the traversal to evaluate on.
+
+  Place predictions are looked up in the training route's topological map (the classes the
+  network learned). Writes `results_<route>_<run>.json` and the predictions beside the
+  training results; returns the results.
+  """
+  from jtopo import inference
+  from jtopo.data import keyframes
+  from jtopo.data import route as route_lib
+
+  workdir = pathlib.Path(workdir).absolute()
+  try:
+    config = ml_collections.ConfigDict(json.loads((workdir / "config.json").read_text()))
+  except (OSError, json.JSONDecodeError) as e:
+    raise ConfigError(workdir / "config.json", f"cannot read the run's config: {e}") from None
+  config.image_hw = tuple(config.image_hw)
+  net = inference.load(workdir)
+  task, depth = net.task, net.meta.get("inputs", "image") == "depth"
+  train_route = route_lib.Route.open(config.route) if config.route else resolve_route(config)
+  if route is not None:
+    eval_route = route_lib.Route.open(route)
+  elif query_conditions is not None:
+    from jtopo.data import vizdoom
+    kw = dict(config.route_kwargs, query_conditions=query_conditions, progress=False)
+    eval_route = vizdoom.default_route(**kw)
+  else:
+    eval_route = train_route
+  with config.unlocked():
+    config.eval_run = eval_run
+    config.data_dir = ""
+  ds = open_data(config, eval_route)
+  source = _source(ds, task, eval_run, "eval_run")
+  node_poses = None
+  if task == "place":
+    node_poses = keyframes.TopologicalMap.load(train_route).node_poses
+  trainer = steps.Trainer(net.model_def, optax.identity(),
+                          steps.make_loss_fn(task, config.loss, config.beta))
+  state = steps.TrainState(step=jax.numpy.asarray(net.step), params=net.state["params"],
+                           model_state=net.state["model_state"], opt_state=())
+  state = jax.device_put(state, trainer.replicated)
+  name = "".join(c if c.isalnum() or c in "-_" else "_" for c in eval_route.name)
+  tag = f"{name}_{eval_run}" + (f"_{query_conditions}" if query_conditions else "")
+  out = _evaluate(config, trainer, state, source, ds, eval_route, workdir, task, depth,
+                  node_poses=node_poses, tag=tag)
+  out.update(method=config.method, model=config.model, task=task,
+             route=os.fspath(eval_route.root), route_name=eval_route.name, eval_run=eval_run,
+             query_conditions=query_conditions or eval_route.meta.get("query_conditions"),
+             train_steps=net.step, num_params=net.meta.get("num_params", 0))
+  if is_main_process():
+    path = workdir / f"results_{tag}.json"
+    path.write_text(json.dumps(out, indent=2, sort_keys=True, default=str) + "\n")
   return out
 
 

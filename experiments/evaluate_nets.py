@@ -1,0 +1,42 @@
+r"""Evaluates trained workdirs on other runs, routes or ViZDoom conditions, printing one table:
+
+  python -m experiments.evaluate_nets --workdir runs/quick/vonet --workdir runs/quick/deepvo \
+      [--conditions clean,monsters,light,both | --route ROUTE_DIR] [--run query_run]
+"""
+
+import sys
+
+from absl import app, flags, logging
+
+from jtopo.errors import JtopoError
+
+flags.DEFINE_multi_string("workdir", [], "trained workdirs (repeat)")
+flags.DEFINE_string("route", None, "route folder to evaluate on (default: the training route)")
+flags.DEFINE_list("conditions", [], "ViZDoom query conditions to render and evaluate on")
+flags.DEFINE_string("run", "query_run", "traversal to evaluate on")
+FLAGS = flags.FLAGS
+
+
+def main(_):
+  if not FLAGS["verbosity"].present:
+    logging.set_verbosity(logging.WARNING)
+  import jtopo
+  from jtopo.train import evaluation, loop
+
+  jtopo.enable_compilation_cache()
+  rows = []
+  try:
+    for wd in FLAGS.workdir:
+      for cond in (FLAGS.conditions or [None]):
+        r = loop.evaluate_workdir(wd, route=FLAGS.route, eval_run=FLAGS.run,
+                                  query_conditions=cond)
+        r["overrides"] = {"condition": cond or "-"}
+        rows.append(r)
+  except JtopoError as e:
+    print(f"error: {e}", file=sys.stderr)
+    sys.exit(2)
+  print(evaluation.format_tables(rows, extra_columns=["condition"]))
+
+
+if __name__ == "__main__":
+  app.run(main)
