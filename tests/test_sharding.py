@@ -33,7 +33,7 @@ import jtopo
 from jtopo import models, pure
 from jtopo.train import steps
 
-jtopo.enable_compilation_cache()  # the explicit compile below and the step's call share it
+jtopo.enable_compilation_cache()
 
 assert jax.device_count() == 4, jax.devices()
 KW = dict(stem_features=(4, 8), block_layers=(1, 1, 1), fusion_layers=1, growth_rate=4,
@@ -61,9 +61,10 @@ def train(devices):
       info["batch_shards"] = sorted(s.data.shape[0] for s in x.addressable_shards)
       info["params_replicated"] = all(l.sharding.is_fully_replicated
                                       for l in jax.tree.leaves(state.params))
-      hlo = trainer.train_step.lower(state, b).compile().as_text()
-      info["all_reduce"] = "all-reduce" in hlo
-    state, m = trainer.train_step(state, b)
+      # The trainer's jitted step, compiled once here and then called: its HLO is what runs.
+      step = trainer.train_step.lower(state, b).compile()
+      info["all_reduce"] = "all-reduce" in step.as_text()
+    state, m = step(state, b)
     assert bool(m["finite"])
   info["params_replicated_after"] = all(l.sharding.is_fully_replicated
                                         for l in jax.tree.leaves(state.params))
