@@ -50,13 +50,24 @@ def network_workdir(config, name: str, net_config) -> pathlib.Path:
   return pathlib.Path(config.networks_dir).absolute() / f"{name}-{_config_key(net_config)}"
 
 
-def train_or_load(net_config, workdir: pathlib.Path, say=print) -> dict:
-  """`results.json` of a finished run in `workdir`, else trains (resuming any checkpoint)."""
+def train_or_load(net_config, workdir: pathlib.Path, say=print, explicit: bool = False) -> dict:
+  """`results.json` of a finished run in `workdir`, else trains (resuming any checkpoint).
+
+  A run is reused when its `config.json` equals `net_config`, or, for a workdir the user named
+  (`explicit`), whenever it has finished: its own config then stands (a differing one is
+  reported, not retrained).
+  """
   res_path = workdir / "results.json"
   cfg_path = workdir / "config.json"
   if res_path.exists() and cfg_path.exists():
-    if json.loads(cfg_path.read_text()) == configs.to_dict(net_config):
-      say(f"reusing {workdir} ({net_config.method})")
+    stored = json.loads(cfg_path.read_text())
+    wanted = configs.to_dict(net_config)
+    if stored == wanted or explicit:
+      if stored != wanted:
+        diff = sorted(k for k in set(stored) | set(wanted) if stored.get(k) != wanted.get(k))
+        say(f"reusing {workdir} ({net_config.method}) as given; its config differs in {diff}")
+      else:
+        say(f"reusing {workdir} ({net_config.method})")
       return json.loads(res_path.read_text())
   from jtopo.train import loop
   say(f"training {net_config.method} in {workdir}")
@@ -150,7 +161,8 @@ def run_topometric(config: ml_collections.ConfigDict, workdir, say=print) -> dic
   net_results, net_dirs = {}, {}
   for name, net in nets.items():
     net_dirs[name] = network_workdir(config, name, net)
-    net_results[name] = train_or_load(net, net_dirs[name], say)
+    explicit = bool(config.workdirs.get(name, "")) if "workdirs" in config else False
+    net_results[name] = train_or_load(net, net_dirs[name], say, explicit=explicit)
 
   run = route[config.vonet.eval_run]
   gt = np.asarray(run.poses, np.float64)
