@@ -163,6 +163,10 @@ def run_topometric(config: ml_collections.ConfigDict, workdir, say=print) -> dic
     net_dirs[name] = network_workdir(config, name, net)
     explicit = bool(config.workdirs.get(name, "")) if "workdirs" in config else False
     net_results[name] = train_or_load(net, net_dirs[name], say, explicit=explicit)
+    used = net_results[name].get("route")
+    if used and os.path.realpath(used) != os.path.realpath(route.root):
+      raise ConfigError(None, f"{net_dirs[name]} was trained on the route {used}, not "
+                        f"{route.root}", key=f"workdirs.{name}")
 
   run = route[config.vonet.eval_run]
   gt = np.asarray(run.poses, np.float64)
