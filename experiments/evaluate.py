@@ -110,6 +110,7 @@ def main(argv=None) -> int:
     print(f"warning: the route ({out['path_length_m']:.1f} m) is shorter than every segment "
           "length; pass shorter --lengths", file=sys.stderr)
   if args.json:
+    os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
     tmp = args.json + ".tmp"
     with open(tmp, "w") as f:
       json.dump(out, f, indent=2)

@@ -13,7 +13,7 @@ from tests.conftest import REPO
 
 
 def test_cli_on_real_kitti_00_orb_slam(shared_path, tmp_path):
-  out = tmp_path / "orb.json"
+  out = tmp_path / "new_folder" / "orb.json"  # the folder is created
   proc = subprocess.run(
       [sys.executable, "-m", "experiments.evaluate", "--gt",
        str(shared_path("data", "kitti_gt", "00.txt")), "--est",
