@@ -12,6 +12,11 @@ threads), then times their steps alternately in one process and reports examples
 fraction of the machine's float32 matmul peak (measured in the same run) each reaches, and the
 RSS each framework's training adds. Each model runs in its own subprocess (unless
 `--in-process`), so one model's memory does not inflate the next one's.
+
+Threads: by default PyTorch gets as many threads as there are cores, like XLA. On a machine
+other processes load beyond its cores, PyTorch's OpenMP threads wait on each other and its 2-thread
+step ran 9-17x slower than its 1-thread step here (XLA's thread pool does not collapse that way),
+which flatters jtopo; `--threads 1` gives the fair comparison there (measured 2026-12-14).
 """
 
 from __future__ import annotations
