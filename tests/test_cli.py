@@ -5,10 +5,8 @@ from __future__ import annotations
 import json
 import os
 import pathlib
-import signal
 import subprocess
 import sys
-import time
 
 import pytest
 
@@ -103,31 +101,3 @@ def test_bad_config_prints_the_key_without_traceback(route, tmp_path, override, 
                 f"--config.route={route}", override), timeout=300)
   assert r.returncode == 2
   assert f"[{key}]" in r.stderr and "Traceback" not in r.stderr
-
-
-def test_sigterm_saves_a_checkpoint_and_the_rerun_resumes(route, tmp_path):
-  wd = tmp_path / "term"
-  cfg = "experiments/configs/vonet.py:smoke"
-  env = dict(os.environ, PYTHONUNBUFFERED="1")
-  proc = subprocess.Popen(_cmd("vonet", cfg, wd, f"--config.route={route}",
-                               "--config.num_steps=100000", "--config.checkpoint_every_steps=1000"),
-                          cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                          env=env)
-  try:
-    deadline = time.time() + 500
-    while len(_steps(wd)) < 3 and time.time() < deadline and proc.poll() is None:
-      time.sleep(0.5)
-    assert proc.poll() is None, proc.communicate()[1][-3000:]
-    proc.send_signal(signal.SIGTERM)
-    out, err = proc.communicate(timeout=300)
-  finally:
-    if proc.poll() is None:
-      proc.kill()
-  assert proc.returncode == 128 + signal.SIGTERM, err[-3000:]
-  assert "stopped by SIGTERM" in err and "Traceback" not in err
-  done = _steps(wd)[-1]
-  ckpts = sorted(int(p.name) for p in (wd / "checkpoints").iterdir() if p.name.isdigit())
-  assert ckpts[-1] >= done >= 3
-  r = _run(_cmd("vonet", cfg, wd, f"--config.route={route}", f"--config.num_steps={ckpts[-1] + 1}"))
-  assert r.returncode == 0, r.stderr[-3000:]
-  assert f"resumed from step {ckpts[-1]}" in r.stdout

@@ -63,12 +63,24 @@ class _OrbMatcher:
   """ORB keypoints with Lowe's ratio test on Hamming distances."""
 
   def __init__(self, n_features: int, ratio: float):
-    self.orb = cv2.ORB_create(nfeatures=n_features)
+    self.n_features = n_features
+    self._orbs = {}
     self.matcher = cv2.BFMatcher(cv2.NORM_HAMMING)
     self.ratio = ratio
 
+  def _orb(self, shape):
+    # ORB's default 31-pixel patch and border leave almost no detection area in small frames
+    # (0 keypoints in a 128x96 ViZDoom frame): below 240 pixels use a 15-pixel patch and
+    # 3 pyramid levels.
+    small = min(shape[:2]) < 240
+    if small not in self._orbs:
+      kw = dict(edgeThreshold=15, patchSize=15, nlevels=3, fastThreshold=7) if small else {}
+      self._orbs[small] = cv2.ORB_create(nfeatures=self.n_features, **kw)
+    return self._orbs[small]
+
   def detect(self, img):
-    kps, desc = self.orb.detectAndCompute(_gray(_as_uint8(img)), None)
+    gray = _gray(_as_uint8(img))
+    kps, desc = self._orb(gray.shape).detectAndCompute(gray, None)
     pts = np.array([k.pt for k in kps], np.float64).reshape(-1, 2)
     return pts, desc
 
@@ -149,7 +161,7 @@ def orb_mono_vo(frames: Sequence[np.ndarray], intrinsics: Sequence[float],
 def orb_rgbd_vo(frames: Sequence[np.ndarray], depths: Sequence[np.ndarray],
                 intrinsics: Sequence[float], *, n_features: int = 3000, ratio: float = 0.8,
                 min_depth_m: float = 0.1, max_depth_m: float = 40.0, ransac_px: float = 2.0,
-                axes="kitti", return_info: bool = False):
+                max_step_m: float = 3.0, axes="kitti", return_info: bool = False):
   """RGB-D ORB VO: back-project the previous frame's keypoints, PnP + RANSAC on the current one.
 
   Metric (depth gives scale), no ground truth used.
@@ -159,6 +171,7 @@ def orb_rgbd_vo(frames: Sequence[np.ndarray], depths: Sequence[np.ndarray],
     depths: N depth maps `[H, W]` float32 in metres, aligned with the frames; 0 is invalid.
     intrinsics: `(fx, fy, cx, cy)`.
     min_depth_m, max_depth_m: depths outside are not used (noisy or invalid).
+    max_step_m: a PnP step longer than this is refused (a degenerate solution).
     return_info: also return `{"inliers": [N-1], "failed": [N-1] bool}`.
 
   Returns:
@@ -196,9 +209,12 @@ def orb_rgbd_vo(frames: Sequence[np.ndarray], depths: Sequence[np.ndarray],
           # Refine on the inliers (Levenberg-Marquardt from the RANSAC pose).
           rvec, tvec = cv2.solvePnPRefineLM(X[idx], pb_k[idx], K, None, rvec, tvec)
           R, _ = cv2.Rodrigues(rvec)
-          inliers[t - 1] = len(idx)
-          out[t - 1] = _increment(R, tvec, axes)
-          ok = True
+          # A degenerate PnP solution (few, nearly collinear inliers) can jump by kilometres:
+          # a step longer than max_step_m is refused like a failed one.
+          if np.all(np.isfinite(tvec)) and np.linalg.norm(tvec) <= max_step_m:
+            inliers[t - 1] = len(idx)
+            out[t - 1] = _increment(R, tvec, axes)
+            ok = True
     if not ok:
       failed[t - 1] = True
       out[t - 1] = out[t - 2] if t >= 2 else 0.0
@@ -296,7 +312,10 @@ def seqslam(map_frames: Sequence[np.ndarray], query_frames: Sequence[np.ndarray]
   """
   m = np.stack([seqslam_thumbnail(f, **thumb_kwargs) for f in map_frames])
   q = np.stack([seqslam_thumbnail(f, **thumb_kwargs) for f in query_frames])
-  D = np.abs(q[:, None, :] - m[None, :, :]).mean(-1)  # [Nq, Nm]
+  # [Nq, Nm], a few query rows at a time: the full [Nq, Nm, D] difference would not fit in memory.
+  D = np.empty((len(q), len(m)), np.float32)
+  for i in range(0, len(q), 16):
+    D[i:i + 16] = np.abs(q[i:i + 16, None, :] - m[None, :, :]).mean(-1)
   nq, nm = D.shape
   E = np.empty_like(D)
   for j in range(nm):
