@@ -304,7 +304,7 @@ def load(workdir, *, step: int | None = None) -> Loaded:
       raise CheckpointError(directory, "holds no complete checkpoint")
     meta = ckpts.check(step, expected=None)
     try:
-      model = models.build_model(meta["model"], **meta["model_kwargs"], rngs=_rngs(0))
+      model = models.init_model(meta["model"], seed=0, **meta["model_kwargs"])
     except (TypeError, ValueError, KeyError) as e:
       raise CheckpointError(directory / str(step) / "meta", f"cannot rebuild the model: {e}",
                             key="model") from None
@@ -316,8 +316,3 @@ def load(workdir, *, step: int | None = None) -> Loaded:
   finally:
     ckpts.close()
   return Loaded(model_def, params, model_state, meta, int(step))
-
-
-def _rngs(seed: int):
-  from flax import nnx
-  return nnx.Rngs(seed)

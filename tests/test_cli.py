@@ -5,9 +5,11 @@ from __future__ import annotations
 import json
 import os
 import pathlib
+import shutil
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 from tests import synthetic_routes
@@ -70,6 +72,42 @@ def test_locnet_smoke(route, tmp_path):
   assert res["num_frames"] == 16 and res["train_steps"] == 4
 
 
+def test_locnet_evaluated_later_uses_the_places_it_trained_on(route, tmp_path):
+  """`evaluate_nets` on a finished run equals its own evaluation, even after the route's
+  key-frames were selected again (the classes are the ones the run trained on)."""
+  from jtopo.data import keyframes
+  from jtopo.data import route as route_lib
+
+  own = tmp_path / "route"
+  shutil.copytree(route, own)
+  wd = tmp_path / "locnet"
+  r = _run(_cmd("locnet", "experiments/configs/locnet.py:smoke", wd, f"--config.route={own}"))
+  assert r.returncode == 0, r.stderr[-3000:]
+  trained = json.loads((wd / "results.json").read_text())
+  rec = json.loads((wd / "train_route.json").read_text())
+  assert rec["route"] == str(own.absolute())
+  tm = keyframes.TopologicalMap.load(route_lib.Route.open(own))
+  assert np.array_equal(np.asarray(rec["node_poses"]), tm.node_poses)
+  # Another key-frame selection on the same route: other nodes, in another number.
+  keyframes.select_keyframes(route_lib.Route.open(own), min_spacing_m=3.0).save(own)
+  assert keyframes.TopologicalMap.load(route_lib.Route.open(own)).num_nodes != tm.num_nodes
+  r = _run([sys.executable, "-m", "experiments.evaluate_nets", "--workdir", str(wd)])
+  assert r.returncode == 0, r.stderr[-3000:]
+  later = json.loads((wd / f"results_{trained['route_name']}_query_run.json").read_text())
+  assert later["accuracy_1m"] == pytest.approx(trained["accuracy_1m"], abs=1e-12)
+  assert later["num_places"] == trained["num_places"]
+
+
+def test_conditions_need_the_default_route(route, tmp_path):
+  wd = tmp_path / "locnet"
+  r = _run(_cmd("locnet", "experiments/configs/locnet.py:smoke", wd, f"--config.route={route}"))
+  assert r.returncode == 0, r.stderr[-3000:]
+  r = _run([sys.executable, "-m", "experiments.evaluate_nets", "--workdir", str(wd),
+            "--conditions", "clean"])
+  assert r.returncode == 2
+  assert "config.json" in r.stderr and "make_routes" in r.stderr and "Traceback" not in r.stderr
+
+
 def test_baselines_smoke_deepvo(route, tmp_path):
   wd = tmp_path / "deepvo"
   r = _run(_cmd("baselines", "experiments/configs/baselines.py:deepvo,smoke", wd,
@@ -95,7 +133,10 @@ def test_sweep_smoke_two_values(route, tmp_path):
 
 @pytest.mark.parametrize("override,key", [("--config.batch_szie=2", "batch_szie"),
                                           ("--config.beta=ten", "beta"),
-                                          ("--config.model=vonet9", "model")])
+                                          ("--config.model=vonet9", "model"),
+                                          ("--config.augmentation.preset=strong",
+                                           "augmentation.preset"),
+                                          ("--config.lr_schedule=linear", "lr_schedule")])
 def test_bad_config_prints_the_key_without_traceback(route, tmp_path, override, key):
   r = _run(_cmd("vonet", "experiments/configs/vonet.py:smoke", tmp_path / "bad",
                 f"--config.route={route}", override), timeout=300)

@@ -261,3 +261,20 @@ def test_rbg_dropout_keeps_nnx_dropout_semantics():
   np.testing.assert_array_equal(np.asarray(again(x)), y)  # a function of the seed
   drop.eval()
   np.testing.assert_array_equal(np.asarray(drop(x)), np.asarray(x))
+
+
+@pytest.mark.parametrize("name", ["vonet", "locnet121", "resnet34", "deepvo"])
+def test_init_model_equals_the_eager_build(name):
+  # One compiled program for all initialisers, the same numbers as building op by op.
+  key = jax.random.fold_in(jax.random.key(3), 0)
+  eager = nnx.state(models.build_model(name, rngs=nnx.Rngs(key), **TINY[name]))
+  jitted = nnx.state(models.init_model(name, key=key, **TINY[name]))
+  a, b = nnx.to_pure_dict(eager), nnx.to_pure_dict(jitted)
+  assert jax.tree.structure(a) == jax.tree.structure(b)
+  for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+    if jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key):
+      x, y = jax.random.key_data(x), jax.random.key_data(y)
+    np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-6, atol=1e-7)
+  shapes = jax.tree.map(lambda s: (s.shape, s.dtype),
+                        nnx.to_pure_dict(nnx.state(models.abstract_model(name, **TINY[name]))))
+  assert shapes == jax.tree.map(lambda x: (x.shape, x.dtype), b)

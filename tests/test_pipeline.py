@@ -193,6 +193,61 @@ def test_jitter_known_answers():
   np.testing.assert_allclose(cast, np.clip(img * [2.0, 1.0, 0.5], 0, 1), atol=1e-6)
 
 
+
+def test_place_augmentation_known_answers():
+  img = np.random.default_rng(0).uniform(0.2, 0.8, size=(8, 10, 3)).astype(np.float32)
+  ident = {"brightness": 0.0, "contrast": 1.0, "saturation": 1.0, "gains": np.ones(3)}
+  j = pipeline.apply_jitter
+  np.testing.assert_allclose(j(img, dict(ident, exposure=0.5)), img * 0.5, atol=1e-6)
+  np.testing.assert_allclose(j(img, dict(ident, gamma=2.0)), img ** 2, atol=1e-6)
+  fog = np.array([0.3, 0.4, 0.5], np.float32)
+  np.testing.assert_allclose(j(img, dict(ident, haze=0.25, haze_colour=fog)),
+                             0.75 * img + 0.25 * fog, atol=1e-6)
+  # A full-size crop is the image; a half-size crop at the top-left corner is that quarter.
+  np.testing.assert_allclose(j(img, dict(ident, crop=(1.0, 0.3, 0.7))), img, atol=1e-6)
+  quarter = j(img, dict(ident, crop=(0.5, 0.0, 0.0)))
+  np.testing.assert_allclose(quarter, cv2.resize(img[:4, :5], (10, 8)), atol=1e-6)
+  # The erased rectangle: 10 % of 80 pixels at aspect 1 -> 3x3 at the bottom-right corner.
+  colour = np.array([1.0, 0.0, 0.5], np.float32)
+  er = j(img, dict(ident, erase=(0.1, 1.0, 1.0, 1.0, colour)))
+  np.testing.assert_allclose(er[5:, 7:], np.broadcast_to(colour, (3, 3, 3)))
+  np.testing.assert_allclose(er[:5], img[:5], atol=1e-6)
+  noisy = j(img, dict(ident, noise_std=0.05, noise_seed=3))
+  assert 0.03 < float(np.std(noisy - img)) < 0.07
+  np.testing.assert_array_equal(noisy, j(img, dict(ident, noise_std=0.05, noise_seed=3)))
+
+
+def test_place_augmentation_draws_and_ranges():
+  rng = np.random.default_rng(0)
+  # The default ranges draw only the four photometric parts (older runs keep their streams).
+  assert set(pipeline.Augmentation().sample(rng)) == {"brightness", "contrast", "saturation",
+                                                      "gains"}
+  aug = pipeline.Augmentation.places()
+  img = np.random.default_rng(1).uniform(0, 1, size=(48, 64, 3)).astype(np.float32)
+  outs = [pipeline.apply_jitter(img, aug.sample(rng)) for _ in range(50)]
+  assert all(o.shape == img.shape and o.dtype == np.float32 for o in outs)
+  assert all(float(o.min()) >= 0.0 and float(o.max()) <= 1.0 for o in outs)
+  assert {"crop", "haze", "gamma", "noise_std", "exposure"} <= set(aug.sample(rng))
+  a = pipeline.Augmentation.places().sample(np.random.default_rng(5))
+  b = pipeline.Augmentation.places().sample(np.random.default_rng(5))
+  assert a.keys() == b.keys() and a["crop"] == b["crop"]
+  with pytest.raises(ConfigError, match="augmentation.darken"):
+    pipeline.Augmentation(darken=1.5)
+  with pytest.raises(ConfigError, match="augmentation.noise_std"):
+    pipeline.Augmentation(noise_std=-1.0)
+
+
+def test_vo_pairs_refuse_a_crop(data):
+  _, ds = data
+  with pytest.raises(ConfigError, match="augmentation.scale"):
+    pipeline.vo_dataset(ds.vo["map_run"], batch_size=2, image_hw=HW, seed=0, train=True,
+                        augmentation=pipeline.Augmentation(scale=0.1))
+  # Places take it, and keep fixed shapes.
+  b = next(pipeline.make_iterator(pipeline.place_dataset(
+      ds.places["map_run"], batch_size=2, image_hw=HW, seed=0, train=True,
+      augmentation=pipeline.Augmentation.places())))
+  assert b["image"].shape == (2, *HW, 3) and 0.0 <= b["image"].min() <= b["image"].max() <= 1.0
+
 @pytest.mark.slow
 def test_end_to_end_on_a_vizdoom_route(tmp_path):
   # The renderer's real output through key-frames, both TFDS builds and the pipelines.

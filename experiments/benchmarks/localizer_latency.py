@@ -33,9 +33,9 @@ def build(vonet_variant: str, locnet_variant: str, hw, num_places: int):
   vo_kw, _ = tt.model_kwargs(f"vonet:{vonet_variant}")
   loc_kw, _ = tt.model_kwargs(f"locnet:{locnet_variant}")
   depth = "locnet121"
-  vo_def, vo_p, vo_s = pure.split_model(models.build_model("vonet", **vo_kw), "vo")
+  vo_def, vo_p, vo_s = pure.split_model(models.init_model("vonet", **vo_kw), "vo")
   loc_def, loc_p, loc_s = pure.split_model(
-      models.build_model(depth, num_places=num_places, **loc_kw), "place")
+      models.init_model(depth, num_places=num_places, **loc_kw), "place")
 
   @jax.jit
   def vo(prev, cur):

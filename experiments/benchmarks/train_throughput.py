@@ -80,7 +80,7 @@ def jtopo_side(name: str, hw, batch: int, kw: dict, cfg, impl: str | None = None
     kw = dict(kw, num_places=NUM_PLACES)
   if impl:
     kw = dict(kw, impl=impl)
-  model = models.build_model(name, seed=0, **kw)
+  model = models.init_model(name, seed=0, **kw)  # as the training runs build it
   model_def, params, model_state = pure.split_model(model, task)
   del model
   tx = (optax.adam(cfg.learning_rate) if cfg.optimizer == "adam" else

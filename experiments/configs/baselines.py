@@ -34,8 +34,7 @@ def get_config(arg: str = "deepvo,quick"):
       c.batch_size = 4
       c.image_hw = (32, 32)
     elif variant == "quick":
-      c.image_hw = (48, 64)
-      c.num_epochs = 10
+      common.places_quick(c)
     return c
   if name == "deepvo":
     c.loss = "l2"  # equal weights on translation and rotation (Mohanty et al.)
@@ -65,7 +64,7 @@ def get_config(arg: str = "deepvo,quick"):
         k.hidden = 16
         k.head_hidden = 8
   elif variant == "quick":
-    c.num_epochs = 15
+    c.num_epochs = 20
     if name != "depthvo":
       k.widths = (32, 96, 128, 96, 96)
       if name == "deepvo":

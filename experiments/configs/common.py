@@ -43,7 +43,11 @@ def base(model: str, method: str, variant: str) -> ml_collections.ConfigDict:
   c.num_epochs = 100
   c.num_steps = 0              # > 0 overrides num_epochs
   c.image_hw = (384, 512)      # network input (height, width)
-  c.augment = True             # photometric jitter of the training images
+  c.augment = True             # jitter of the training images (see jtopo.data.pipeline)
+  # `preset`: "default" (photometric) or "places" (also haze, noise, occluders, off-path
+  # crops); other keys override a field of `jtopo.data.pipeline.Augmentation`.
+  c.augmentation = ml_collections.ConfigDict({"preset": "default"})
+  c.lr_schedule = "staircase"  # or "cosine": to zero over the run
   c.seed = 0
   # Data: a route folder; empty -> the default ViZDoom route with `route_kwargs`
   # (jtopo.data.vizdoom.default_route, rendered on first use).
@@ -83,10 +87,24 @@ def base(model: str, method: str, variant: str) -> ml_collections.ConfigDict:
 
 
 def places_optimizer(c: ml_collections.ConfigDict) -> None:
-  """LocNet's optimiser (Section 4): SGD with Nesterov momentum at 0.01, no decay."""
+  """LocNet's optimiser (Section 4): SGD with Nesterov momentum at 0.01, no decay.
+
+  Also the place classifiers' augmentation (`Augmentation.places`): the networks learn the
+  places from one clean traversal and must recognise them in other light, haze and company.
+  """
+  c.augmentation = ml_collections.ConfigDict({"preset": "places"})
   c.loss = "xent"
   c.optimizer = "sgd"
   c.learning_rate = 0.01
   c.momentum = 0.9
   c.nesterov = True
   c.lr_decay = 1.0
+
+
+def places_quick(c: ml_collections.ConfigDict) -> None:
+  """The place classifiers' CPU demo: 48x64 input, 40 epochs, SGD+Nesterov from 0.02 with a
+  cosine decay (the paper's constant 0.01 learns too slowly for a 20-minute run)."""
+  c.image_hw = (48, 64)
+  c.num_epochs = 40
+  c.learning_rate = 0.02
+  c.lr_schedule = "cosine"

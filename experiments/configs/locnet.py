@@ -31,6 +31,5 @@ def get_config(arg: str = "quick"):
     c.batch_size = 4
     c.image_hw = (32, 32)
   elif variant == "quick":
-    c.image_hw = (48, 64)
-    c.num_epochs = 10
+    common.places_quick(c)
   return c

@@ -38,5 +38,5 @@ def get_config(arg: str = "quick"):
     k.growth_rate = 12
     k.hidden = 128
     k.head_hidden = 64
-    c.num_epochs = 15
+    c.num_epochs = 20
   return c

@@ -20,6 +20,7 @@ Conventions every model keeps:
 
 from __future__ import annotations
 
+import jax
 from flax import nnx
 
 from jtopo.models import classical, pretrained
@@ -85,8 +86,35 @@ def build_model(name: str, *, rngs: nnx.Rngs | None = None, seed: int = 0, **kwa
   return _BUILDERS[key](kwargs)
 
 
+def init_model(name: str, *, key=None, seed: int = 0, **kwargs):
+  """`build_model` with all the initialisers run as one compiled XLA program.
+
+  Built eagerly, every initialiser (one per layer shape) is its own small XLA compile: about
+  50 of them, tens of seconds for a DenseNet on a 2-core CPU before the first step. Under
+  `nnx.jit` the whole construction is one program (and one entry of the persistent cache).
+  The values equal the eager build's (the same keys drive the same random functions).
+
+  Args:
+    name: a key of `MODEL_KINDS`.
+    key: the `jax.random` key of `nnx.Rngs(key)`; default `jax.random.key(seed)`.
+    **kwargs: constructor arguments, as for `build_model`.
+  """
+  key = jax.random.key(seed) if key is None else key
+
+  @nnx.jit
+  def make(k):
+    return build_model(name, rngs=nnx.Rngs(k), **kwargs)
+
+  return make(key)
+
+
+def abstract_model(name: str, **kwargs):
+  """The model's structure with `jax.ShapeDtypeStruct` leaves (no initialiser runs)."""
+  return nnx.eval_shape(lambda: build_model(name, rngs=nnx.Rngs(0), **kwargs))
+
+
 __all__ = [
-    "MODEL_KINDS", "MODEL_INPUTS", "build_model",
+    "MODEL_KINDS", "MODEL_INPUTS", "build_model", "init_model", "abstract_model",
     "VONet", "VONetStream", "LocNet", "DeepVO", "CnnBspp", "DepthVONet", "ResNet",
     "DenseNet", "DenseBlock", "DenseLayer", "TransitionLayer", "SpatialPyramidPooling",
     "AlexNetStream", "BasicBlock", "Bottleneck", "Conv1x1", "adaptive_pool", "normalize_image",

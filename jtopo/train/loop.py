@@ -26,6 +26,7 @@ Orbax's collective checkpoint writes.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import os
 import pathlib
@@ -116,6 +117,28 @@ def check_config(config: ml_collections.ConfigDict) -> None:
   if not config.learning_rate > 0:
     raise ConfigError(None, f"must be positive, got {config.learning_rate}",
                       key="learning_rate")
+  make_augmentation(config)
+  if config.get("lr_schedule", "staircase") not in ("staircase", "cosine"):
+    raise ConfigError(None, f"unknown schedule {config.lr_schedule!r}; known: staircase, "
+                      f"cosine", key="lr_schedule")
+
+
+def make_augmentation(config):
+  """`config.augmentation` (optional): `preset` ("default" or "places") and field overrides."""
+  from jtopo.data import pipeline
+
+  spec = dict(config.get("augmentation") or {})
+  preset = spec.pop("preset", "default")
+  presets = {"default": pipeline.Augmentation, "places": pipeline.Augmentation.places}
+  if preset not in presets:
+    raise ConfigError(None, f"unknown augmentation preset {preset!r}; known: "
+                      f"{', '.join(presets)}", key="augmentation.preset")
+  fields = {f.name for f in dataclasses.fields(pipeline.Augmentation)}
+  for k in spec:
+    if k not in fields:
+      raise ConfigError(None, f"unknown augmentation field; known: {', '.join(sorted(fields))}",
+                        key=f"augmentation.{k}")
+  return presets[preset](**spec)
 
 
 # ----------------------------------------------------------------------------- optimiser
@@ -131,16 +154,26 @@ def _sgd(config, schedule):
 OPTIMIZERS = {"adam": _adam, "sgd": _sgd}
 
 
-def make_optimizer(config, steps_per_epoch: int):
+def make_optimizer(config, steps_per_epoch: int, total_steps: int = 0):
   """The paper's optimisers: `(tx, schedule)`.
 
   VONet: Adam at `learning_rate` (1e-3) multiplied by `lr_decay` (0.99) every `lr_decay_epochs`
   (2) epochs (a staircase). LocNet: SGD with Nesterov momentum (`momentum`) at 0.01.
-  `lr_decay = 1` keeps the rate constant.
+  `lr_decay = 1` keeps the rate constant. `config.lr_schedule = "cosine"` (optional field)
+  decays from `learning_rate` to zero over `total_steps` instead.
   """
-  every = max(1, int(round(config.lr_decay_epochs * steps_per_epoch)))
-  schedule = optax.exponential_decay(config.learning_rate, transition_steps=every,
-                                     decay_rate=config.lr_decay, staircase=True)
+  kind = config.get("lr_schedule", "staircase")
+  if kind == "cosine":  # to zero over the run (`total_steps`)
+    if not total_steps:
+      raise ConfigError(None, "a cosine schedule needs the run's length", key="lr_schedule")
+    schedule = optax.cosine_decay_schedule(config.learning_rate, decay_steps=total_steps)
+  elif kind == "staircase":
+    every = max(1, int(round(config.lr_decay_epochs * steps_per_epoch)))
+    schedule = optax.exponential_decay(config.learning_rate, transition_steps=every,
+                                       decay_rate=config.lr_decay, staircase=True)
+  else:
+    raise ConfigError(None, f"unknown schedule {kind!r}; known: staircase, cosine",
+                      key="lr_schedule")
   tx = OPTIMIZERS[config.optimizer](config, schedule)
   if config.grad_clip_norm > 0:
     tx = optax.chain(optax.clip_by_global_norm(config.grad_clip_norm), tx)
@@ -285,9 +318,9 @@ def data_seed(seed: int) -> int:
   return int(jax.random.randint(k, (), 0, 2 ** 31 - 1))
 
 
-def model_rngs(seed: int) -> nnx.Rngs:
-  """The model's RNG streams: initialisation and dropout keys from `fold_in(key(seed), 0)`."""
-  return nnx.Rngs(jax.random.fold_in(jax.random.key(seed), 0))
+def model_key(seed: int):
+  """The key of the model's RNG streams (initialisation, dropout): `fold_in(key(seed), 0)`."""
+  return jax.random.fold_in(jax.random.key(seed), 0)
 
 
 # ----------------------------------------------------------------------------- the run
@@ -336,19 +369,19 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir) -> dict:
   train_ds = make_ds(train_source, batch_size=local_batch, image_hw=tuple(config.image_hw),
                      seed=data_seed(config.seed), train=True, num_epochs=None,
                      shard_index=pid, shard_count=nproc, depth=depth,
-                     augmentation=pipeline.Augmentation() if config.augment else None)
+                     augmentation=make_augmentation(config) if config.augment else None)
   train_iter = pipeline.make_iterator(train_ds, config.worker_count)
 
   model_kwargs = dict(config.model_kwargs)
   if task == "place":
     model_kwargs["num_places"] = int(ds.topomap.num_nodes)
   try:
-    model = models.build_model(config.model, rngs=model_rngs(config.seed), **model_kwargs)
+    model = models.init_model(config.model, key=model_key(config.seed), **model_kwargs)
   except (TypeError, ValueError) as e:
     raise ConfigError(None, f"cannot build {config.model!r}: {e}", key="model_kwargs") from None
   model_def, params, model_state = pure.split_model(model, task, inputs)
   del model
-  tx, schedule = make_optimizer(config, steps_per_epoch)
+  tx, schedule = make_optimizer(config, steps_per_epoch, total_steps)
   trainer = steps.Trainer(model_def, tx, steps.make_loss_fn(task, config.loss, config.beta),
                           learning_rate=schedule)
   num_params = pure.count_params(params)
@@ -366,6 +399,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir) -> dict:
   # above) must leave the config.json that describes that checkpoint as it was.
   if main:
     configs.write_json(config, workdir / "config.json")
+    _write_train_route(workdir, route, ds.topomap if task == "place" else None)
 
   say(f"{config.method}: {config.model} ({evaluation.format_params(num_params)} parameters), "
       f"{len(train_source)} training examples of {route.name}:{config.train_run}, "
@@ -546,6 +580,38 @@ def _evaluate(config, trainer, state, eval_source, ds, route, workdir, task, dep
   return out
 
 
+TRAIN_ROUTE_JSON = "train_route.json"
+
+
+def _write_train_route(workdir: pathlib.Path, route, topomap) -> None:
+  """Records the route a run trained on and, for places, its classes' poses.
+
+  `config.route` may be empty (the default ViZDoom route), and the default changes with the
+  renderer's version: evaluating later must use the route and key-frames trained on.
+  """
+  rec = {"route": os.fspath(route.root), "route_name": route.name}
+  if topomap is not None:
+    rec["node_poses"] = np.asarray(topomap.node_poses, np.float64).tolist()
+  tmp = workdir / f".tmp-{TRAIN_ROUTE_JSON}"
+  tmp.write_text(json.dumps(rec) + "\n")
+  os.replace(tmp, workdir / TRAIN_ROUTE_JSON)
+
+
+def _read_train_route(workdir: pathlib.Path) -> dict:
+  """`train_route.json`, else the route named by `results.json`, else `{}` (older runs)."""
+  for name in (TRAIN_ROUTE_JSON, "results.json"):
+    path = workdir / name
+    if not path.exists():
+      continue
+    try:
+      rec = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as e:
+      raise ConfigError(path, f"cannot read the run's training route: {e}") from None
+    if rec.get("route"):
+      return rec
+  return {}
+
+
 def evaluate_workdir(workdir, *, route=None, eval_run: str = "query_run",
                      query_conditions: str | None = None) -> dict:
   """Evaluates a trained workdir's latest checkpoint on another run, route or condition.
@@ -573,11 +639,21 @@ def evaluate_workdir(workdir, *, route=None, eval_run: str = "query_run",
   config.image_hw = tuple(config.image_hw)
   net = inference.load(workdir)
   task, depth = net.task, net.meta.get("inputs", "image") == "depth"
-  train_route = route_lib.Route.open(config.route) if config.route else resolve_route(config)
+  trained_on = _read_train_route(workdir)
+  if trained_on:
+    train_route = route_lib.Route.open(trained_on["route"])
+  else:
+    train_route = route_lib.Route.open(config.route) if config.route else resolve_route(config)
   if route is not None:
     eval_route = route_lib.Route.open(route)
   elif query_conditions is not None:
     from jtopo.data import vizdoom
+
+    if config.route:
+      raise ConfigError(workdir / "config.json", f"query conditions render the default ViZDoom "
+                        f"route, but this run trained on {config.route}; render that route's "
+                        f"conditions with experiments.make_routes and pass it as the route",
+                        key="route")
     kw = dict(config.route_kwargs, query_conditions=query_conditions, progress=False)
     eval_route = vizdoom.default_route(**kw)
   else:
@@ -589,7 +665,10 @@ def evaluate_workdir(workdir, *, route=None, eval_run: str = "query_run",
   source = _source(ds, task, eval_run, "eval_run")
   node_poses = None
   if task == "place":
-    node_poses = keyframes.TopologicalMap.load(train_route).node_poses
+    if "node_poses" in trained_on:
+      node_poses = np.asarray(trained_on["node_poses"], np.float64)
+    else:
+      node_poses = keyframes.TopologicalMap.load(train_route).node_poses
   trainer = steps.Trainer(net.model_def, optax.identity(),
                           steps.make_loss_fn(task, config.loss, config.beta))
   state = steps.TrainState(step=jax.numpy.asarray(net.step), params=net.state["params"],

@@ -119,8 +119,9 @@ class Trainer:
 
     The arrays are copied: the train step donates its input state, and `params` stays usable.
     """
+    # Jitted: eagerly, every distinct parameter shape's zeros would be an XLA compile.
     state = TrainState(step=jnp.zeros((), jnp.int32), params=params, model_state=model_state,
-                       opt_state=self.tx.init(params))
+                       opt_state=jax.jit(self.tx.init)(params))
     return jax.device_put(state, self.replicated, may_alias=False)
 
   def abstract_state(self, params, model_state) -> TrainState:
