@@ -21,7 +21,7 @@ import dataclasses
 import math
 import os
 import tempfile
-from typing import Iterator
+from typing import Iterator, Sequence
 
 import numpy as np
 
@@ -77,18 +77,24 @@ def _lines(path) -> Iterator[tuple[int, list[str]]]:
     raise PoseFileError(path, f"not a text file ({e.reason} at byte {e.start})") from None
 
 
-def _floats(path, lineno: int, fields: list[str], names=None) -> list[float]:
+def parse_floats(path, lineno: int, fields: Sequence[str], names=None,
+                 first_column: int = 1) -> list[float]:
+  """The finite floats of one line's `fields`, or `PoseFileError` naming line and column.
+
+  `names` (optional) label the columns in messages; `first_column` is the 1-based column of
+  `fields[0]` in the line (for lines whose first fields are not numbers).
+  """
   values = []
   for col, text in enumerate(fields):
+    name = f" ({names[col]})" if names else ""
     try:
       v = float(text)
     except ValueError:
-      name = f" ({names[col]})" if names else ""
-      raise PoseFileError(path, f"column {col + 1}{name}: {text!r} is not a number",
+      raise PoseFileError(path, f"column {col + first_column}{name}: {text!r} is not a number",
                           line=lineno) from None
     if not math.isfinite(v):
-      name = f" ({names[col]})" if names else ""
-      raise PoseFileError(path, f"column {col + 1}{name}: {text} is not finite", line=lineno)
+      raise PoseFileError(path, f"column {col + first_column}{name}: {text} is not finite",
+                          line=lineno)
     values.append(v)
   return values
 
@@ -135,7 +141,7 @@ def read_kitti(path, *, rotation_tol: float = ROTATION_TOL):
     elif len(fields) != ncols:
       raise PoseFileError(path, f"expected {ncols} columns like the lines before, got "
                           f"{len(fields)}", line=lineno)
-    rows.append(_floats(path, lineno, fields))
+    rows.append(parse_floats(path, lineno, fields))
     linenos.append(lineno)
   _require_rows(path, len(rows))
   data = np.asarray(rows, np.float64)
@@ -192,7 +198,7 @@ def read_tum(path):
     if len(fields) != 8:
       raise PoseFileError(path, f"expected 8 columns (timestamp tx ty tz qx qy qz qw), got "
                           f"{len(fields)}", line=lineno)
-    v = _floats(path, lineno, fields, TUM_COLUMNS)
+    v = parse_floats(path, lineno, fields, TUM_COLUMNS)
     qn = math.sqrt(sum(c * c for c in v[4:]))
     if abs(qn - 1.0) > ROTATION_TOL * 10:
       raise PoseFileError(path, f"quaternion has norm {qn:.4f}, expected 1", line=lineno)
@@ -232,7 +238,7 @@ def read_route_csv(path) -> RouteTrajectory:
     if len(fields) != 5:
       raise PoseFileError(path, f"expected 5 columns ({','.join(ROUTE_CSV_HEADER)}), got "
                           f"{len(fields)}", line=lineno)
-    v = _floats(path, lineno, fields, ROUTE_CSV_HEADER)
+    v = parse_floats(path, lineno, fields, ROUTE_CSV_HEADER)
     if v[0] != int(v[0]) or v[0] < 0:
       raise PoseFileError(path, f"column 1 (frame): {fields[0]!r} is not a non-negative integer",
                           line=lineno)

@@ -223,6 +223,27 @@ def test_cambridge_bad_line(tmp_path):
     convert.convert_cambridge(scene, tmp_path / "route")
 
 
+
+def test_cambridge_and_floc_name_the_bad_column(tmp_path):
+  scene = tmp_path / "ShopFacade"
+  _make_cambridge(scene, np.eye(3))
+  lines = (scene / "dataset_test.txt").read_text().splitlines()
+  parts = lines[5].split()
+  parts[2] = "y?"
+  lines[5] = " ".join(parts)
+  (scene / "dataset_test.txt").write_text("\n".join(lines) + "\n")
+  with pytest.raises(PoseFileError, match=r"dataset_test.txt:6: column 3 \(Y\): 'y\?' is not a"):
+    convert.convert_cambridge(scene, tmp_path / "route")
+  _make_floc(tmp_path / "floc")
+  nodes = tmp_path / "floc" / "map_run" / "nodes.csv"
+  lines = nodes.read_text().splitlines()
+  parts = lines[2].split(",")
+  parts[3] = "nan"
+  lines[2] = ",".join(parts)
+  nodes.write_text("\n".join(lines) + "\n")
+  with pytest.raises(PoseFileError, match=r"nodes.csv:3: column 4 \(y\): nan is not finite"):
+    convert.convert_floc(tmp_path / "floc", tmp_path / "route2")
+
 def _make_floc(root: pathlib.Path):
   truth = {}
   for run, shift in (("map_run", 0.0), ("query_run", 0.3)):

@@ -436,6 +436,8 @@ def convert_tum(sequences: Sequence, out, *, names: Sequence[str] | None = None,
 # ---------------------------------------------------------------------------------------------
 # Cambridge Landmarks
 
+CAMBRIDGE_FIELDS = ("image", "X", "Y", "Z", "W", "P", "Q", "R")
+
 
 def read_cambridge_split(path) -> tuple[list[str], np.ndarray]:
   """Reads `dataset_train.txt` / `dataset_test.txt` of a Cambridge Landmarks scene.
@@ -460,12 +462,8 @@ def read_cambridge_split(path) -> tuple[list[str], np.ndarray]:
     if len(parts) != 8:
       raise PoseFileError(path, f"expected 'image X Y Z W P Q R', got {len(parts)} fields",
                           line=lineno)
-    try:
-      v = np.asarray([float(x) for x in parts[1:]])
-    except ValueError:
-      raise PoseFileError(path, "pose fields must be numbers", line=lineno) from None
-    if not np.all(np.isfinite(v)):
-      raise PoseFileError(path, "pose is not finite", line=lineno)
+    v = np.asarray(poses_lib.parse_floats(path, lineno, parts[1:], CAMBRIDGE_FIELDS[1:],
+                                          first_column=2))
     qn = np.linalg.norm(v[3:])
     if abs(qn - 1.0) > 0.01:
       raise PoseFileError(path, f"quaternion has norm {qn:.4f}, expected 1", line=lineno)
@@ -556,13 +554,8 @@ def read_floc_nodes(path) -> tuple[list[str], np.ndarray, np.ndarray]:
       if len(parts) != len(FLOC_HEADER):
         raise PoseFileError(path, f"expected {len(FLOC_HEADER)} columns, got {len(parts)}",
                             line=lineno)
-      try:
-        v = np.asarray([float(x) for x in parts[1:]])
-      except ValueError:
-        raise PoseFileError(path, "pose fields must be numbers", line=lineno) from None
-      if not np.all(np.isfinite(v)):
-        bad = FLOC_HEADER[1 + int(np.nonzero(~np.isfinite(v))[0][0])]
-        raise PoseFileError(path, f"column {bad} is not finite", line=lineno)
+      v = np.asarray(poses_lib.parse_floats(path, lineno, parts[1:], FLOC_HEADER[1:],
+                                            first_column=2))
       T = np.eye(4)
       T[:3, :3] = geometry.quat_to_rotation(v[4:], "wxyz")
       T[:3, 3] = v[1:4]

@@ -104,6 +104,31 @@ def _increment(R_cur_prev: np.ndarray, t_cur_prev: np.ndarray, axes) -> np.ndarr
   return geometry.se3_to_se2(T, axes)
 
 
+def _track(frames: list, orb: _OrbMatcher, estimate, axes, return_info: bool):
+  """The frame-to-frame loop both ORB VOs share.
+
+  `estimate(t, pa, pb)` turns the matched points of frames t-1 and t into
+  `(R_cur_prev, t_cur_prev, inliers)`, or None when the step fails; a failed step repeats
+  the previous increment (constant velocity) and is flagged in `info["failed"]`.
+  """
+  out = np.zeros((len(frames) - 1, 3))
+  inliers = np.zeros(len(frames) - 1, np.int64)
+  failed = np.zeros(len(frames) - 1, bool)
+  prev = orb.detect(frames[0])
+  for t in range(1, len(frames)):
+    cur = orb.detect(frames[t])
+    pa, pb = orb.match(prev, cur)
+    est = estimate(t, pa, pb)
+    if est is None:
+      failed[t - 1] = True
+      out[t - 1] = out[t - 2] if t >= 2 else 0.0
+    else:
+      R, tvec, inliers[t - 1] = est
+      out[t - 1] = _increment(R, tvec, axes)
+    prev = cur
+  return (out, {"inliers": inliers, "failed": failed}) if return_info else out
+
+
 def orb_mono_vo(frames: Sequence[np.ndarray], intrinsics: Sequence[float],
                 step_lengths_m: Sequence[float], *, n_features: int = 3000, ratio: float = 0.8,
                 ransac_px: float = 1.0, axes="kitti", return_info: bool = False):
@@ -129,33 +154,23 @@ def orb_mono_vo(frames: Sequence[np.ndarray], intrinsics: Sequence[float],
     raise ValueError(f"need {len(frames) - 1} step lengths for {len(frames)} frames, got "
                      f"{len(steps)}")
   K = _camera_matrix(intrinsics)
-  orb = _OrbMatcher(n_features, ratio)
-  out = np.zeros((len(frames) - 1, 3))
-  inliers = np.zeros(len(frames) - 1, np.int64)
-  failed = np.zeros(len(frames) - 1, bool)
-  prev = orb.detect(frames[0])
-  for t in range(1, len(frames)):
-    cur = orb.detect(frames[t])
-    pa, pb = orb.match(prev, cur)
-    ok = False
-    if len(pa) >= 8:
-      # USAC_ACCURATE (graph-cut RANSAC with local optimisation): plain RANSAC picks a
-      # sideways-motion solution on some KITTI steps; this one does not (measured on seq. 06).
-      E, mask = cv2.findEssentialMat(pa, pb, K, method=cv2.USAC_ACCURATE, prob=0.999,
-                                     threshold=ransac_px)
-      if E is not None and E.shape[0] >= 3:
-        E = E[:3]  # several solutions come stacked; recoverPose's chirality check picks one
-        n, R, tvec, mask = cv2.recoverPose(E, pa, pb, K, mask=mask)
-        inliers[t - 1] = int(n)
-        if n >= 8:
-          tvec = tvec.reshape(3) / max(np.linalg.norm(tvec), 1e-12) * steps[t - 1]
-          out[t - 1] = _increment(R, tvec, axes)
-          ok = True
-    if not ok:
-      failed[t - 1] = True
-      out[t - 1] = out[t - 2] if t >= 2 else 0.0
-    prev = cur
-  return (out, {"inliers": inliers, "failed": failed}) if return_info else out
+
+  def estimate(t, pa, pb):
+    if len(pa) < 8:
+      return None
+    # USAC_ACCURATE (graph-cut RANSAC with local optimisation): plain RANSAC picks a
+    # sideways-motion solution on some KITTI steps; this one does not (measured on seq. 06).
+    E, mask = cv2.findEssentialMat(pa, pb, K, method=cv2.USAC_ACCURATE, prob=0.999,
+                                   threshold=ransac_px)
+    if E is None or E.shape[0] < 3:
+      return None
+    E = E[:3]  # several solutions come stacked; recoverPose's chirality check picks one
+    n, R, tvec, mask = cv2.recoverPose(E, pa, pb, K, mask=mask)
+    if n < 8:
+      return None
+    return R, tvec.reshape(3) / max(np.linalg.norm(tvec), 1e-12) * steps[t - 1], int(n)
+
+  return _track(frames, _OrbMatcher(n_features, ratio), estimate, axes, return_info)
 
 
 def orb_rgbd_vo(frames: Sequence[np.ndarray], depths: Sequence[np.ndarray],
@@ -182,44 +197,36 @@ def orb_rgbd_vo(frames: Sequence[np.ndarray], depths: Sequence[np.ndarray],
     raise ValueError(f"got {len(frames)} frames but {len(depths)} depth maps")
   K = _camera_matrix(intrinsics)
   fx, fy, cx, cy = (float(v) for v in intrinsics)
-  orb = _OrbMatcher(n_features, ratio)
-  out = np.zeros((len(frames) - 1, 3))
-  inliers = np.zeros(len(frames) - 1, np.int64)
-  failed = np.zeros(len(frames) - 1, bool)
-  prev = orb.detect(frames[0])
-  for t in range(1, len(frames)):
-    cur = orb.detect(frames[t])
-    pa, pb = orb.match(prev, cur)
-    ok = False
+
+  def estimate(t, pa, pb):
+    if not len(pa):
+      return None
     d = np.asarray(depths[t - 1], np.float64)
-    if len(pa):
-      u = np.clip(np.round(pa[:, 0]).astype(int), 0, d.shape[1] - 1)
-      v = np.clip(np.round(pa[:, 1]).astype(int), 0, d.shape[0] - 1)
-      z = d[v, u]
-      keep = (z > min_depth_m) & (z < max_depth_m)
-      X = np.stack([(pa[keep, 0] - cx) * z[keep] / fx, (pa[keep, 1] - cy) * z[keep] / fy,
-                    z[keep]], -1)
-      pb_k = pb[keep]
-      if len(X) >= 6:
-        found, rvec, tvec, idx = cv2.solvePnPRansac(
-            X, pb_k, K, None, iterationsCount=200, reprojectionError=ransac_px,
-            confidence=0.999, flags=cv2.SOLVEPNP_EPNP)
-        if found and idx is not None and len(idx) >= 6:
-          idx = idx.reshape(-1)
-          # Refine on the inliers (Levenberg-Marquardt from the RANSAC pose).
-          rvec, tvec = cv2.solvePnPRefineLM(X[idx], pb_k[idx], K, None, rvec, tvec)
-          R, _ = cv2.Rodrigues(rvec)
-          # A degenerate PnP solution (few, nearly collinear inliers) can jump by kilometres:
-          # a step longer than max_step_m is refused like a failed one.
-          if np.all(np.isfinite(tvec)) and np.linalg.norm(tvec) <= max_step_m:
-            inliers[t - 1] = len(idx)
-            out[t - 1] = _increment(R, tvec, axes)
-            ok = True
-    if not ok:
-      failed[t - 1] = True
-      out[t - 1] = out[t - 2] if t >= 2 else 0.0
-    prev = cur
-  return (out, {"inliers": inliers, "failed": failed}) if return_info else out
+    u = np.clip(np.round(pa[:, 0]).astype(int), 0, d.shape[1] - 1)
+    v = np.clip(np.round(pa[:, 1]).astype(int), 0, d.shape[0] - 1)
+    z = d[v, u]
+    keep = (z > min_depth_m) & (z < max_depth_m)
+    X = np.stack([(pa[keep, 0] - cx) * z[keep] / fx, (pa[keep, 1] - cy) * z[keep] / fy,
+                  z[keep]], -1)
+    pb_k = pb[keep]
+    if len(X) < 6:
+      return None
+    found, rvec, tvec, idx = cv2.solvePnPRansac(
+        X, pb_k, K, None, iterationsCount=200, reprojectionError=ransac_px,
+        confidence=0.999, flags=cv2.SOLVEPNP_EPNP)
+    if not found or idx is None or len(idx) < 6:
+      return None
+    idx = idx.reshape(-1)
+    # Refine on the inliers (Levenberg-Marquardt from the RANSAC pose).
+    rvec, tvec = cv2.solvePnPRefineLM(X[idx], pb_k[idx], K, None, rvec, tvec)
+    R, _ = cv2.Rodrigues(rvec)
+    # A degenerate PnP solution (few, nearly collinear inliers) can jump by kilometres:
+    # a step longer than max_step_m is refused like a failed one.
+    if not (np.all(np.isfinite(tvec)) and np.linalg.norm(tvec) <= max_step_m):
+      return None
+    return R, tvec, len(idx)
+
+  return _track(frames, _OrbMatcher(n_features, ratio), estimate, axes, return_info)
 
 
 def step_lengths(poses) -> np.ndarray:
