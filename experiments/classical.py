@@ -51,17 +51,15 @@ def run(route, run_name: str = "query_run", vo: bool = True, say=print) -> dict:
     lengths = evaluation.segment_lengths(float(metrics.trajectory_distances(gt)[-1]))
     K = _intrinsics(route)
     runs = [("ORB mono (GT scale, optimistic)",
-             lambda: classical.orb_mono_vo(query_frames, K, classical.step_lengths(gt)))]
+             lambda: classical.orb_mono_vo(query_frames, K, classical.step_lengths(gt),
+                                           axes=route.camera_se2))]
     if query.has_depth:
       depths = [query.load_depth_m(i) for i in range(len(query))]
-      runs.append(("ORB RGB-D + PnP", lambda: classical.orb_rgbd_vo(query_frames, depths, K)))
+      runs.append(("ORB RGB-D + PnP", lambda: classical.orb_rgbd_vo(query_frames, depths, K,
+                                                                     axes=route.camera_se2)))
     for name, fn in runs:
       t0 = time.time()
       inc = np.asarray(fn(), np.float64)
-      if route.source.startswith("vizdoom"):
-        # The camera-to-SE(2) projection of `classical` is KITTI's (y = the camera's right);
-        # ViZDoom's world has y to the left (yaw counter-clockwise), so y and yaw flip.
-        inc = inc * [1.0, -1.0, -1.0]
       est = np.array(geometry.compose(gt[0], geometry.accumulate(inc)), np.float64)
       r = metrics.kitti_errors(gt, est, lengths=lengths)
       rows.append({"method": name, "task": "vo", "t_err_percent": r.t_err_percent,

@@ -161,3 +161,6 @@ def test_rgbd_orb_pnp_vo_is_metric_on_a_rendered_room():
   # Depth in the wrong unit (mm read as m would be 1000x; here 2x) scales the estimate.
   est2 = C.orb_rgbd_vo(frames, [2 * d for d in depths], intrinsics)
   np.testing.assert_allclose(est2[:, :2], 2 * gt_inc[:, :2], atol=0.05)
+  # A route whose SE(2) frame has y to the left ("flu", e.g. ViZDoom) gets the mirror image.
+  flu = C.orb_rgbd_vo(frames, depths, intrinsics, axes="flu")
+  np.testing.assert_allclose(flu, est * [1.0, -1.0, -1.0], atol=1e-12)

@@ -218,3 +218,17 @@ def test_route_json_damaged(route_dir):
   (route_dir / "route.json").write_text('{"name": "t", "traversals": ["map_run"],\n oops}')
   with pytest.raises(RouteError, match=r"route/route.json:2: invalid JSON"):
     Route.open(route_dir)
+
+
+def test_camera_se2_convention(tmp_path):
+  def make(name, source, meta=None):
+    with RouteWriter(tmp_path / name, name=name, source=source, meta=meta) as w:
+      with w.traversal("map_run") as t:
+        t.add(np.zeros((8, 8, 3), np.uint8), (0.0, 0.0, 0.0), timestamp_s=0.0)
+    return Route.open(tmp_path / name)
+
+  assert make("a", "kitti:00").camera_se2 == "kitti"
+  assert make("b", "vizdoom:freedoom1/E1M6").camera_se2 == "flu"  # routes rendered before it
+  assert make("c", "tum", {"camera_se2": "flu"}).camera_se2 == "flu"
+  with pytest.raises(RouteError, match=r"route.json.*camera_se2.*unknown camera_se2 'up'"):
+    make("d", "x", {"camera_se2": "up"}).camera_se2

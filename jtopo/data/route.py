@@ -94,6 +94,9 @@ def _write_png(path: pathlib.Path, img: np.ndarray):
     raise ImageError(path, "cannot write the image (disk full or not writable?)")
 
 
+# The camera-to-SE(2) conventions a route can declare (`Route.camera_se2`).
+CAMERA_SE2 = ("kitti", "flu")
+
 @dataclasses.dataclass
 class Traversal:
   """One run along a route (`map_run`, `query_run`, ...).
@@ -219,6 +222,23 @@ class Route:
       raise RouteError(self.root / ROUTE_JSON, f"no traversal {name!r}; this route has "
                        f"{list(self.traversals)}", key="traversals")
     return self.traversals[name]
+
+  @property
+  def camera_se2(self) -> str:
+    """How a camera motion maps to the route's SE(2) poses: `"kitti"` or `"flu"`.
+
+    `"kitti"`: x = the camera's forward (z) axis, y = its right (x) axis, the projection the
+    KITTI converter uses for the ground truth. `"flu"`: x forward, y left, yaw counter-
+    clockwise (a right-handed z-up world, as ViZDoom's). `route.json` may state it as
+    `camera_se2`; without it ViZDoom routes are `"flu"` and all others `"kitti"`.
+    """
+    value = self.meta.get("camera_se2")
+    if value is None:
+      return "flu" if self.source.startswith("vizdoom") else "kitti"
+    if value not in CAMERA_SE2:
+      raise RouteError(self.root / ROUTE_JSON, f"unknown camera_se2 {value!r}; known: "
+                       f"{', '.join(CAMERA_SE2)}", key="camera_se2")
+    return value
 
   @property
   def map_run(self) -> Traversal:

@@ -1201,7 +1201,7 @@ def make_route(out_dir, *, wad: str = "freedoom2", map_name: str = "MAP01",
     writer = route_lib.RouteWriter(
         out_dir, name=f"vizdoom-{wad}-{map_name}-s{seed}", source=f"vizdoom:{wad}/{map_name}",
         metres_per_unit=METRES_PER_UNIT, intrinsics=doom_intrinsics(*size),
-        overwrite=overwrite, meta=meta)
+        overwrite=overwrite, meta={**meta, "camera_se2": "flu"})
     runs = (("map_run", map_poses, map_run, mc), ("query_run", query_poses, query_run, qc))
     # The two runs are independent (own engine, own seeds): rendered side by side, one engine
     # process each, so both CPU cores work. The output does not depend on the interleaving.

@@ -97,10 +97,16 @@ class _OrbMatcher:
 
 
 def _increment(R_cur_prev: np.ndarray, t_cur_prev: np.ndarray, axes) -> np.ndarray:
-  """SE(2) pose of the current camera in the previous one's frame, from X_cur = R X_prev + t."""
+  """SE(2) pose of the current camera in the previous one's frame, from X_cur = R X_prev + t.
+
+  `axes`: as `geometry.se3_to_se2`, or `"flu"` (x forward, y left, yaw counter-clockwise:
+  KITTI's projection mirrored; a route's `camera_se2`).
+  """
   T = np.eye(4)
   T[:3, :3] = R_cur_prev.T
   T[:3, 3] = -R_cur_prev.T @ np.asarray(t_cur_prev, np.float64).reshape(3)
+  if isinstance(axes, str) and axes == "flu":
+    return geometry.se3_to_se2(T, "kitti") * np.array([1.0, -1.0, -1.0])
   return geometry.se3_to_se2(T, axes)
 
 
