@@ -84,3 +84,39 @@ def test_conv1x1_matmul_equals_lax_convolution_with_gradients():
            for f in (fast, ref)]
   for a, b in zip(jax.tree.leaves(grads[0]), jax.tree.leaves(grads[1])):
     np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
+
+
+@pytest.mark.parametrize("hw,cin,cout,k,stride", [((2, 2), 16, 8, 3, 1), ((3, 4), 8, 16, 3, 2),
+                                                  ((1, 2), 12, 4, 3, 1), ((5, 6), 3, 8, 7, 2)])
+def test_tiny_image_conv_equals_the_xla_convolution(hw, cin, cout, k, stride):
+  # `layers.Conv` computes images smaller than the kernel by `patch_conv` (a speed fix):
+  # outputs and both gradients equal XLA's convolution.
+  conv = L.conv(cin, cout, k, stride, use_bias=True, rngs=nnx.Rngs(0))
+  x = jax.random.normal(jax.random.key(1), (3, *hw, cin))
+  w, b = conv.kernel[...], jax.random.normal(jax.random.key(2), (cout,))
+  pad = ((k // 2, k // 2),) * 2
+
+  def ours(x, w):
+    conv.kernel[...] = w
+    conv.bias[...] = b
+    return conv(x)
+
+  def plain(x, w):
+    return jax.lax.conv_general_dilated(x, w, (stride, stride), pad,
+                                        dimension_numbers=("NHWC", "HWIO", "NHWC")) + b
+
+  y, y_ref = ours(x, w), plain(x, w)
+  assert y.shape == y_ref.shape
+  np.testing.assert_allclose(y, y_ref, rtol=1e-5, atol=1e-5)
+  g = jax.random.normal(jax.random.key(3), y.shape)
+  loss = lambda f: (lambda x, w: jnp.sum(f(x, w) * g))
+  gx, gw = jax.grad(loss(lambda x, w: L.patch_conv(x, w, (stride, stride), pad) + b),
+                    (0, 1))(x, w)
+  rx, rw = jax.grad(loss(plain), (0, 1))(x, w)
+  np.testing.assert_allclose(gx, rx, rtol=1e-5, atol=1e-5)
+  np.testing.assert_allclose(gw, rw, rtol=1e-5, atol=1e-4)
+  # The dispatch takes the plain convolution on images larger than the kernel.
+  big = jax.random.normal(jax.random.key(4), (1, 12, 12, cin))
+  np.testing.assert_allclose(conv(big), jax.lax.conv_general_dilated(
+      big, conv.kernel[...], (stride, stride), pad,
+      dimension_numbers=("NHWC", "HWIO", "NHWC")) + conv.bias[...], rtol=1e-5, atol=1e-5)

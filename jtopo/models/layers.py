@@ -68,9 +68,59 @@ def conv(in_features: int, out_features: int, kernel: int, stride: int = 1, *,
   both sides equally; 'SAME' would pad one more pixel on the right for even inputs.
   """
   p = kernel // 2 if padding is None else padding
-  return nnx.Conv(in_features, out_features, (kernel, kernel), (stride, stride),
-                  padding=((p, p), (p, p)), use_bias=use_bias, kernel_init=conv_init,
-                  rngs=rngs)
+  return Conv(in_features, out_features, (kernel, kernel), (stride, stride),
+              padding=((p, p), (p, p)), use_bias=use_bias, kernel_init=conv_init, rngs=rngs)
+
+
+def patch_conv(x: jax.Array, kernel: jax.Array, strides: tuple[int, int],
+               padding: tuple[tuple[int, int], tuple[int, int]]) -> jax.Array:
+  """A 2-D convolution as one matrix product over stacked shifted views (im2col).
+
+  The same sum as `lax.conv_general_dilated(x, kernel, strides, padding)` (NHWC, HWIO), in
+  another order. XLA's CPU convolution is pathologically slow when the image is smaller than
+  the kernel: a 3x3 512->512 convolution at 2x2 pixels took 383 ms forward and 743 ms for its
+  input gradient (batch 16; this form: about 1 ms), which made ResNet-34 at 48x64 train 8x
+  slower per FLOP than LocNet-121.
+  """
+  kh, kw, cin, cout = kernel.shape
+  (sh, sw), ((pt, pb), (pl, pr)) = strides, padding
+  xp = jnp.pad(x, ((0, 0), (pt, pb), (pl, pr), (0, 0)))
+  ho = (xp.shape[1] - kh) // sh + 1
+  wo = (xp.shape[2] - kw) // sw + 1
+  views = [xp[:, i:i + sh * (ho - 1) + 1:sh, j:j + sw * (wo - 1) + 1:sw, :]
+           for i in range(kh) for j in range(kw)]
+  patches = jnp.concatenate(views, axis=-1)  # [B, Ho, Wo, kh*kw*C_in], (i, j, c) order
+  return jnp.einsum("bhwk,kd->bhwd", patches, kernel.reshape(kh * kw * cin, cout))
+
+
+class Conv(nnx.Conv):
+  """`nnx.Conv` (same parameters and results) that takes `patch_conv` for tiny images.
+
+  Used when the input or output is smaller than the kernel in height or width (e.g. the last
+  stage of a ResNet or DenseNet at 48x64 input, 2x2 or 1x2 pixels); everywhere else XLA's
+  convolution is faster and is kept.
+  """
+
+  def __call__(self, inputs: jax.Array, out_sharding=None) -> jax.Array:
+    k = tuple(self.kernel_size)
+    plain = (inputs.ndim == 4 and len(k) == 2 and self.feature_group_count == 1
+             and self.input_dilation in (None, 1, (1, 1))
+             and self.kernel_dilation in (None, 1, (1, 1))
+             and isinstance(self.padding, (tuple, list)) and out_sharding is None
+             and self.mask is None)
+    if plain:
+      strides = self.strides if isinstance(self.strides, (tuple, list)) else (
+          (self.strides or 1,) * 2)
+      pad = tuple(tuple(p) for p in self.padding)
+      h, w = inputs.shape[1:3]
+      ho = (h + pad[0][0] + pad[0][1] - k[0]) // strides[0] + 1
+      wo = (w + pad[1][0] + pad[1][1] - k[1]) // strides[1] + 1
+      if max(k) > 1 and min(h, w, ho, wo) < max(k):
+        y = patch_conv(inputs, self.kernel[...], tuple(strides), pad)
+        if self.bias is not None:
+          y = y + self.bias[...]
+        return y
+    return super().__call__(inputs, out_sharding=out_sharding)
 
 
 class Conv1x1(nnx.Module):
