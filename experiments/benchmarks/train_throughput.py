@@ -37,6 +37,7 @@ MODELS = {
     "vonet_paper": ("vonet", "vonet:paper", (384, 512), 2),
     "locnet121_224": ("locnet121", "locnet:quick", (224, 224), 8),
     "locnet121_128x96": ("locnet121", "locnet:quick", (96, 128), 8),
+    "locnet121_quick": ("locnet121", "locnet:quick", (48, 64), 16),  # the quick runs' input
 }
 QUICK_MODELS = {
     "vonet_smoke": ("vonet", "vonet:smoke", (32, 32), 2),
