@@ -36,6 +36,10 @@ def main(_):
     print(f"error: {e}", file=sys.stderr)
     sys.exit(2)
   print(evaluation.format_tables(rows, extra_columns=["condition"]))
+  for r in rows:
+    warning = evaluation.collapse_warning(r)
+    if warning:
+      print(f"{warning} [{r['overrides']['condition']}]")
 
 
 if __name__ == "__main__":

@@ -248,3 +248,21 @@ def test_bad_config_fields_are_config_errors(smoke_route, tmp_path):
     loop.train_and_evaluate(_smoke_config(smoke_route, model="vonet2"), tmp_path)
   with pytest.raises(ConfigError, match=r"\[loss\]"):
     loop.train_and_evaluate(_smoke_config(smoke_route, loss="xent"), tmp_path)
+
+
+def test_collapsed_vo_predictions_are_flagged():
+  from jtopo import geometry
+  from jtopo.train import evaluation
+
+  rng = np.random.default_rng(0)
+  inc = np.stack([rng.uniform(0.1, 0.3, 50), rng.normal(0, 0.02, 50), rng.normal(0, 0.1, 50)], -1)
+  gt = np.asarray(geometry.accumulate(jnp.asarray(inc, jnp.float32),
+                                      jnp.asarray([100.0, -40.0, 0.3], jnp.float32)), np.float64)
+  truth = np.asarray(geometry.euler6_encode(geometry.increments(jnp.asarray(gt, jnp.float32))))
+  res, _ = evaluation.vo_results(truth, gt)
+  assert res["prediction_spread"] == pytest.approx(1.0, abs=0.02)
+  assert evaluation.collapse_warning(res) is None
+  const = np.repeat(truth.mean(0, keepdims=True), len(truth), 0)
+  res, _ = evaluation.vo_results(const, gt)
+  assert res["prediction_spread"] < 1e-3
+  assert "collapsed" in evaluation.collapse_warning(dict(res, method="VONet"))

@@ -67,8 +67,31 @@ def vo_results(pred: np.ndarray, gt: np.ndarray, lengths: Sequence[float] | None
   lengths = tuple(lengths) if lengths else segment_lengths(path_m)
   res = metrics.kitti_errors(gt, est, lengths=lengths)
   out = res.as_dict()
-  out.update(ate_m=metrics.ate(gt, est), path_length_m=path_m, num_frames=int(len(gt)))
+  out.update(ate_m=metrics.ate(gt, est), path_length_m=path_m, num_frames=int(len(gt)),
+             prediction_spread=prediction_spread(pred, gt))
   return out, est
+
+
+def prediction_spread(pred: np.ndarray, gt: np.ndarray) -> float:
+  """How much the predictions vary against the true motion: std(pred) / std(truth) of the
+  Euler6 components, averaged. Near 0 means one motion is predicted for every pair (a network
+  that collapsed to the mean); `collapse_warning` turns that into a message.
+  """
+  target = np.asarray(geometry.euler6_encode(geometry.increments(jax.numpy.asarray(
+      np.asarray(gt, np.float64) - np.asarray(gt, np.float64)[:1] * [1, 1, 0], jax.numpy.float32))))
+  p = np.asarray(pred, np.float64)
+  ratio = np.std(p[:, :3], axis=0) / np.maximum(np.std(target[:, :3], axis=0), 1e-9)
+  return float(np.mean(ratio))
+
+
+def collapse_warning(results: dict, threshold: float = 0.05) -> str | None:
+  """A warning when a VO network's predictions hardly vary (`prediction_spread < threshold`)."""
+  spread = results.get("prediction_spread")
+  if spread is None or spread >= threshold:
+    return None
+  return (f"warning: {results.get('method', 'the network')} predicts nearly the same motion for "
+          f"every pair (prediction spread {spread:.3f} of the true motion's): it has collapsed "
+          f"to the mean; try a lower learning_rate")
 
 
 def place_results(probs: np.ndarray, gt_poses: np.ndarray, node_poses: np.ndarray,

@@ -429,6 +429,9 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir) -> dict:
                                 if isinstance(v, (int, float)) and not isinstance(v, bool)},
               kind="eval")
     say("\n" + evaluation.format_tables([results]))
+    warning = evaluation.collapse_warning(results)
+    if warning:
+      say(warning)
   log.close()
   ckpts.close()
   return results
