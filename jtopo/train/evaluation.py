@@ -91,7 +91,7 @@ def collapse_warning(results: dict, threshold: float = 0.05) -> str | None:
     return None
   return (f"warning: {results.get('method', 'the network')} predicts nearly the same motion for "
           f"every pair (prediction spread {spread:.3f} of the true motion's): it has collapsed "
-          f"to the mean; try a lower learning_rate")
+          f"to the mean (try a lower learning_rate, less dropout or more epochs)")
 
 
 def place_results(probs: np.ndarray, gt_poses: np.ndarray, node_poses: np.ndarray,
