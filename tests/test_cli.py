@@ -108,6 +108,35 @@ def test_conditions_need_the_default_route(route, tmp_path):
   assert "config.json" in r.stderr and "make_routes" in r.stderr and "Traceback" not in r.stderr
 
 
+
+def test_overfit_check_smoke(route, tmp_path):
+  import jax.numpy as jnp
+
+  from jtopo import geometry
+  from jtopo.data import route as route_lib
+  from jtopo.train import losses
+
+  wd = tmp_path / "of"
+  r = _run([sys.executable, "-m", "experiments.overfit", "--config",
+            "experiments/configs/vonet.py:smoke", f"--config.route={route}", "--pairs", "4",
+            "--passes", "2", "--workdir", str(wd)])
+  assert r.returncode == 0, r.stderr[-3000:]
+  assert "pairs after 2 passes" in r.stdout
+  rec = json.loads((wd / "overfit.json").read_text())
+  assert [row["pass"] for row in rec["rows"]] == [2] and rec["num_pairs"] == 4
+  # The best constant's loss, from the route's first five poses.
+  poses = route_lib.Route.open(route)["map_run"].poses[:5]
+  target = np.asarray(geometry.euler6_encode(geometry.increments(
+      jnp.asarray(poses - poses[0] * [1, 1, 0], jnp.float32))))
+  const = np.broadcast_to(np.median(target, axis=0), target.shape)
+  expected = float(losses.vo_loss(jnp.asarray(const), jnp.asarray(target), beta=10.0)[0])
+  assert rec["rows"][0]["constant_loss"] == pytest.approx(expected, rel=1e-4)
+  # Place models are refused with the key.
+  r = _run([sys.executable, "-m", "experiments.overfit", "--config",
+            "experiments/configs/locnet.py:smoke", f"--config.route={route}", "--workdir",
+            str(tmp_path / "of2")])
+  assert r.returncode == 2 and "[model]" in r.stderr and "Traceback" not in r.stderr
+
 def test_baselines_smoke_deepvo(route, tmp_path):
   wd = tmp_path / "deepvo"
   r = _run(_cmd("baselines", "experiments/configs/baselines.py:deepvo,smoke", wd,
