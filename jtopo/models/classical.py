@@ -105,7 +105,7 @@ def _increment(R_cur_prev: np.ndarray, t_cur_prev: np.ndarray, axes) -> np.ndarr
   T = np.eye(4)
   T[:3, :3] = R_cur_prev.T
   T[:3, 3] = -R_cur_prev.T @ np.asarray(t_cur_prev, np.float64).reshape(3)
-  if isinstance(axes, str) and axes == "flu":
+  if axes == "flu":
     return geometry.se3_to_se2(T, "kitti") * np.array([1.0, -1.0, -1.0])
   return geometry.se3_to_se2(T, axes)
 

@@ -118,9 +118,7 @@ def check_config(config: ml_collections.ConfigDict) -> None:
     raise ConfigError(None, f"must be positive, got {config.learning_rate}",
                       key="learning_rate")
   make_augmentation(config)
-  if config.get("lr_schedule", "staircase") not in ("staircase", "cosine"):
-    raise ConfigError(None, f"unknown schedule {config.lr_schedule!r}; known: staircase, "
-                      f"cosine", key="lr_schedule")
+  _check_schedule(config.get("lr_schedule", "staircase"))
 
 
 def make_augmentation(config):
@@ -154,6 +152,15 @@ def _sgd(config, schedule):
 OPTIMIZERS = {"adam": _adam, "sgd": _sgd}
 
 
+LR_SCHEDULES = ("staircase", "cosine")
+
+
+def _check_schedule(kind) -> None:
+  if kind not in LR_SCHEDULES:
+    raise ConfigError(None, f"unknown schedule {kind!r}; known: {', '.join(LR_SCHEDULES)}",
+                      key="lr_schedule")
+
+
 def make_optimizer(config, steps_per_epoch: int, total_steps: int = 0):
   """The paper's optimisers: `(tx, schedule)`.
 
@@ -163,17 +170,15 @@ def make_optimizer(config, steps_per_epoch: int, total_steps: int = 0):
   decays from `learning_rate` to zero over `total_steps` instead.
   """
   kind = config.get("lr_schedule", "staircase")
+  _check_schedule(kind)
   if kind == "cosine":  # to zero over the run (`total_steps`)
     if not total_steps:
       raise ConfigError(None, "a cosine schedule needs the run's length", key="lr_schedule")
     schedule = optax.cosine_decay_schedule(config.learning_rate, decay_steps=total_steps)
-  elif kind == "staircase":
+  else:
     every = max(1, int(round(config.lr_decay_epochs * steps_per_epoch)))
     schedule = optax.exponential_decay(config.learning_rate, transition_steps=every,
                                        decay_rate=config.lr_decay, staircase=True)
-  else:
-    raise ConfigError(None, f"unknown schedule {kind!r}; known: staircase, cosine",
-                      key="lr_schedule")
   tx = OPTIMIZERS[config.optimizer](config, schedule)
   if config.grad_clip_norm > 0:
     tx = optax.chain(optax.clip_by_global_norm(config.grad_clip_norm), tx)
