@@ -266,3 +266,23 @@ def test_collapsed_vo_predictions_are_flagged():
   res, _ = evaluation.vo_results(const, gt)
   assert res["prediction_spread"] < 1e-3
   assert "collapsed" in evaluation.collapse_warning(dict(res, method="VONet"))
+
+
+def test_cosine_schedule_decays_to_zero_over_the_run():
+  from experiments.configs import locnet
+
+  from jtopo.errors import ConfigError
+  from jtopo.train import loop
+
+  c = locnet.get_config("quick")
+  assert c.lr_schedule == "cosine" and c.learning_rate == pytest.approx(0.02)
+  _, schedule = loop.make_optimizer(c, steps_per_epoch=10, total_steps=100)
+  assert float(schedule(0)) == pytest.approx(0.02)
+  assert float(schedule(50)) == pytest.approx(0.01, rel=1e-5)
+  assert float(schedule(100)) == pytest.approx(0.0, abs=1e-9)
+  with pytest.raises(ConfigError, match="lr_schedule"):
+    loop.make_optimizer(c, steps_per_epoch=10, total_steps=0)
+  with c.unlocked():
+    c.lr_schedule = "linear"
+  with pytest.raises(ConfigError, match="unknown schedule 'linear'"):
+    loop.make_optimizer(c, steps_per_epoch=10, total_steps=100)
