@@ -139,11 +139,15 @@ def test_overfit_check_smoke(route, tmp_path):
 
 def test_baselines_smoke_deepvo(route, tmp_path):
   wd = tmp_path / "deepvo"
+  # With gap-0/2 and reversed training pairs: 24 map frames -> 24 + 2 * 22 pairs.
   r = _run(_cmd("baselines", "experiments/configs/baselines.py:deepvo,smoke", wd,
-                f"--config.route={route}"))
+                f"--config.route={route}", "--config.pair_gaps=(0,2)",
+                "--config.pair_reverse=True"))
   assert r.returncode == 0, r.stderr[-3000:]
+  assert "68 training examples" in r.stdout
   res = json.loads((wd / "results.json").read_text())
   assert res["method"] == "DeepVO" and res["model"] == "deepvo" and res["train_steps"] == 4
+  assert set(res["motion_r2"]) == {"dx", "dy", "dtheta"}
 
 
 def test_sweep_smoke_two_values(route, tmp_path):
@@ -165,7 +169,8 @@ def test_sweep_smoke_two_values(route, tmp_path):
                                           ("--config.model=vonet9", "model"),
                                           ("--config.augmentation.preset=strong",
                                            "augmentation.preset"),
-                                          ("--config.lr_schedule=linear", "lr_schedule")])
+                                          ("--config.lr_schedule=linear", "lr_schedule"),
+                                          ("--config.pair_gaps=(-1,)", "pair_gaps")])
 def test_bad_config_prints_the_key_without_traceback(route, tmp_path, override, key):
   r = _run(_cmd("vonet", "experiments/configs/vonet.py:smoke", tmp_path / "bad",
                 f"--config.route={route}", override), timeout=300)

@@ -274,3 +274,72 @@ def test_end_to_end_on_a_vizdoom_route(tmp_path):
       ds.places["query_run"], batch_size=8, image_hw=(48, 64)))
           for f, v in zip(b["frame"], b["valid"]) if v]
   assert seen == list(route.query_run.frames) and len(seen) == n
+
+
+def test_gap_and_reversed_pairs_have_the_poses_motion(data):
+  route, ds = data
+  src = ds.vo["map_run"]
+  n = len(src)
+  # Gap 1 alone reproduces the TFDS pairs (images, ids and targets).
+  same = pipeline.VOPairs(src, gaps=(1,))
+  assert len(same) == n
+  for i in (0, 7, n - 1):
+    a, b = same[i], src[i]
+    assert a["img_prev"] == b["img_prev"] and a["img_cur"] == b["img_cur"]
+    assert (a["frame_prev"], a["frame_cur"]) == (b["frame_prev"], b["frame_cur"])
+    np.testing.assert_allclose(a["target"], b["target"], atol=1e-6)
+    np.testing.assert_array_equal(a["depth_cur"], b["depth_cur"])
+  pairs = pipeline.VOPairs(src, gaps=(0, 3), reverse=True)
+  assert len(pairs) == (n + 1) + 2 * (n - 2)   # gap 0 is not repeated reversed
+  poses, frames = route.map_run.poses, list(route.map_run.frames)
+  for j in range(len(pairs)):
+    ex = pairs[j]
+    a, b = frames.index(ex["frame_prev"]), frames.index(ex["frame_cur"])
+    assert abs(a - b) in (0, 3) and (a <= b) == (j < (n + 1) + (n - 2))
+    pa, pb = poses[a], poses[b]
+    c, s = np.cos(pa[2]), np.sin(pa[2])
+    d = pb[:2] - pa[:2]
+    dt = np.arctan2(np.sin(pb[2] - pa[2]), np.cos(pb[2] - pa[2]))
+    np.testing.assert_allclose(ex["target"], [c * d[0] + s * d[1], -s * d[0] + c * d[1],
+                                              np.sin(dt), np.cos(dt)], atol=1e-5)
+    np.testing.assert_allclose(ex["pose_prev"], pa)
+    if a == b:
+      assert ex["img_prev"] == ex["img_cur"]
+      np.testing.assert_allclose(ex["target"], [0, 0, 0, 1], atol=1e-7)
+  # They go through the training pipeline like the consecutive pairs.
+  batch = next(pipeline.make_iterator(pipeline.vo_dataset(pairs, batch_size=4, image_hw=HW,
+                                                          seed=0, train=True, depth=True)))
+  assert batch["img_prev"].shape == (4, *HW, 3) and batch["depth_prev"].shape == (4, *HW, 1)
+
+
+def test_mirrored_pairs_flip_the_images_and_the_turn(data):
+  _, ds = data
+  src = ds.vo["map_run"]
+  n = len(src)
+  pairs = pipeline.VOPairs(src, gaps=(1,), mirror=True)
+  assert len(pairs) == 2 * n
+  for i in (0, n - 1):
+    plain, mirrored = pairs[i], pairs[n + i]
+    assert not plain["mirror"] and mirrored["mirror"]
+    np.testing.assert_allclose(plain["target"], src[i]["target"], atol=1e-6)
+    np.testing.assert_allclose(mirrored["target"], src[i]["target"] * [1, -1, -1, 1], atol=1e-6)
+  # Decoded in order (no shuffle): the mirrored pair's images are the plain ones, flipped.
+  batches = list(pipeline.make_iterator(pipeline.vo_eval_dataset(
+      [pairs[0], pairs[n]], batch_size=2, image_hw=HW, depth=True)))
+  b = batches[0]
+  np.testing.assert_array_equal(b["img_prev"][1], b["img_prev"][0][:, ::-1])
+  np.testing.assert_array_equal(b["img_cur"][1], b["img_cur"][0][:, ::-1])
+  np.testing.assert_array_equal(b["depth_cur"][1], b["depth_cur"][0][:, ::-1])
+  assert not np.array_equal(b["img_prev"][1], b["img_prev"][0])
+  assert "mirror" not in b
+
+
+@pytest.mark.parametrize("gaps, match", [((), "distinct non-negative"), ((1, 1), "distinct"),
+                                         ((-1,), "non-negative"), ((99,), "longer than")])
+def test_bad_pair_gaps(data, gaps, match):
+  _, ds = data
+  with pytest.raises(ConfigError, match=match) as e:
+    pipeline.VOPairs(ds.vo["map_run"], gaps=gaps)
+  assert e.value.key == "pair_gaps"
+  with pytest.raises(IndexError):
+    pipeline.VOPairs(ds.vo["map_run"])[len(ds.vo["map_run"])]

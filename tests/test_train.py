@@ -286,3 +286,34 @@ def test_cosine_schedule_decays_to_zero_over_the_run():
     c.lr_schedule = "linear"
   with pytest.raises(ConfigError, match="unknown schedule 'linear'"):
     loop.make_optimizer(c, steps_per_epoch=10, total_steps=100)
+
+
+def test_pair_sampling_config_is_checked():
+  from experiments.configs import locnet, vonet
+
+  from jtopo.errors import ConfigError
+  from jtopo.train import loop
+
+  c = vonet.get_config("smoke")
+  assert loop.pair_sampling(c) == ((1,), False, False)  # the paper's consecutive pairs
+  with c.unlocked():
+    c.pair_gaps, c.pair_reverse, c.pair_mirror = (0, 1, 2), True, True
+  loop.check_config(c)
+  assert loop.pair_sampling(c) == ((0, 1, 2), True, True)
+  for field, value, match in [("pair_gaps", (1, -2), "non-negative"),
+                              ("pair_gaps", (), "non-negative"),
+                              ("pair_reverse", "yes", "expected a bool"),
+                              ("pair_mirror", 0, "expected a bool")]:
+    bad = vonet.get_config("smoke")
+    with bad.unlocked():   # a config file of the user's own, with its own types
+      del bad[field]
+      bad[field] = value
+    with pytest.raises(ConfigError, match=match) as e:
+      loop.check_config(bad)
+    assert e.value.key == field
+  places = locnet.get_config("smoke")
+  with places.unlocked():
+    places.pair_reverse = True
+  with pytest.raises(ConfigError, match="pair sampling is for VO models") as e:
+    loop.check_config(places)
+  assert e.value.key == "pair_gaps"

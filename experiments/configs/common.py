@@ -48,6 +48,12 @@ def base(model: str, method: str, variant: str) -> ml_collections.ConfigDict:
   # crops); other keys override a field of `jtopo.data.pipeline.Augmentation`.
   c.augmentation = ml_collections.ConfigDict({"preset": "default"})
   c.lr_schedule = "staircase"  # or "cosine": to zero over the run
+  # VO training pairs (jtopo.data.pipeline.VOPairs): frame gaps, and whether each pair is also
+  # shown reversed and mirrored; (1,), False, False: the training run's consecutive pairs, as
+  # in the paper.
+  c.pair_gaps = (1,)
+  c.pair_reverse = False
+  c.pair_mirror = False
   c.seed = 0
   # Data: a route folder; empty -> the default ViZDoom route with `route_kwargs`
   # (jtopo.data.vizdoom.default_route, rendered on first use).

@@ -226,6 +226,10 @@ class _DecodeVO(grain.transforms.Map):
     if self.depth:
       out["depth_prev"] = decode_depth_m(ex["depth_prev"], self.image_hw, frame)
       out["depth_cur"] = decode_depth_m(ex["depth_cur"], self.image_hw, frame)
+    if ex.get("mirror", False):  # a VOPairs mirror image: its target is mirrored already
+      for k in ("img_prev", "img_cur", "depth_prev", "depth_cur"):
+        if k in out:
+          out[k] = np.ascontiguousarray(out[k][:, ::-1])
     return out
 
 
@@ -331,6 +335,105 @@ def _eval_dataset(source, decode, *, batch_size, shard_index, shard_count):
   idx += [idx[-1] if idx else n - 1] * (slots - real)
   ds = ds.slice(idx).map(decode).map_with_index(_AddValid(real))
   return ds.batch(batch_size, drop_remainder=True)
+
+
+def _relative_euler6(pose_a, pose_b) -> tuple[np.ndarray, np.ndarray]:
+  """(Euler6 target `[4]`, relative pose `[3]`) of `pose_b` seen from `pose_a` (numpy, float32
+  after moving `a` to the origin, as the TFDS builder computes the consecutive pairs)."""
+  a = np.asarray(pose_a, np.float64)
+  b = np.asarray(pose_b, np.float64)
+  d = (b[:2] - a[:2]).astype(np.float32)
+  c, s = np.cos(np.float32(a[2])), np.sin(np.float32(a[2]))
+  dt = np.float32(b[2]) - np.float32(a[2])
+  dt = np.float32(np.arctan2(np.sin(dt), np.cos(dt)))
+  rel = np.array([c * d[0] + s * d[1], -s * d[0] + c * d[1], dt], np.float32)
+  return np.array([rel[0], rel[1], np.sin(dt), np.cos(dt)], np.float32), rel
+
+
+class VOPairs:
+  """Pairs `(I_i, I_{i+k})` for every gap `k` of `gaps`, optionally also reversed, built from a
+  source of consecutive pairs (`tfds_builders.build_datasets(...).vo[run]`).
+
+  A mapping run driven at one speed along one path teaches a network the run, not the motion:
+  every consecutive pair moves about the same distance, and each place's turn can be told from
+  one image alone. Gaps give other distances (`k = 0`, the same frame twice, is standing
+  still; `k = 2` twice the step), and a reversed pair (`I_{i+k}`, `I_i`) has the opposite
+  motion for the same two images, so only a comparison of the two frames predicts it (gap 0
+  is not reversed: it would be the same pair).
+
+  With `mirror`, every pair is also shown mirrored left to right: the same motion in a mirrored
+  world, `[dx, -dy, -sin dθ, cos dθ]` (exact for a camera whose principal point is the image
+  centre, as rendered routes have). A mirrored place turns the other way, so it too stops a
+  network from telling the turn from one image, without asking it for the sign of `dx`.
+
+  Examples have the source's keys; `target`, `rel_pose`, `pose_*`, `frame_*` (and `depth_*`)
+  are those of the new pair; a mirrored one also has `mirror` True (the decoder flips its
+  images; poses stay the route's). Index order: gap by gap (in `gaps` order), forward pairs of
+  a gap first, then its reversed ones; with `mirror` the mirrored copies of all of them follow.
+
+  >>> src = [{"img_prev": f"{i}", "img_cur": f"{i + 1}", "frame_prev": i, "frame_cur": i + 1,
+  ...         "pose_prev": np.array([i, 0.0, 0.0]), "pose_cur": np.array([i + 1, 0.0, 0.0]),
+  ...         "target": np.array([1.0, 0, 0, 1]), "rel_pose": np.array([1.0, 0, 0])}
+  ...        for i in range(3)]
+  >>> pairs = VOPairs(src, gaps=(2,), reverse=True)
+  >>> len(pairs), pairs[0]["img_prev"], pairs[0]["img_cur"], pairs[0]["target"].tolist()
+  (4, '0', '2', [2.0, 0.0, 0.0, 1.0])
+  >>> pairs[2]["img_prev"], pairs[2]["img_cur"], float(pairs[2]["target"][0])
+  ('2', '0', -2.0)
+  """
+
+  def __init__(self, source, gaps: Sequence[int] = (1,), reverse: bool = False,
+               mirror: bool = False):
+    gaps = tuple(gaps)
+    if not gaps or any(not isinstance(k, (int, np.integer)) or isinstance(k, bool) or k < 0
+                       for k in gaps) or len(set(gaps)) != len(gaps):
+      raise ConfigError(None, f"pair gaps must be distinct non-negative ints, got {gaps!r}",
+                        key="pair_gaps")
+    n = len(source)  # consecutive pairs: frames 0..n
+    if max(gaps) > n:
+      raise ConfigError(None, f"gap {max(gaps)} is longer than the run ({n + 1} frames)",
+                        key="pair_gaps")
+    self.source, self.gaps, self.reverse, self.mirror = source, gaps, bool(reverse), bool(mirror)
+    # Frames 0..n; a gap-k pair starts at frame i in [0, n - k]. A gap-0 pair reversed is
+    # itself, so it is not repeated.
+    self._counts = [(n - k + 1) * (2 if reverse and k else 1) for k in gaps]
+    self._starts = np.cumsum([0] + self._counts)
+
+  def __len__(self) -> int:
+    return int(self._starts[-1]) * (2 if self.mirror else 1)
+
+  def _frame(self, i: int, suffix: str = "") -> dict:
+    """Frame `i`'s fields (image, depth, pose, id) from the consecutive pair that holds it."""
+    n = len(self.source)
+    ex, side = (self.source[i], "prev") if i < n else (self.source[n - 1], "cur")
+    return {k[:-len(side) - 1]: v for k, v in ex.items() if k.endswith("_" + side)}
+
+  def __getitem__(self, index):
+    index = int(index)
+    if not 0 <= index < len(self):
+      raise IndexError(f"pair {index} of {len(self)}")
+    unmirrored = int(self._starts[-1])
+    mirrored = index >= unmirrored
+    index -= unmirrored if mirrored else 0
+    g = int(np.searchsorted(self._starts, index, side="right")) - 1
+    k, j = self.gaps[g], index - int(self._starts[g])
+    forward = len(self.source) - k + 1
+    backward = j >= forward  # (never for k = 0)
+    i = j - forward if backward else j
+    a, b = self._frame(i), self._frame(i + k)
+    if backward:
+      a, b = b, a
+    target, rel = _relative_euler6(a["pose"], b["pose"])
+    if mirrored:
+      target, rel = target * [1, -1, -1, 1], rel * [1, -1, -1]
+    out = {"target": target.astype(np.float32), "rel_pose": rel.astype(np.float32)}
+    if self.mirror:
+      out["mirror"] = mirrored
+    for key, v in a.items():
+      out[f"{key}_prev"] = v
+    for key, v in b.items():
+      out[f"{key}_cur"] = v
+    return out
 
 
 def vo_dataset(source, *, batch_size: int, image_hw: tuple[int, int], seed: int,

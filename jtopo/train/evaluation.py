@@ -68,8 +68,37 @@ def vo_results(pred: np.ndarray, gt: np.ndarray, lengths: Sequence[float] | None
   res = metrics.kitti_errors(gt, est, lengths=lengths)
   out = res.as_dict()
   out.update(ate_m=metrics.ate(gt, est), path_length_m=path_m, num_frames=int(len(gt)),
-             prediction_spread=prediction_spread(pred, gt))
+             prediction_spread=prediction_spread(pred, gt), motion_r2=motion_r2(pred, gt))
   return out, est
+
+
+def _true_euler6(gt: np.ndarray) -> np.ndarray:
+  gt = np.asarray(gt, np.float64)
+  return np.asarray(geometry.euler6_encode(geometry.increments(jax.numpy.asarray(
+      gt - gt[:1] * [1, 1, 0], jax.numpy.float32))))
+
+
+def motion_r2(pred: np.ndarray, gt: np.ndarray) -> dict:
+  """How much of the true motion the predictions explain: `R² = 1 - SSE / SST` per component
+  of the relative motion, `{"dx", "dy", "dtheta"}` (`dtheta` decoded with atan2).
+
+  1 is a perfect prediction, 0 is no better than predicting the run's mean motion for every
+  pair, below 0 is worse than that (e.g. the mean of another run).
+
+  >>> gt = np.array([[0.0, 0, 0], [1, 0, 0], [1.5, 0, 0.1], [2.5, 0, 0]])
+  >>> true = np.array([[1.0, 0, 0, 1], [0.5, 0, np.sin(0.1), np.cos(0.1)],
+  ...                  [0.995, -0.0998, np.sin(-0.1), np.cos(-0.1)]])
+  >>> round(motion_r2(true, gt)["dx"], 3)
+  1.0
+  >>> abs(motion_r2(np.tile(true.mean(0), (3, 1)), gt)["dx"]) < 1e-6  # the mean: R² = 0
+  True
+  """
+  true = np.asarray(geometry.euler6_decode(_true_euler6(gt)), np.float64)
+  p = np.asarray(geometry.euler6_decode(jax.numpy.asarray(pred, jax.numpy.float32)), np.float64)
+  sse = np.sum(np.square(p - true), axis=0)
+  sst = np.sum(np.square(true - true.mean(axis=0)), axis=0)
+  r2 = 1.0 - sse / np.maximum(sst, 1e-12)
+  return {name: float(v) for name, v in zip(("dx", "dy", "dtheta"), r2)}
 
 
 def prediction_spread(pred: np.ndarray, gt: np.ndarray) -> float:
@@ -77,8 +106,7 @@ def prediction_spread(pred: np.ndarray, gt: np.ndarray) -> float:
   Euler6 components, averaged. Near 0 means one motion is predicted for every pair (a network
   that collapsed to the mean); `collapse_warning` turns that into a message.
   """
-  target = np.asarray(geometry.euler6_encode(geometry.increments(jax.numpy.asarray(
-      np.asarray(gt, np.float64) - np.asarray(gt, np.float64)[:1] * [1, 1, 0], jax.numpy.float32))))
+  target = _true_euler6(gt)
   p = np.asarray(pred, np.float64)
   ratio = np.std(p[:, :3], axis=0) / np.maximum(np.std(target[:, :3], axis=0), 1e-9)
   return float(np.mean(ratio))
@@ -130,7 +158,8 @@ def _table(headers, rows) -> str:
 def format_tables(results: Sequence[dict], extra_columns: Sequence[str] = ()) -> str:
   """The paper's tables for a list of `results.json` objects.
 
-  Tables 1-2 (odometry): method, t_err_percent, r_err_deg_per_m (and the lengths used);
+  Tables 1-2 (odometry): method, t_err_percent, r_err_deg_per_m, ATE, the R² of dx and dθ
+  (`motion_r2`: 0 is no better than the mean motion) and the lengths used;
   Tables 3-4 (places): classifier, depth, params, accuracy within 1 m. `extra_columns` (e.g.
   a sweep's overridden fields, read from each result's `"overrides"`) come first.
   """
@@ -143,11 +172,13 @@ def format_tables(results: Sequence[dict], extra_columns: Sequence[str] = ()) ->
     lengths = sorted({(min(r["lengths_m"]), max(r["lengths_m"])) for r in vo if r.get("lengths_m")})
     span = ", ".join(f"{a:g}..{b:g} m" for a, b in lengths)
     out.append(f"Tables 1-2: visual odometry on {_runs(vo)} (KITTI metric, segments {span})")
-    out.append(_table(ex + ["method", "t_err_percent", "r_err_deg_per_m", "ate_m", "segments",
-                            "train_s"],
+    r2 = lambda r, k: (f"{r['motion_r2'][k]:.2f}" if "motion_r2" in r else "-")
+    out.append(_table(ex + ["method", "t_err_percent", "r_err_deg_per_m", "ate_m", "r2_dx",
+                            "r2_dtheta", "segments", "train_s"],
                       [exv(r) + [r["method"], f"{r['t_err_percent']:.2f}",
                                  f"{r['r_err_deg_per_m']:.4f}", f"{r['ate_m']:.2f}",
-                                 r["num_segments"], f"{r.get('train_time_s', 0):.0f}"]
+                                 r2(r, "dx"), r2(r, "dtheta"), r["num_segments"],
+                                 f"{r.get('train_time_s', 0):.0f}"]
                        for r in vo]))
   if pl:
     out.append(f"Tables 3-4: place recognition on {_runs(pl)} (accuracy within 1 m)")

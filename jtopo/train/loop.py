@@ -119,6 +119,29 @@ def check_config(config: ml_collections.ConfigDict) -> None:
                       key="learning_rate")
   make_augmentation(config)
   _check_schedule(config.get("lr_schedule", "staircase"))
+  if pair_sampling(config) != DEFAULT_PAIRS and task != "vo":
+    raise ConfigError(None, f"pair sampling is for VO models; {config.model!r} learns places",
+                      key="pair_gaps")
+
+
+DEFAULT_PAIRS = ((1,), False, False)  # the training run's consecutive pairs, as in the paper
+
+
+def pair_sampling(config) -> tuple[tuple[int, ...], bool, bool]:
+  """`(config.pair_gaps, config.pair_reverse, config.pair_mirror)`, by default
+  `DEFAULT_PAIRS`: which training pairs a VO model sees (`jtopo.data.pipeline.VOPairs`)."""
+  gaps = config.get("pair_gaps", (1,))
+  if not isinstance(gaps, (tuple, list)) or not gaps or any(
+      isinstance(k, bool) or not isinstance(k, int) or k < 0 for k in gaps):
+    raise ConfigError(None, f"expected a tuple of non-negative frame gaps, got {gaps!r}",
+                      key="pair_gaps")
+  flags = []
+  for key in ("pair_reverse", "pair_mirror"):
+    v = config.get(key, False)
+    if not isinstance(v, bool):
+      raise ConfigError(None, f"expected a bool, got {v!r}", key=key)
+    flags.append(v)
+  return (tuple(gaps), *flags)
 
 
 def make_augmentation(config):
@@ -361,6 +384,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir) -> dict:
   ds = open_data(config, route)
   train_source = _source(ds, task, config.train_run, "train_run")
   eval_source = _source(ds, task, config.eval_run, "eval_run")
+  if task == "vo" and pair_sampling(config) != DEFAULT_PAIRS:
+    train_source = pipeline.VOPairs(train_source, *pair_sampling(config))
 
   nproc, pid = jax.process_count(), jax.process_index()
   local_batch = config.batch_size // nproc
