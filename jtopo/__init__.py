@@ -6,9 +6,10 @@ topometric fusion of the two. See README.md for the map of the package.
 """
 
 from jtopo import errors, geometry, metrics, poses
-from jtopo.compilation_cache import enable_compilation_cache
+from jtopo.compilation_cache import enable_compilation_cache, fast_compile_flags
 from jtopo.errors import JtopoError
 
 __version__ = "0.1.0"
 
-__all__ = ["errors", "geometry", "metrics", "poses", "enable_compilation_cache", "JtopoError"]
+__all__ = ["errors", "geometry", "metrics", "poses", "enable_compilation_cache", "fast_compile_flags",
+           "JtopoError"]

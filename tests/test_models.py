@@ -278,3 +278,27 @@ def test_init_model_equals_the_eager_build(name):
   shapes = jax.tree.map(lambda s: (s.shape, s.dtype),
                         nnx.to_pure_dict(nnx.state(models.abstract_model(name, **TINY[name]))))
   assert shapes == jax.tree.map(lambda x: (x.shape, x.dtype), b)
+
+
+@pytest.mark.parametrize("name", ["vonet", "deepvo", "cnnbspp", "depthvo"])
+def test_fc_norm_is_a_batchnorm_before_the_first_fc_layer(name):
+  # The plain network's weights copied in: in eval mode a fresh BatchNorm (mean 0, var 1) is
+  # the identity, so the outputs match the plain network's; in training mode it normalises
+  # with the batch statistics, so they differ.
+  hw = RESOLUTIONS.get(name, DEFAULT_RESOLUTIONS)[0]
+  c = 1 if name == "depthvo" else 3
+  rng = np.random.default_rng(0)
+  a, b = (jnp.asarray(rng.uniform(0, 1, (4, *hw, c)), jnp.float32) for _ in range(2))
+  kw = dict(TINY[name], dropout=0.0)
+  plain = models.build_model(name, rngs=nnx.Rngs(0), **kw)
+  normed = models.build_model(name, rngs=nnx.Rngs(0), fc_norm=True, **kw)
+  assert plain.fc_norm is None
+  assert normed.fc_norm.num_features == normed.fc.layers[0].in_features
+  assert n_params(normed) == n_params(plain) + 2 * normed.fc_norm.num_features
+  nnx.update(normed, nnx.state(plain, nnx.Param))
+  plain.eval()
+  normed.eval()
+  np.testing.assert_allclose(normed(a, b), plain(a, b), rtol=1e-4, atol=1e-5)
+  plain.train()
+  normed.train()
+  assert not np.allclose(normed(a, b), plain(a, b), atol=1e-3)

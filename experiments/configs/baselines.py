@@ -49,6 +49,7 @@ def get_config(arg: str = "deepvo,quick"):
     k.widths = (32, 64, 128)
     k.hidden = 256
   k.dropout = 0.5 if name != "depthvo" else 0.3
+  k.fc_norm = False  # as VONet's config: the option of a BatchNorm before the first FC layer
   if variant == "smoke":
     c.image_hw = (64, 64) if name != "depthvo" else (24, 32)
     if name == "depthvo":

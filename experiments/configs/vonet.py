@@ -23,6 +23,10 @@ def get_config(arg: str = "quick"):
   k.hidden = 256
   k.head_hidden = 128
   k.dropout = 0.2
+  # A jtopo option (jtopo.models.VONet, `fc_norm`): BatchNorm on the SPP vector. It keeps
+  # the first FC layer's ELU units alive (0 % saturated against 62 % without), but at batch 8
+  # it did not make VONet learn motion (README, VO diagnosis), so it is off.
+  k.fc_norm = False
   if variant == "smoke":
     k.stem_features = (4, 8)
     k.block_layers = (1, 1, 1)

@@ -74,36 +74,40 @@ class DeepVO(nnx.Module):
   `DeepVO(img_prev, img_cur) -> [B, 4]`; images `[B, H, W, in_channels]` in [0, 1], sides >= 63.
   The concatenated maps are adaptively average-pooled to `pool_size x pool_size` (6, AlexNet's
   own conv5 size at 227 px), so any resolution works. Mohanty et al. used 4096-wide layers;
-  `hidden` defaults narrower for CPU training.
+  `hidden` defaults narrower for CPU training. `fc_norm`: BatchNorm on the pooled vector before
+  the first fully connected layer (as `VONet`'s).
   """
 
   def __init__(self, in_channels: int = 3, *, hidden: Sequence[int] = (1024, 128),
                pool_size: int = 6, widths: Sequence[int] | None = None, dropout: float = 0.5,
-               rngs: nnx.Rngs):
+               fc_norm: bool = False, rngs: nnx.Rngs):
     self.stream = AlexNetStream(in_channels, widths=widths, rngs=rngs)
     self.pool = SpatialPyramidPooling((pool_size,), mode="avg")
     d = self.pool.output_features(2 * self.stream.out_features)
+    self.fc_norm = L.batch_norm(d, rngs) if fc_norm else None
     self.fc = L.MLP(d, (*hidden, 4), act="relu", dropout=dropout, rngs=rngs)
 
   def __call__(self, img_prev: jax.Array, img_cur: jax.Array) -> jax.Array:
     _check_pair(img_prev, img_cur, "DeepVO")
     b = img_prev.shape[0]
     f = self.stream(L.normalize_image(jnp.concatenate([img_prev, img_cur], axis=0)))
-    return self.fc(self.pool(jnp.concatenate([f[:b], f[b:]], axis=-1)))
+    return self.fc(_fc_input(self.fc_norm, self.pool(jnp.concatenate([f[:b], f[b:]], axis=-1))))
 
 
 class CnnBspp(nnx.Module):
   """cnnBspp (Melekhov et al.): Siamese AlexNet + SPP per stream, translation and rotation heads.
 
   `CnnBspp(img_prev, img_cur) -> [B, 4] = [dx, dy, sin, cos]`; images in [0, 1], sides >= 63.
+  `fc_norm`: BatchNorm on the SPP vector before the first fully connected layer (as `VONet`'s).
   """
 
   def __init__(self, in_channels: int = 3, *, spp_levels: Sequence[int] = (1, 2, 4),
                hidden: int = 1024, head_hidden: int = 128, widths: Sequence[int] | None = None,
-               dropout: float = 0.5, rngs: nnx.Rngs):
+               dropout: float = 0.5, fc_norm: bool = False, rngs: nnx.Rngs):
     self.stream = AlexNetStream(in_channels, widths=widths, rngs=rngs)
     self.spp = SpatialPyramidPooling(spp_levels)
     d = 2 * self.spp.output_features(self.stream.out_features)
+    self.fc_norm = L.batch_norm(d, rngs) if fc_norm else None
     self.fc = L.MLP(d, (hidden,), act="relu", dropout=dropout, final_linear=False, rngs=rngs)
     self.translation_head = L.MLP(hidden, (head_hidden, 2), act="relu", dropout=dropout,
                                   rngs=rngs)
@@ -113,7 +117,7 @@ class CnnBspp(nnx.Module):
     _check_pair(img_prev, img_cur, "CnnBspp")
     b = img_prev.shape[0]
     v = self.spp(self.stream(L.normalize_image(jnp.concatenate([img_prev, img_cur], axis=0))))
-    h = self.fc(jnp.concatenate([v[:b], v[b:]], axis=-1))
+    h = self.fc(_fc_input(self.fc_norm, jnp.concatenate([v[:b], v[b:]], axis=-1)))
     return jnp.concatenate([self.translation_head(h), self.rotation_head(h)], axis=-1)
 
 
@@ -122,12 +126,13 @@ class DepthVONet(nnx.Module):
 
   `DepthVONet(depth_prev, depth_cur) -> [B, 4]`. Depths are float32 `[B, H, W, 1]` (or
   `[B, H, W]`) in metres, 0 where invalid; they are scaled by `1 / max_depth_m` and clipped to
-  [0, 1] inside. Any `H, W >= 8` (SPP head).
+  [0, 1] inside. Any `H, W >= 8` (SPP head). `fc_norm`: BatchNorm on the SPP vector before
+  the first fully connected layer (as `VONet`'s).
   """
 
   def __init__(self, *, widths: Sequence[int] = (32, 64, 128), spp_levels=(1, 2, 4),
                hidden: int = 256, max_depth_m: float = 10.0, dropout: float = 0.3,
-               rngs: nnx.Rngs):
+               fc_norm: bool = False, rngs: nnx.Rngs):
     self.max_depth_m = float(max_depth_m)
     convs, c = [], 2
     for i, w in enumerate(widths):
@@ -135,8 +140,9 @@ class DepthVONet(nnx.Module):
       c = w
     self.convs = nnx.List(convs)
     self.spp = SpatialPyramidPooling(spp_levels)
-    self.fc = L.MLP(self.spp.output_features(c), (hidden, 4), act="relu", dropout=dropout,
-                    rngs=rngs)
+    d = self.spp.output_features(c)
+    self.fc_norm = L.batch_norm(d, rngs) if fc_norm else None
+    self.fc = L.MLP(d, (hidden, 4), act="relu", dropout=dropout, rngs=rngs)
 
   def __call__(self, depth_prev: jax.Array, depth_cur: jax.Array) -> jax.Array:
     _check_pair(depth_prev, depth_cur, "DepthVONet")
@@ -146,7 +152,12 @@ class DepthVONet(nnx.Module):
     x = jnp.clip(x / self.max_depth_m, 0.0, 1.0)
     for conv in self.convs:
       x = L.max_pool(jax.nn.relu(conv(x)), 2, 2)
-    return self.fc(self.spp(x))
+    return self.fc(_fc_input(self.fc_norm, self.spp(x)))
+
+
+def _fc_input(norm, v: jax.Array) -> jax.Array:
+  """The first fully connected layer's input: `v`, batch-normalised when `norm` is a layer."""
+  return v if norm is None else norm(v)
 
 
 # --- ResNet (torchvision layout: conv1, bn1, layer1..4, downsample.0/1, fc) -------------------

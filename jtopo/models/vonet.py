@@ -85,13 +85,21 @@ class VONet(nnx.Module):
     spp_levels: pyramid levels of the SPP layer.
     hidden: width of the shared fully connected layer; `head_hidden` of each head's hidden one.
     dropout: rate in dense, transition and fully connected layers.
+    fc_norm: BatchNorm on the SPP vector before the first fully connected layer (a jtopo
+      option, off by default). The SPP vector is max-pooled ELU output, so all its ~2,600
+      features have a positive mean; Adam then moves every weight of a hidden unit the same
+      way, shifting its pre-activation by about `lr * fan_in * mean` per step (1.7 at 1e-3),
+      and many units end in the ELU's flat negative range for every input (62 % in a quick
+      run). The BatchNorm centres the features and keeps the units alive, at the price of
+      batch-statistics noise at small batches.
   """
 
   def __init__(self, in_channels: int = 3, *, stem_features: Sequence[int] = (32, 64),
                block_layers: Sequence[int] = (4, 4, 4), fusion_layers: int = 4,
                growth_rate: int = 16, bn_size: int | None = None, compression: float = 0.5,
                spp_levels: Sequence[int] = (1, 2, 4), hidden: int = 256, head_hidden: int = 128,
-               dropout: float = 0.2, act: str = "elu", impl: str = "buffer", rngs: nnx.Rngs):
+               dropout: float = 0.2, act: str = "elu", impl: str = "buffer",
+               fc_norm: bool = False, rngs: nnx.Rngs):
     self.act = act
     self.stream = VONetStream(in_channels, stem_features=stem_features,
                               block_layers=block_layers, growth_rate=growth_rate,
@@ -103,8 +111,9 @@ class VONet(nnx.Module):
     c = self.fusion.out_features
     self.norm = L.batch_norm(c, rngs)
     self.spp = SpatialPyramidPooling(spp_levels)
-    self.fc = L.MLP(self.spp.output_features(c), (hidden,), act=act, dropout=dropout,
-                    final_linear=False, rngs=rngs)
+    d = self.spp.output_features(c)
+    self.fc_norm = L.batch_norm(d, rngs) if fc_norm else None
+    self.fc = L.MLP(d, (hidden,), act=act, dropout=dropout, final_linear=False, rngs=rngs)
     self.translation_head = L.MLP(hidden, (head_hidden, 2), act=act, dropout=dropout,
                                   rngs=rngs)
     self.rotation_head = L.MLP(hidden, (head_hidden, 2), act=act, dropout=dropout, rngs=rngs)
@@ -122,5 +131,6 @@ class VONet(nnx.Module):
     if img_prev.shape != img_cur.shape:
       raise ValueError(f"VONet needs two images of one shape, got {img_prev.shape} and "
                        f"{img_cur.shape}")
-    h = self.fc(self.features(img_prev, img_cur))
+    v = self.features(img_prev, img_cur)
+    h = self.fc(v if self.fc_norm is None else self.fc_norm(v))
     return jnp.concatenate([self.translation_head(h), self.rotation_head(h)], axis=-1)
