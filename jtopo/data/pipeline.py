@@ -351,8 +351,8 @@ def _relative_euler6(pose_a, pose_b) -> tuple[np.ndarray, np.ndarray]:
 
 
 class VOPairs:
-  """Pairs `(I_i, I_{i+k})` for every gap `k` of `gaps`, optionally also reversed, built from a
-  source of consecutive pairs (`tfds_builders.build_datasets(...).vo[run]`).
+  """Pairs `(I_i, I_{i+k})` for every gap `k` of `gaps`, optionally also reversed and mirrored,
+  built from a source of consecutive pairs (`tfds_builders.build_datasets(...).vo[run]`).
 
   A mapping run driven at one speed along one path teaches a network the run, not the motion:
   every consecutive pair moves about the same distance, and each place's turn can be told from
@@ -402,7 +402,7 @@ class VOPairs:
   def __len__(self) -> int:
     return int(self._starts[-1]) * (2 if self.mirror else 1)
 
-  def _frame(self, i: int, suffix: str = "") -> dict:
+  def _frame(self, i: int) -> dict:
     """Frame `i`'s fields (image, depth, pose, id) from the consecutive pair that holds it."""
     n = len(self.source)
     ex, side = (self.source[i], "prev") if i < n else (self.source[n - 1], "cur")
