@@ -6,10 +6,9 @@ topometric fusion of the two. See README.md for the map of the package.
 """
 
 from jtopo import errors, geometry, metrics, poses
-from jtopo.compilation_cache import enable_compilation_cache, fast_compile_flags
+from jtopo.compilation_cache import enable_compilation_cache
 from jtopo.errors import JtopoError
 
 __version__ = "0.1.0"
 
-__all__ = ["errors", "geometry", "metrics", "poses", "enable_compilation_cache", "fast_compile_flags",
-           "JtopoError"]
+__all__ = ["errors", "geometry", "metrics", "poses", "enable_compilation_cache", "JtopoError"]

@@ -95,7 +95,8 @@ class VONet(nn.Module):
 
   def __init__(self, in_channels=3, *, stem_features=(32, 64), block_layers=(4, 4, 4),
                fusion_layers=4, growth_rate=16, bn_size=None, compression=0.5,
-               spp_levels=(1, 2, 4), hidden=256, head_hidden=128, dropout=0.2, act="elu"):
+               spp_levels=(1, 2, 4), hidden=256, head_hidden=128, dropout=0.2, act="elu",
+               fc_norm=False):
     super().__init__()
     mods = [nn.Conv2d(in_channels, stem_features[0], 7, 2, 3, bias=False),
             nn.BatchNorm2d(stem_features[0], **_BN), _act(act),
@@ -115,7 +116,9 @@ class VONet(nn.Module):
     self.norm = nn.BatchNorm2d(c, **_BN)
     self.act = _act(act)
     self.spp_levels = tuple(spp_levels)
-    self.fc = _mlp([c * sum(n * n for n in spp_levels), hidden], act, dropout, False)
+    d = c * sum(n * n for n in spp_levels)
+    self.fc_norm = nn.BatchNorm1d(d, **_BN) if fc_norm else nn.Identity()
+    self.fc = _mlp([d, hidden], act, dropout, False)
     self.translation_head = _mlp([hidden, head_hidden, 2], act, dropout, True)
     self.rotation_head = _mlp([hidden, head_hidden, 2], act, dropout, True)
 
@@ -125,7 +128,7 @@ class VONet(nn.Module):
     f = self.act(self.norm(self.fusion(torch.cat([f[:b], f[b:]], 1))))
     # jtopo flattens each level as [n, n, C]: the same numbers in another order.
     v = torch.cat([F.adaptive_max_pool2d(f, n).flatten(1) for n in self.spp_levels], 1)
-    h = self.fc(v)
+    h = self.fc(self.fc_norm(v))
     return torch.cat([self.translation_head(h), self.rotation_head(h)], 1)
 
 
