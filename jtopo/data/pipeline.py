@@ -350,6 +350,16 @@ def _relative_euler6(pose_a, pose_b) -> tuple[np.ndarray, np.ndarray]:
   return np.array([rel[0], rel[1], np.sin(dt), np.cos(dt)], np.float32), rel
 
 
+def check_pair_gaps(gaps) -> tuple[int, ...]:
+  """`gaps` as a tuple, or `ConfigError [pair_gaps]` unless they are distinct ints >= 0."""
+  gaps = tuple(gaps) if isinstance(gaps, (tuple, list)) else (gaps,)
+  if not gaps or any(not isinstance(k, (int, np.integer)) or isinstance(k, bool) or k < 0
+                     for k in gaps) or len(set(gaps)) != len(gaps):
+    raise ConfigError(None, f"pair gaps must be distinct non-negative ints, got {gaps!r}",
+                      key="pair_gaps")
+  return gaps
+
+
 class VOPairs:
   """Pairs `(I_i, I_{i+k})` for every gap `k` of `gaps`, optionally also reversed and mirrored,
   built from a source of consecutive pairs (`tfds_builders.build_datasets(...).vo[run]`).
@@ -384,11 +394,7 @@ class VOPairs:
 
   def __init__(self, source, gaps: Sequence[int] = (1,), reverse: bool = False,
                mirror: bool = False):
-    gaps = tuple(gaps)
-    if not gaps or any(not isinstance(k, (int, np.integer)) or isinstance(k, bool) or k < 0
-                       for k in gaps) or len(set(gaps)) != len(gaps):
-      raise ConfigError(None, f"pair gaps must be distinct non-negative ints, got {gaps!r}",
-                        key="pair_gaps")
+    gaps = check_pair_gaps(gaps)
     n = len(source)  # consecutive pairs: frames 0..n
     if max(gaps) > n:
       raise ConfigError(None, f"gap {max(gaps)} is longer than the run ({n + 1} frames)",

@@ -91,7 +91,8 @@ class DeepVO(nnx.Module):
     _check_pair(img_prev, img_cur, "DeepVO")
     b = img_prev.shape[0]
     f = self.stream(L.normalize_image(jnp.concatenate([img_prev, img_cur], axis=0)))
-    return self.fc(_fc_input(self.fc_norm, self.pool(jnp.concatenate([f[:b], f[b:]], axis=-1))))
+    v = self.pool(jnp.concatenate([f[:b], f[b:]], axis=-1))
+    return self.fc(L.maybe_norm(self.fc_norm, v))
 
 
 class CnnBspp(nnx.Module):
@@ -117,7 +118,7 @@ class CnnBspp(nnx.Module):
     _check_pair(img_prev, img_cur, "CnnBspp")
     b = img_prev.shape[0]
     v = self.spp(self.stream(L.normalize_image(jnp.concatenate([img_prev, img_cur], axis=0))))
-    h = self.fc(_fc_input(self.fc_norm, jnp.concatenate([v[:b], v[b:]], axis=-1)))
+    h = self.fc(L.maybe_norm(self.fc_norm, jnp.concatenate([v[:b], v[b:]], axis=-1)))
     return jnp.concatenate([self.translation_head(h), self.rotation_head(h)], axis=-1)
 
 
@@ -152,12 +153,7 @@ class DepthVONet(nnx.Module):
     x = jnp.clip(x / self.max_depth_m, 0.0, 1.0)
     for conv in self.convs:
       x = L.max_pool(jax.nn.relu(conv(x)), 2, 2)
-    return self.fc(_fc_input(self.fc_norm, self.spp(x)))
-
-
-def _fc_input(norm, v: jax.Array) -> jax.Array:
-  """The first fully connected layer's input: `v`, batch-normalised when `norm` is a layer."""
-  return v if norm is None else norm(v)
+    return self.fc(L.maybe_norm(self.fc_norm, self.spp(x)))
 
 
 # --- ResNet (torchvision layout: conv1, bn1, layer1..4, downsample.0/1, fc) -------------------

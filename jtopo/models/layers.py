@@ -60,6 +60,11 @@ def batch_norm(features: int, rngs: nnx.Rngs) -> nnx.BatchNorm:
   return nnx.BatchNorm(features, momentum=BN_MOMENTUM, epsilon=BN_EPSILON, rngs=rngs)
 
 
+def maybe_norm(norm, x: jax.Array) -> jax.Array:
+  """`norm(x)`, or `x` when `norm` is None (an optional normalisation layer)."""
+  return x if norm is None else norm(x)
+
+
 def conv(in_features: int, out_features: int, kernel: int, stride: int = 1, *,
          padding: int | None = None, use_bias: bool = False, rngs: nnx.Rngs) -> nnx.Conv:
   """A square convolution with PyTorch's symmetric padding (`kernel // 2` by default).

@@ -131,6 +131,5 @@ class VONet(nnx.Module):
     if img_prev.shape != img_cur.shape:
       raise ValueError(f"VONet needs two images of one shape, got {img_prev.shape} and "
                        f"{img_cur.shape}")
-    v = self.features(img_prev, img_cur)
-    h = self.fc(v if self.fc_norm is None else self.fc_norm(v))
+    h = self.fc(L.maybe_norm(self.fc_norm, self.features(img_prev, img_cur)))
     return jnp.concatenate([self.translation_head(h), self.rotation_head(h)], axis=-1)

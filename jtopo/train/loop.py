@@ -130,18 +130,16 @@ DEFAULT_PAIRS = ((1,), False, False)  # the training run's consecutive pairs, as
 def pair_sampling(config) -> tuple[tuple[int, ...], bool, bool]:
   """`(config.pair_gaps, config.pair_reverse, config.pair_mirror)`, by default
   `DEFAULT_PAIRS`: which training pairs a VO model sees (`jtopo.data.pipeline.VOPairs`)."""
-  gaps = config.get("pair_gaps", (1,))
-  if not isinstance(gaps, (tuple, list)) or not gaps or any(
-      isinstance(k, bool) or not isinstance(k, int) or k < 0 for k in gaps):
-    raise ConfigError(None, f"expected a tuple of non-negative frame gaps, got {gaps!r}",
-                      key="pair_gaps")
+  from jtopo.data import pipeline
+
+  gaps = pipeline.check_pair_gaps(config.get("pair_gaps", (1,)))
   flags = []
   for key in ("pair_reverse", "pair_mirror"):
     v = config.get(key, False)
     if not isinstance(v, bool):
       raise ConfigError(None, f"expected a bool, got {v!r}", key=key)
     flags.append(v)
-  return (tuple(gaps), *flags)
+  return (gaps, *flags)
 
 
 def make_augmentation(config):
