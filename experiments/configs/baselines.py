@@ -65,8 +65,7 @@ def get_config(arg: str = "deepvo,quick"):
         k.hidden = 16
         k.head_hidden = 8
   elif variant == "quick":
-    c.num_epochs = 20
-    c.learning_rate = 3e-4  # as VONet quick: at 1e-3 the networks collapse to a constant
+    common.vo_quick(c)  # VONet's quick recipe: the tables compare networks, not schedules
     if name != "depthvo":
       k.widths = (32, 96, 128, 96, 96)
       if name == "deepvo":

@@ -92,6 +92,26 @@ def base(model: str, method: str, variant: str) -> ml_collections.ConfigDict:
   return c
 
 
+def vo_quick(c: ml_collections.ConfigDict) -> None:
+  """The VO networks' CPU demo (VONet, DeepVO, cnnBspp, DepthVO alike): 8,000 steps of batch 8
+  (about 15 minutes for VONet), Adam from 3e-4 with a cosine decay, no dropout, and pairs at
+  frame gaps 0, 1 and 2, each also mirrored left to right (`jtopo.data.pipeline.VOPairs`).
+
+  Why (README, VO diagnosis): with the paper's consecutive pairs, dropout and 2,880 steps every
+  network ended at one constant prediction. Without dropout the training losses fell lower in
+  every comparison; gaps 0-2 show standing still and a double step beside the mapping run's one
+  speed; and VONet's training loss went below the best constant prediction's only after about
+  3,500 steps.
+  """
+  c.num_epochs = 0
+  c.num_steps = 8000
+  c.learning_rate = 3e-4
+  c.lr_schedule = "cosine"
+  c.pair_gaps = (0, 1, 2)
+  c.pair_mirror = True
+  c.model_kwargs.dropout = 0.0
+
+
 def places_optimizer(c: ml_collections.ConfigDict) -> None:
   """LocNet's optimiser (Section 4): SGD with Nesterov momentum at 0.01, no decay.
 

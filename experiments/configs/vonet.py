@@ -42,9 +42,8 @@ def get_config(arg: str = "quick"):
     k.growth_rate = 12
     k.hidden = 128
     k.head_hidden = 64
-    c.num_epochs = 20
     # At the paper's 1e-3 (batch 8, 20 epochs) VONet, DeepVO and cnnBspp all collapsed here to
     # one constant prediction (the ELU units of the first FC layer saturated at -1 for every
-    # input); at 3e-4 they keep following the images.
-    c.learning_rate = 3e-4
+    # input); the quick recipe starts from 3e-4, without dropout, on pairs at gaps 0-2.
+    common.vo_quick(c)
   return c
