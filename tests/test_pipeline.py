@@ -13,6 +13,7 @@ from jtopo.data import pipeline
 from jtopo.data import tfds_builders as tb
 from jtopo.data.route import Route
 from jtopo.errors import ConfigError, ImageError
+from jtopo.train import loop
 from tests import synthetic_routes
 
 HW = (12, 16)  # half the synthetic frames' 24x32: the pipeline resizes
@@ -242,6 +243,12 @@ def test_vo_pairs_refuse_a_crop(data):
   with pytest.raises(ConfigError, match="augmentation.scale"):
     pipeline.vo_dataset(ds.vo["map_run"], batch_size=2, image_hw=HW, seed=0, train=True,
                         augmentation=pipeline.Augmentation(scale=0.1))
+  # The "conditions" preset is the places jitter without the crop: VO pairs take it.
+  cond = loop.make_augmentation({"augmentation": {"preset": "conditions", "noise_std": 0.05}})
+  assert cond == pipeline.Augmentation.places(scale=0.0, noise_std=0.05) and not cond.geometric
+  b = next(pipeline.make_iterator(pipeline.vo_dataset(
+      ds.vo["map_run"], batch_size=2, image_hw=HW, seed=0, train=True, augmentation=cond)))
+  assert b["img_prev"].shape == (2, *HW, 3)
   # Places take it, and keep fixed shapes.
   b = next(pipeline.make_iterator(pipeline.place_dataset(
       ds.places["map_run"], batch_size=2, image_hw=HW, seed=0, train=True,

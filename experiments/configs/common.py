@@ -44,8 +44,9 @@ def base(model: str, method: str, variant: str) -> ml_collections.ConfigDict:
   c.num_steps = 0              # > 0 overrides num_epochs
   c.image_hw = (384, 512)      # network input (height, width)
   c.augment = True             # jitter of the training images (see jtopo.data.pipeline)
-  # `preset`: "default" (photometric) or "places" (also haze, noise, occluders, off-path
-  # crops); other keys override a field of `jtopo.data.pipeline.Augmentation`.
+  # `preset`: "default" (photometric), "places" (also haze, noise, occluders, off-path
+  # crops) or "conditions" (places without the crops, for VO); other keys override a field
+  # of `jtopo.data.pipeline.Augmentation` (in a config file: the CLI can only set `preset`).
   c.augmentation = ml_collections.ConfigDict({"preset": "default"})
   c.lr_schedule = "staircase"  # or "cosine": to zero over the run
   # VO training pairs (jtopo.data.pipeline.VOPairs): frame gaps, and whether each pair is also

@@ -85,6 +85,12 @@ class Augmentation:
     kw.update(overrides)
     return cls(**kw)
 
+  @classmethod
+  def conditions(cls, **overrides) -> "Augmentation":
+    """The places ranges without the off-path crop: photometric, haze, noise and occluders,
+    nothing that moves pixels, so VO pairs can use it (another day, weather or company)."""
+    return cls.places(**{"scale": 0.0, **overrides})
+
   def __post_init__(self):
     for f in dataclasses.fields(self):
       v = getattr(self, f.name)

@@ -143,12 +143,14 @@ def pair_sampling(config) -> tuple[tuple[int, ...], bool, bool]:
 
 
 def make_augmentation(config):
-  """`config.augmentation` (optional): `preset` ("default" or "places") and field overrides."""
+  """`config.augmentation` (optional): `preset` ("default", "places" or "conditions", the
+  places ranges without the geometric crop, for VO) and field overrides."""
   from jtopo.data import pipeline
 
   spec = dict(config.get("augmentation") or {})
   preset = spec.pop("preset", "default")
-  presets = {"default": pipeline.Augmentation, "places": pipeline.Augmentation.places}
+  presets = {"default": pipeline.Augmentation, "places": pipeline.Augmentation.places,
+             "conditions": pipeline.Augmentation.conditions}
   if preset not in presets:
     raise ConfigError(None, f"unknown augmentation preset {preset!r}; known: "
                       f"{', '.join(presets)}", key="augmentation.preset")
