@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import json
 
@@ -9,6 +10,7 @@ import cv2
 import numpy as np
 import pytest
 
+from jtopo import configs
 from jtopo.data import pipeline
 from jtopo.data import tfds_builders as tb
 from jtopo.data.route import Route
@@ -249,6 +251,15 @@ def test_vo_pairs_refuse_a_crop(data):
   b = next(pipeline.make_iterator(pipeline.vo_dataset(
       ds.vo["map_run"], batch_size=2, image_hw=HW, seed=0, train=True, augmentation=cond)))
   assert b["img_prev"].shape == (2, *HW, 3)
+  # Every field can be set from the command line; None keeps the preset's value.
+  c = configs.load("experiments/configs/vonet.py:smoke",
+                   ["augmentation.preset=conditions", "augmentation.haze=0.3"])
+  assert set(c.augmentation) == {"preset"} | {f.name for f in dataclasses.fields(
+      pipeline.Augmentation)}
+  assert loop.make_augmentation(c) == pipeline.Augmentation.conditions(haze=0.3)
+  with pytest.raises(ConfigError, match="augmentation.haze"):
+    loop.make_augmentation(configs.load("experiments/configs/locnet.py:smoke",
+                                        ["augmentation.haze=lots"]))
   # Places take it, and keep fixed shapes.
   b = next(pipeline.make_iterator(pipeline.place_dataset(
       ds.places["map_run"], batch_size=2, image_hw=HW, seed=0, train=True,

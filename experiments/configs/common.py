@@ -11,6 +11,9 @@ from __future__ import annotations
 import ml_collections
 
 VARIANTS = ("smoke", "quick", "paper")
+# The fields of `jtopo.data.pipeline.Augmentation` (a test checks the two lists agree).
+AUGMENTATION_FIELDS = ("brightness", "contrast", "saturation", "colour", "darken", "gamma",
+                       "haze", "noise_std", "erase", "scale")
 
 
 def parse_arg(arg: str, default_variant: str = "quick") -> tuple[str, list[str]]:
@@ -45,9 +48,11 @@ def base(model: str, method: str, variant: str) -> ml_collections.ConfigDict:
   c.image_hw = (384, 512)      # network input (height, width)
   c.augment = True             # jitter of the training images (see jtopo.data.pipeline)
   # `preset`: "default" (photometric), "places" (also haze, noise, occluders, off-path
-  # crops) or "conditions" (places without the crops, for VO); other keys override a field
-  # of `jtopo.data.pipeline.Augmentation` (in a config file: the CLI can only set `preset`).
-  c.augmentation = ml_collections.ConfigDict({"preset": "default"})
+  # crops) or "conditions" (places without the crops, for VO); the other keys, None for the
+  # preset's value, override a field of `jtopo.data.pipeline.Augmentation`, e.g.
+  # `--config.augmentation.haze=0.3`.
+  c.augmentation = ml_collections.ConfigDict(
+      {"preset": "default", **{name: None for name in AUGMENTATION_FIELDS}})
   c.lr_schedule = "staircase"  # or "cosine": to zero over the run
   # VO training pairs (jtopo.data.pipeline.VOPairs): frame gaps, and whether each pair is also
   # shown reversed and mirrored; (1,), False, False: the training run's consecutive pairs, as
@@ -119,7 +124,7 @@ def places_optimizer(c: ml_collections.ConfigDict) -> None:
   Also the place classifiers' augmentation (`Augmentation.places`): the networks learn the
   places from one clean traversal and must recognise them in other light, haze and company.
   """
-  c.augmentation = ml_collections.ConfigDict({"preset": "places"})
+  c.augmentation.preset = "places"
   c.loss = "xent"
   c.optimizer = "sgd"
   c.learning_rate = 0.01

@@ -147,7 +147,7 @@ def make_augmentation(config):
   places ranges without the geometric crop, for VO) and field overrides."""
   from jtopo.data import pipeline
 
-  spec = dict(config.get("augmentation") or {})
+  spec = {k: v for k, v in dict(config.get("augmentation") or {}).items() if v is not None}
   preset = spec.pop("preset", "default")
   presets = {"default": pipeline.Augmentation, "places": pipeline.Augmentation.places,
              "conditions": pipeline.Augmentation.conditions}
