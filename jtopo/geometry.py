@@ -252,3 +252,46 @@ def rotation_to_quat(R, order: str = "xyzw"):
   q = q / np.linalg.norm(q, axis=-1, keepdims=True)
   q = np.where(q[..., 3:4] < 0, -q, q)
   return q[..., [3, 0, 1, 2]] if order == "wxyz" else q
+
+
+# --- float64 numpy twins, for the host side of the fusion (georeferenced coordinates) ---------
+
+
+def compose_np(a, b):
+  """`compose` in float64 numpy (no jax: exact to 1e-9 m at UTM-size coordinates)."""
+  a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+  c, s = np.cos(a[..., 2]), np.sin(a[..., 2])
+  t = np.mod(a[..., 2] + b[..., 2] + np.pi, 2 * np.pi) - np.pi
+  return np.stack([a[..., 0] + c * b[..., 0] - s * b[..., 1],
+                   a[..., 1] + s * b[..., 0] + c * b[..., 1], t], axis=-1)
+
+
+def between_np(a, b):
+  """`between` in float64 numpy."""
+  a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+  c, s = np.cos(a[..., 2]), np.sin(a[..., 2])
+  dx, dy = b[..., 0] - a[..., 0], b[..., 1] - a[..., 1]
+  d = b[..., 2] - a[..., 2]
+  return np.stack([c * dx + s * dy, -s * dx + c * dy, np.arctan2(np.sin(d), np.cos(d))], -1)
+
+
+def increments_np(poses):
+  """`increments` in float64 numpy: `[N, 3]` -> `[N - 1, 3]`."""
+  poses = np.asarray(poses, np.float64)
+  return between_np(poses[:-1], poses[1:])
+
+
+def accumulate_np(incs, origin=None):
+  """`accumulate` in float64 numpy, vectorised (cumulative sums): `[N, 3]` -> `[N + 1, 3]`.
+
+  >>> p = accumulate_np(np.array([[1.0, 0.0, np.pi / 2], [1.0, 0.0, 0.0]]), [5e5, 5.4e6, 0.0])
+  >>> np.round(p[-1] - [5e5, 5.4e6, 0.0], 9).tolist()
+  [1.0, 1.0, 1.570796327]
+  """
+  incs = np.asarray(incs, np.float64).reshape(-1, 3)
+  origin = np.zeros(3) if origin is None else np.asarray(origin, np.float64)
+  yaw = origin[2] + np.concatenate([[0.0], np.cumsum(incs[:, 2])])
+  c, s = np.cos(yaw[:-1]), np.sin(yaw[:-1])
+  step = np.stack([c * incs[:, 0] - s * incs[:, 1], s * incs[:, 0] + c * incs[:, 1]], -1)
+  xy = origin[:2] + np.concatenate([np.zeros((1, 2)), np.cumsum(step, axis=0)])
+  return np.concatenate([xy, (np.mod(yaw + np.pi, 2 * np.pi) - np.pi)[:, None]], axis=-1)

@@ -1,8 +1,10 @@
 """Topometric fusion of visual odometry and place recognition (Section 3.3 of the paper).
 
-C = F + B + lambda * S + O over a sliding window: F and B pull matched poses to their nodes,
-S is a LOESS smoothness residual, O (ours) keeps the VO's shape. See `cost` for the terms,
-`solver` for the jitted sliding-window optimisation, `streaming` for the per-frame localizer.
+C = F + B + lambda * S + O over a sliding window: F and B pull matched poses to their nodes
+(robustly), S is a LOESS smoothness residual of the correction, O (ours) keeps the VO's shape.
+See `placefilter` for the discrete filter over the map's nodes that decides the matches, `cost`
+for the terms, `solver` for the jitted sliding-window optimisation with the online odometry
+calibration, `streaming` for the per-frame localizer.
 
 >>> import numpy as np
 >>> from jtopo import topometric
@@ -13,21 +15,25 @@ S is a LOESS smoothness residual, O (ours) keeps the VO's shape. See `cost` for 
 (20, 3)
 """
 
-from jtopo.topometric import cost, inputs, loess, matching, solver, streaming
+from jtopo.topometric import cost, inputs, loess, matching, placefilter, solver, streaming
 from jtopo.topometric.cost import FusionParams, Window, cost_terms, topometric_cost
 from jtopo.topometric.inputs import Detections, Nodes, read_detections_csv, read_nodes_csv
 from jtopo.topometric.loess import loess_smooth, smoother_matrix
 from jtopo.topometric.matching import Matches, matches_from_detections, matches_from_probs
+from jtopo.topometric.placefilter import (PlaceGraph, build_graph, filter_places,
+                                          observations_from_detections, observations_from_probs)
 from jtopo.topometric.solver import (FusionResult, fuse_batch, fuse_matches, fuse_offline,
-                                     prepare_inputs)
+                                     fuse_places, prepare_inputs)
 from jtopo.topometric.streaming import StreamingLocalizer
 
 __all__ = [
-    "cost", "inputs", "loess", "matching", "solver", "streaming",
+    "cost", "inputs", "loess", "matching", "placefilter", "solver", "streaming",
     "FusionParams", "Window", "cost_terms", "topometric_cost",
     "Detections", "Nodes", "read_detections_csv", "read_nodes_csv",
     "loess_smooth", "smoother_matrix",
     "Matches", "matches_from_detections", "matches_from_probs",
-    "FusionResult", "fuse_batch", "fuse_matches", "fuse_offline", "prepare_inputs",
+    "PlaceGraph", "build_graph", "filter_places", "observations_from_detections",
+    "observations_from_probs",
+    "FusionResult", "fuse_batch", "fuse_matches", "fuse_offline", "fuse_places", "prepare_inputs",
     "StreamingLocalizer",
 ]

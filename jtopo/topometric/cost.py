@@ -2,21 +2,25 @@
 
 At time t the window holds the poses x_{t-t_w} .. x_t. x_{t-t_w} is the *anchor*, the last pose
 that already left the optimisation (fixed); the t_w poses after it are free. A pose tau whose
-frame LocNet matched with confidence (probability >= delta, not ambiguous, inside the gate; see
-`jtopo.topometric.matching`) has a target node n_tau.
+frame has a match (from the place filter, `jtopo.topometric.placefilter`) has a target n_tau and
+a weight c_tau in (0, 1], the filter's belief mass.
 
-* F (forward): the newest pose to its node, `||x_t^tr - n_t^tr||^2 + |x_t^theta - n_t^theta|^2`.
-* B (backward): every earlier window pose to its node, with weights `exp(-lambda_tr (t - tau))`
-  and `exp(-lambda_theta (t - tau))`.
-* S (smoothness): `||P - H P||^2` over the window's translations P (anchor included), H the LOESS
-  smoother of `jtopo.topometric.loess` (tricube, local quadratic). S is quadratic.
+* F (forward) and B (backward): the paper's pulls of the newest pose and of the earlier window
+  poses to their nodes, B's weights decaying as `exp(-lambda_tr (t - tau))` and
+  `exp(-lambda_theta (t - tau))`. Each residual is whitened by the match's standard deviation
+  (`place_sigma_m`; `place_sigma_yaw_rad` for the yaw: a node's yaw is the mapping run's
+  heading, a prior on the query's heading as good as the query's heading jitter) and passed
+  through a Cauchy kernel `rho(r^2) = s^2 log(1 + r^2 / s^2)` (`s = robust_scale`): a match
+  several sigmas off pulls less and less, so no gate is needed.
+* S (smoothness): `||(I - H) D||^2`, H the LOESS smoother of `jtopo.topometric.loess` (tricube,
+  local quadratic) over the window's translations and D the correction of the translations with
+  respect to the VO chain (anchor included, where it is 0). S smooths the correction the matches
+  make, as the paper's LOESS blend does, without bending the odometry's own shape; with no match
+  every term is 0 at the VO, which the fusion then returns unchanged.
 * O (odometry, our addition; the paper "propagates" the correction through the VO instead):
   `sum_tau w_tr ||between(x_{tau-1}, x_tau)^tr - u_tau^tr||^2
    + w_theta |between(x_{tau-1}, x_tau)^theta - u_tau^theta|^2` over the window's increments,
-  u_tau being the VO increments. Without it C is minimised by snapping every matched pose onto
-  its node and leaving the others where they are; with it the correction of a match spreads over
-  the window in proportion to the odometry's uncertainty (w = 1 / sigma^2 relative to F's unit
-  weight on a node's error). It is the negative log-likelihood of Gaussian VO errors.
+  u_tau being the (calibrated) VO increments: the negative log-likelihood of Gaussian VO errors.
 
 Angles enter only through `geometry.angle_diff`, so no term jumps where a yaw crosses +-pi.
 
@@ -26,11 +30,15 @@ Angles enter only through `geometry.angle_diff`, so no term jumps where a yaw cr
 >>> poses = chain(w.anchor, jnp.array([[1.0, 0, 0]] * 8))
 >>> float(odometry_term(w.anchor, poses, jnp.array([[1.0, 0, 0]] * 8), 20.0, 4e3))
 0.0
+>>> round(float(cauchy(jnp.float32(9.0), 3.0)), 4)  # 9 log 2: a 3-sigma residual counts 6.2
+6.2383
 """
 
 from __future__ import annotations
 
+import dataclasses
 import functools
+import math
 
 import flax.struct
 import jax
@@ -43,66 +51,118 @@ from jtopo.topometric import loess
 Array = jax.Array
 
 
+def _param(default, help_text: str, static: bool = False, **checks):
+  """A `FusionParams` field: its default, a help text and its valid range (`lo`, `hi`, ...)."""
+  meta = {"help": help_text, **checks}
+  return flax.struct.field(pytree_node=not static, default=default, metadata=meta)
+
+
 @flax.struct.dataclass
 class FusionParams:
   """Parameters of the topometric fusion (floats are traced: changing them does not recompile).
 
-  Paper parameters (Section 3.3):
-    delta: LocNet probability above which a match is confident.
-    window: t_w, the free poses in the sliding window (static).
-    lambda_tr, lambda_theta: decay per frame of B's translation and yaw weights.
-    lambda_smooth: lambda, the weight of the LOESS smoothness term S.
-    span: LOESS span over the t_w + 1 window points (static).
+  Each field carries its help text and valid range in its metadata (`dataclasses.fields`), from
+  which `validate` checks a setting and `experiments.fuse` makes its flags.
 
-  Our odometry term O:
-    odo_weight_tr: w_tr [1 / m^2], one VO step's translation error weight relative to F's.
-    odo_weight_theta: w_theta [1 / rad^2], the same for the yaw.
-
-  Robustness (beyond the paper; unused by `mode="paper"`):
-    gate_m, gate_per_m: a match is accepted if its node lies within
-      `gate_m + gate_per_m * d` metres of the odometry prediction, d being the VO distance
-      travelled since the last accepted match (the drift the gate must allow).
-    gate_yaw_rad, gate_yaw_per_m: the same for the yaw, in radians (and radians per metre).
-    ambiguity_ratio, ambiguity_radius_m: a frame is ambiguous, hence unmatched, if another node
-      farther than `ambiguity_radius_m` from the best one has at least `ambiguity_ratio` times
-      its probability.
-
-  Solver (static):
-    stride: frames the window slides between two solves (1 = every frame; must divide window).
-    iterations: fixed gradient-descent budget per solve.
-    method: "sgd" (heavy-ball gradient descent, default) or "lbfgs" (static), see `solver`.
-    memory_size, linesearch_steps: of `optax.lbfgs` and its zoom line search (static).
-    learning_rate: a factor on the sgd rate the solver derives from the window's curvature.
+  Paper parameters (Section 3.3): `delta`, `window` (t_w), `lambda_tr`, `lambda_theta` (B's
+  decay per frame), `lambda_smooth` (lambda of S), `span` (LOESS). The odometry term O:
+  `odo_weight_tr`, `odo_weight_theta`. The default mode's place terms, place filter
+  (`jtopo.topometric.placefilter`), odometry calibration and re-localization: the other fields.
+  The paper mode uses the paper parameters only.
   """
-  delta: float = 0.5
-  lambda_tr: float = 0.02
-  lambda_theta: float = 0.02
-  lambda_smooth: float = 0.1
-  odo_weight_tr: float = 20.0
-  odo_weight_theta: float = 4.0e3
-  gate_m: float = 3.0
-  gate_per_m: float = 0.1
-  gate_yaw_rad: float = 0.35
-  gate_yaw_per_m: float = 0.005
-  ambiguity_ratio: float = 0.8
-  ambiguity_radius_m: float = 5.0
-  learning_rate: float = 1.0
-  window: int = flax.struct.field(pytree_node=False, default=64)
-  stride: int = flax.struct.field(pytree_node=False, default=16)
-  iterations: int = flax.struct.field(pytree_node=False, default=3)
-  method: str = flax.struct.field(pytree_node=False, default="sgd")
-  memory_size: int = flax.struct.field(pytree_node=False, default=8)
-  linesearch_steps: int = flax.struct.field(pytree_node=False, default=8)
-  span: float = flax.struct.field(pytree_node=False, default=0.75)
+  delta: float = _param(0.5, "probability above which a detection is a confident match "
+                        "(paper mode)", lo=0.0, hi=1.0)
+  lambda_tr: float = _param(0.02, "decay per frame of B's translation weights", lo=0.0)
+  lambda_theta: float = _param(0.02, "decay per frame of B's yaw weights", lo=0.0)
+  lambda_smooth: float = _param(0.1, "weight lambda of the LOESS smoothness term S", lo=0.0)
+  odo_weight_tr: float = _param(20.0, "O's weight of one VO step's translation error [1/m^2]",
+                                lo=0.0, open_lo=True)
+  odo_weight_theta: float = _param(4.0e3, "O's weight of one VO step's yaw error [1/rad^2]",
+                                   lo=0.0, open_lo=True)
+  place_sigma_m: float = _param(1.0, "standard deviation of a match's position [m]", lo=0.0,
+                                open_lo=True)
+  place_sigma_yaw_rad: float = _param(0.1, "standard deviation of a node's yaw as the query's "
+                                      "heading [rad]", lo=0.0, open_lo=True)
+  robust_scale: float = _param(3.0, "Cauchy kernel scale of the place terms, in standard "
+                               "deviations", lo=0.0, open_lo=True)
+  filter_obs_gain: float = _param(3.0, "place filter: likelihood gain of a detection "
+                                  "(1 + gain * probability)", lo=0.0)
+  filter_obs_sigma: float = _param(0.7, "place filter: blur of a detection over neighbouring "
+                                   "nodes, in node spacings", lo=0.0, open_lo=True)
+  filter_motion_sigma_m: float = _param(0.5, "place filter: motion noise [m]", lo=0.0,
+                                        open_lo=True)
+  filter_scale_sigma: float = _param(0.3, "place filter: motion noise per metre travelled "
+                                     "(odometry scale error)", lo=0.0)
+  filter_floor: float = _param(1e-3, "place filter: belief share spread over the whole map at "
+                               "each motion update (re-localization)", lo=0.0, hi=1.0,
+                               open_hi=True)
+  filter_confidence: float = _param(0.5, "place filter: belief mass near the best node that "
+                                    "makes a match", lo=0.0, hi=1.0)
+  filter_radius: float = _param(1.5, "place filter: radius of a match's nodes, in node "
+                                "spacings", lo=0.0, open_lo=True)
+  filter_init_sigma_m: float = _param(5.0, "place filter: spread of the start belief around "
+                                      "the origin [m] (inf: unknown start)", lo=0.0,
+                                      open_lo=True, allow_inf=True)
+  calib_rate: float = _param(0.1, "gain of the online odometry scale and yaw-bias estimate per "
+                             "window solve (0: off)", lo=0.0, hi=1.0)
+  reset_m: float = _param(8.0, "a confident match this far from the estimate re-localizes "
+                          "the window [m]", lo=0.0, open_lo=True, allow_inf=True)
+  reset_confidence: float = _param(0.9, "belief mass a re-localizing match needs", lo=0.0,
+                                   hi=1.0)
+  learning_rate: float = _param(1.0, "factor on the sgd rate derived from the window's "
+                                "curvature", lo=0.0, open_lo=True)
+  window: int = _param(64, "t_w, free poses in the sliding window", static=True, lo=2)
+  stride: int = _param(16, "frames between two window solves (divides window)", static=True,
+                       lo=1)
+  iterations: int = _param(8, "gradient steps per window solve", static=True, lo=0)
+  method: str = _param("sgd", "window solver", static=True, choices=("sgd", "lbfgs"))
+  memory_size: int = _param(8, "L-BFGS memory", static=True, lo=1)
+  linesearch_steps: int = _param(8, "L-BFGS zoom line-search steps", static=True, lo=1)
+  span: float = _param(0.75, "LOESS span over the t_w + 1 window points", static=True, lo=0.0,
+                       hi=1.0, open_lo=True)
+  filter_neighbours: int = _param(16, "place filter: neighbours kept per node", static=True,
+                                  lo=2)
+  filter_top: int = _param(8, "place filter: detections kept per frame", static=True, lo=1)
+  filter_smooth: bool = _param(False, "place filter: forward-backward smoothing (offline only; "
+                               "the streaming localizer is causal)", static=True)
 
   def validate(self) -> "FusionParams":
-    """Raises ValueError for settings the solver cannot run with; returns self."""
-    if self.window < 2:
-      raise ValueError(f"window (t_w) must be >= 2, got {self.window}")
-    if self.stride < 1 or self.window % self.stride:
-      raise ValueError(f"stride must be >= 1 and divide window {self.window}, got {self.stride}")
-    if self.iterations < 0:
-      raise ValueError(f"iterations must be >= 0, got {self.iterations}")
+    """Raises ValueError naming the field for a setting out of its range; returns self.
+
+    Traced fields (inside `jit`) are not checked.
+    """
+    for f in dataclasses.fields(self):
+      v = getattr(self, f.name)
+      meta = f.metadata
+      if isinstance(v, jax.core.Tracer) or not meta:
+        continue
+      if "choices" in meta:
+        if v not in meta["choices"]:
+          raise ValueError(f"{f.name}: must be one of {list(meta['choices'])}, got {v!r}")
+        continue
+      if isinstance(f.default, bool):
+        if not isinstance(v, (bool, np.bool_)):
+          raise ValueError(f"{f.name}: must be true or false, got {v!r}")
+        continue
+      if isinstance(f.default, int):
+        if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, np.integer)):
+          raise ValueError(f"{f.name}: must be an integer, got {v!r}")
+      try:
+        x = float(np.asarray(v))
+      except (TypeError, ValueError):
+        raise ValueError(f"{f.name}: must be a number, got {v!r}") from None
+      if math.isnan(x) or (math.isinf(x) and not meta.get("allow_inf")):
+        raise ValueError(f"{f.name}: must be a finite number, got {x:g}")
+      lo, hi = meta.get("lo"), meta.get("hi")
+      bad_lo = lo is not None and (x < lo or (meta.get("open_lo") and x == lo))
+      bad_hi = hi is not None and (x > hi or (meta.get("open_hi") and x == hi))
+      if bad_lo or bad_hi:
+        left = "(" if meta.get("open_lo") else "["
+        right = ")" if meta.get("open_hi") or hi is None else "]"
+        raise ValueError(f"{f.name}: must be in {left}{lo:g}, "
+                         f"{'inf' if hi is None else format(hi, 'g')}{right}, got {x:g}")
+    if self.window % self.stride:
+      raise ValueError(f"stride: must divide window {self.window}, got {self.stride}")
     loess.num_neighbours(self.window + 1, self.span)
     return self
 
@@ -115,8 +175,8 @@ class Window:
     anchor: `[3]` the fixed pose x_{t-t_w} before the window.
     increments: `[t_w, 3]` VO increments u_tau; row k links window pose k-1 (the anchor for
       k = 0) to pose k.
-    targets: `[t_w, 3]` node poses n_tau of matched frames (anything where unmatched).
-    weights: `[t_w]` 1 where the frame has an accepted match, else 0.
+    targets: `[t_w, 3]` match targets n_tau (anything where unmatched).
+    weights: `[t_w]` the match weight c_tau in [0, 1] (0 where unmatched).
     valid: `[t_w]` 1 for real frames, 0 for the slots before the first frame.
   """
   anchor: Array
@@ -160,6 +220,16 @@ def _node_errors(poses, targets):
   return sq_tr, sq_theta
 
 
+def cauchy(sq, scale):
+  """The Cauchy (Lorentzian) kernel `scale^2 log(1 + sq / scale^2)` of a squared residual.
+
+  Equal to `sq` for small residuals; its influence `d rho / d r` peaks at `r = scale` and falls
+  as `1 / r` beyond, so a far outlier barely moves the solution.
+  """
+  s2 = jnp.square(scale)
+  return s2 * jnp.log1p(sq / s2)
+
+
 def decay_weights(weights, lambda_tr, lambda_theta):
   """Per-pose weights of F and B: `weights * exp(-lambda (t - tau))`, `[W]` -> two `[W]`.
 
@@ -169,20 +239,33 @@ def decay_weights(weights, lambda_tr, lambda_theta):
   return weights * jnp.exp(-lambda_tr * age), weights * jnp.exp(-lambda_theta * age)
 
 
+def place_terms(poses, targets, weight_tr, weight_theta, params: FusionParams):
+  """F + B of the default mode, robust: `[W, 3]` poses and targets, `[W]` per-pose weights.
+
+  `sum_tau a_tau rho(||x_tau^tr - n_tau^tr||^2 / sigma_tr^2)
+   + b_tau rho(|x_tau^theta - n_tau^theta|^2 / sigma_theta^2)`, rho the Cauchy kernel.
+  """
+  sq_tr, sq_theta = _node_errors(poses, targets)
+  r_tr = sq_tr / jnp.square(params.place_sigma_m)
+  r_theta = sq_theta / jnp.square(params.place_sigma_yaw_rad)
+  return jnp.sum(weight_tr * cauchy(r_tr, params.robust_scale)
+                 + weight_theta * cauchy(r_theta, params.robust_scale))
+
+
 def match_terms(poses, targets, weight_tr, weight_theta):
-  """F + B with precomputed per-pose weights (`decay_weights`): `[W, 3]`, `[W, 3]`, `[W]`, `[W]`."""
+  """The paper's F + B with precomputed per-pose weights (`decay_weights`), unit variances."""
   sq_tr, sq_theta = _node_errors(poses, targets)
   return jnp.sum(weight_tr * sq_tr + weight_theta * sq_theta)
 
 
 def forward_term(pose, target, weight):
-  """F = weight * (||x_t^tr - n_t^tr||^2 + |x_t^theta - n_t^theta|^2), pose/target `[3]`."""
+  """The paper's F = weight * (||x_t^tr - n_t^tr||^2 + |x_t^theta - n_t^theta|^2), `[3]` each."""
   sq_tr, sq_theta = _node_errors(pose, target)
   return weight * (sq_tr + sq_theta)
 
 
 def backward_term(poses, targets, weights, lambda_tr, lambda_theta):
-  """B over earlier window poses `[M, 3]` (the last row is t - 1, the first t - M).
+  """The paper's B over earlier window poses `[M, 3]` (the last row is t - 1, the first t - M).
 
   Eq. (B): `sum_tau weight_tau (exp(-lambda_tr (t - tau)) ||x_tau^tr - n_tau^tr||^2
   + exp(-lambda_theta (t - tau)) |x_tau^theta - n_tau^theta|^2)`.
@@ -226,21 +309,27 @@ def window_smoother(params: FusionParams, dtype=jnp.float32):
 
 
 def cost_terms(poses, window: Window, params: FusionParams, H=None):
-  """The terms of C for window poses `[t_w, 3]`: a dict with F, B, S, O and total.
+  """The terms of the default mode's C for window poses `[t_w, 3]`: F, B, S, O and total.
 
-  total = F + B + lambda_smooth * S + O.
+  total = F + B + lambda_smooth * S + O; F and B are robust and whitened (`place_terms`).
   """
   if H is None:
     H = window_smoother(params, poses.dtype)
-  f = forward_term(poses[-1], window.targets[-1], window.weights[-1])
-  b = backward_term(poses[:-1], window.targets[:-1], window.weights[:-1], params.lambda_tr,
-                    params.lambda_theta)
-  translations = jnp.concatenate([window.anchor[None, :2], poses[:, :2]], axis=0)
-  s_mask = jnp.concatenate([jnp.ones((1,), poses.dtype), window.valid])
-  s = smoothness_term(translations, H, s_mask)
+  a, b = decay_weights(window.weights, params.lambda_tr, params.lambda_theta)
+  f = place_terms(poses[-1:], window.targets[-1:], a[-1:], b[-1:], params)
+  bb = place_terms(poses[:-1], window.targets[:-1], a[:-1], b[:-1], params)
+  s = correction_smoothness(window, poses, H)
   o = odometry_term(window.anchor, poses, window.increments, params.odo_weight_tr,
                     params.odo_weight_theta, window.valid)
-  return {"F": f, "B": b, "S": s, "O": o, "total": f + b + params.lambda_smooth * s + o}
+  return {"F": f, "B": bb, "S": s, "O": o, "total": f + bb + params.lambda_smooth * s + o}
+
+
+def correction_smoothness(window: Window, poses, H):
+  """S of the window: the LOESS residual of the translation corrections w.r.t. the VO chain."""
+  vo = chain(window.anchor, window.increments)
+  dev = jnp.concatenate([jnp.zeros((1, 2), poses.dtype), poses[:, :2] - vo[:, :2]], axis=0)
+  s_mask = jnp.concatenate([jnp.ones((1,), poses.dtype), window.valid])
+  return smoothness_term(dev, H, s_mask)
 
 
 def topometric_cost(poses, window: Window, params: FusionParams, H=None):

@@ -1,23 +1,38 @@
 """The sliding-window topometric solver: offline over a sequence, vmapped over many.
 
-Default mode (`mode="default"`): every `stride` frames the window slides by `stride` poses, the
-poses leaving it are final, the new matches are gated against the odometry prediction, and
-`iterations` steps of `optax.sgd` minimise C = F + B + lambda * S + O (`jtopo.topometric.cost`)
-over the window, warm-started from the previous window's solution.
+Default mode (`mode="default"`):
+
+1. The place filter (`jtopo.topometric.placefilter`) turns the detections and the odometry into
+   per-frame matches with weights: only detections that the sequence and the motion agree on.
+2. Every `stride` frames the window slides by `stride` poses; the poses leaving it are final.
+   The new VO increments are calibrated by the online estimate of the odometry's scale and yaw
+   bias. A match with belief mass >= `reset_confidence` farther than `reset_m` from the
+   prediction re-localizes the window (a rigid move of its free poses onto the match: after a
+   kidnapping or a long drift no small correction can reach the truth).
+3. `iterations` steps of optax minimise C = F + B + lambda * S + O (`jtopo.topometric.cost`)
+   over the window, warm-started from the previous window's solution.
+4. The solution updates the calibration: the log of the ratio of the solved to the VO path
+   length and the solved yaw correction per metre, each fed back with gain `calib_rate` times
+   the window's share of matched frames.
 
 The unknowns are the whitened corrections z of the VO increments: window pose k is
 `anchor ⊕ (u_0 + d_0) ⊕ ... ⊕ (u_k + d_k)` with `d = z * (1/sqrt(w_tr), 1/sqrt(w_tr),
 1/sqrt(w_theta))`. Then O is exactly `||z||^2` and the Hessian of C is close to 2 I (a match's
-pull on one pose is spread over many increments), so plain gradient descent with a fixed budget
-converges in a few steps whatever the window's length. Sliding the window only drops the first
-`stride` rows of z and appends zeros (pure VO prediction): the warm start keeps the poses.
+pull on one pose is spread over many increments), so heavy-ball gradient descent with a fixed
+budget converges in a few steps whatever the window's length. Sliding the window only drops the
+first `stride` rows of z and appends zeros (pure VO prediction): the warm start keeps the poses.
 
 Paper mode (`mode="paper"`, Section 3.3 taken literally): every frame the pose is predicted by
 VO; at a confident match (probability >= delta) the pose is snapped onto the node (F), the
 correction is added to the earlier window poses with weights exp(-lambda_tr (t - tau)) and
 exp(-lambda_theta (t - tau)) (B), and the window's translations are blended with their LOESS fit,
 `(P + lambda H P) / (1 + lambda)` (S). The following VO increments propagate from the corrected
-pose. No gate, no ambiguity test.
+pose. No filter, no calibration.
+
+The solver runs in float32 in the frame of the first pose (`fuse_offline` moves the nodes there
+and the result back in float64), so georeferenced coordinates lose nothing; the fused
+trajectory is the VO increments plus the solved corrections, chained in float64, so frames the
+matches do not touch keep the odometry exactly.
 
 >>> import jax.numpy as jnp
 >>> from jtopo import geometry
@@ -41,11 +56,13 @@ import optax
 
 from jtopo import geometry
 from jtopo.errors import FusionInputError, NumericalError
-from jtopo.topometric import cost, inputs, matching
+from jtopo.topometric import cost, inputs, matching, placefilter
 from jtopo.topometric.cost import FusionParams, Window
 
 Array = jax.Array
 MODES = ("default", "paper")
+_MAX_LOG_SCALE = float(np.log(2.0))
+_MAX_YAW_RATE = 0.05  # rad per metre
 
 
 @flax.struct.dataclass
@@ -55,13 +72,15 @@ class SolverState:
   Attributes:
     window: the current `cost.Window`.
     z: `[t_w, 3]` whitened increment corrections (the warm start of the next solve).
-    since_accept_m: VO metres travelled since the last accepted match (widens the gate).
     poses: `[t_w, 3]` the window's poses for `z` (`window_poses(window, z, params)`).
+    log_scale: the log of the odometry's estimated scale correction.
+    yaw_rate: the odometry's estimated yaw correction per metre [rad/m].
   """
   window: Window
   z: Array
-  since_accept_m: Array
   poses: Array
+  log_scale: Array
+  yaw_rate: Array
 
 
 @flax.struct.dataclass
@@ -83,11 +102,15 @@ class FusionResult:
   Attributes:
     poses: `[N, 3]` the fused trajectory (each pose as it left the window: fixed-lag smoothed).
     filtered: `[N, 3]` the pose the streaming localizer returns at each frame (causal).
-    accepted: `[N]` bool, frames whose match was used (after delta, ambiguity and gate).
+    accepted: `[N]` bool, frames whose match was used.
+    increments: `[N - 1, 3]` the fused trajectory's increments (VO plus corrections).
+    scale: `[N]` the odometry scale estimate in use at each frame (1 in the paper mode).
   """
   poses: Array
   filtered: Array
   accepted: Array
+  increments: Array
+  scale: Array
 
 
 def _scale(params: FusionParams, dtype):
@@ -95,24 +118,31 @@ def _scale(params: FusionParams, dtype):
   return jnp.stack([s_tr, s_tr, 1.0 / jnp.sqrt(params.odo_weight_theta)]).astype(dtype)
 
 
+def corrections(window: Window, z, params: FusionParams):
+  """The increment corrections d `[t_w, 3]` of whitened `z` (0 on virtual slots)."""
+  return z * _scale(params, z.dtype) * window.valid[:, None]
+
+
 def window_poses(window: Window, z, params: FusionParams):
   """The window's poses `[t_w, 3]` for whitened corrections `z` `[t_w, 3]`."""
-  d = z * _scale(params, z.dtype) * window.valid[:, None]
-  return cost.chain(window.anchor, window.increments + d)
+  return cost.chain(window.anchor, window.increments + corrections(window, z, params))
 
 
-def objective(z, window: Window, params: FusionParams, H, match_weights=None):
+def objective(z, window: Window, params: FusionParams, H, match_weights=None, vo=None):
   """C(z) = ||z||^2 (= O) + F + B + lambda * S, C of `cost.topometric_cost` in the unknowns z.
 
-  `match_weights` are `cost.decay_weights(window.weights, ...)`, computed once per solve.
+  `match_weights` are `cost.decay_weights(window.weights, ...)` and `vo` the window's VO chain
+  `cost.chain(window.anchor, window.increments)`, both constant during a solve.
   """
   if match_weights is None:
     match_weights = cost.decay_weights(window.weights, params.lambda_tr, params.lambda_theta)
+  if vo is None:
+    vo = cost.chain(window.anchor, window.increments)
   poses = window_poses(window, z, params)
-  fb = cost.match_terms(poses, window.targets, *match_weights)
-  translations = jnp.concatenate([window.anchor[None, :2], poses[:, :2]], axis=0)
+  fb = cost.place_terms(poses, window.targets, *match_weights, params)
+  dev = jnp.concatenate([jnp.zeros((1, 2), poses.dtype), poses[:, :2] - vo[:, :2]], axis=0)
   s_mask = jnp.concatenate([jnp.ones((1,), poses.dtype), window.valid])
-  s = cost.smoothness_term(translations, H, s_mask)
+  s = cost.smoothness_term(dev, H, s_mask)
   o = jnp.sum((z * window.valid[:, None]) ** 2)
   return fb + params.lambda_smooth * s + o
 
@@ -133,7 +163,8 @@ def curvature_bound(window: Window, z, params: FusionParams, poses=None):
 
   A match of weight a at window pose k pulls k + 1 increments: its Hessian has norm
   2 a (sigma_tr^2 (k + 1) + sigma_theta^2 sum_j ||p_k - p_{j-1}||^2) for the translation and
-  2 b sigma_theta^2 (k + 1) for the yaw (b its yaw weight); S adds at most
+  2 b sigma_theta^2 (k + 1) for the yaw (a, b its weights over the match's variances; the
+  Cauchy kernel's curvature is at most the quadratic's); S adds at most
   2 lambda ||(I - H) C||^2 (sigma_tr^2 + sigma_theta^2 D^2), D the window's extent.
   `poses` may pass `window_poses(window, z, params)` when the caller has them.
   """
@@ -144,6 +175,8 @@ def curvature_bound(window: Window, z, params: FusionParams, poses=None):
     poses = window_poses(window, z, params)
   dtype = poses.dtype
   a, b = cost.decay_weights(window.weights, params.lambda_tr, params.lambda_theta)
+  a = a / jnp.square(params.place_sigma_m)
+  b = b / jnp.square(params.place_sigma_yaw_rad)
   # sum_{j <= k} ||p_k - p_{j-1}||^2 by prefix sums (O(t_w), no [t_w, t_w] array), positions
   # taken relative to the anchor.
   rel = poses[:, :2] - window.anchor[:2]
@@ -171,7 +204,8 @@ def solve_window(window: Window, z0, params: FusionParams, H, poses0=None):
   `poses0` may pass the warm start's poses (saves recomputing them for the bound).
   """
   match_weights = cost.decay_weights(window.weights, params.lambda_tr, params.lambda_theta)
-  fun = lambda z: objective(z, window, params, H, match_weights)
+  vo = cost.chain(window.anchor, window.increments)
+  fun = lambda z: objective(z, window, params, H, match_weights, vo)
   if params.method == "sgd":
     root_l = jnp.sqrt(curvature_bound(window, z0, params, poses0))
     root_mu = jnp.sqrt(2.0)
@@ -206,75 +240,115 @@ def init_state(origin, params: FusionParams) -> SolverState:
   if not jnp.issubdtype(origin.dtype, jnp.floating):
     origin = origin.astype(jnp.float32)
   window = Window.empty(origin, params.window)
+  zero = jnp.zeros((), origin.dtype)
   return SolverState(window, jnp.zeros((params.window, 3), origin.dtype),
-                     jnp.zeros((), origin.dtype), jnp.tile(origin[None], (params.window, 1)))
+                     jnp.tile(origin[None], (params.window, 1)), zero, zero)
 
 
-def gate(predicted, targets, has_match, since_accept_m, step_m, params: FusionParams):
-  """Accepts the matches of `s` new frames whose node is near the odometry prediction.
+def calibrate(increments, log_scale, yaw_rate):
+  """VO increments `[s, 3]` with the scale and yaw-bias estimate applied (identity at 0, 0)."""
+  scale = jnp.exp(log_scale)
+  step_m = jnp.linalg.norm(increments[:, :2], axis=-1) * scale
+  return jnp.concatenate([increments[:, :2] * scale,
+                          increments[:, 2:] + (yaw_rate * step_m)[:, None]], axis=-1)
 
-  Args:
-    predicted: `[s, 3]` VO-predicted poses of the new frames.
-    targets: `[s, 3]` node poses; has_match: `[s]` bool (confident, unambiguous).
-    since_accept_m: VO metres since the last accepted match before these frames.
-    step_m: `[s]` VO step lengths of the new frames.
 
-  Returns:
-    `(accepted [s] bool, since_accept_m after the frames)`.
+def _relocalize(window: Window, z, poses, predicted, targets, weights, params: FusionParams):
+  """Moves the window rigidly onto the newest far, near-certain match, if there is one.
+
+  Returns `(window, z, poses, predicted, reset)`: when a new frame k has a match with weight >=
+  `reset_confidence` whose target is farther than `reset_m` from its prediction, the free poses
+  and predictions are moved by `T = target_k ⊖ predicted_k` (left-composed), the first window
+  increment taking the jump.
   """
-  cum = cost._cumsum(step_m)
-  travelled = since_accept_m + cum
-  radius_m = params.gate_m + params.gate_per_m * travelled
-  radius_yaw = params.gate_yaw_rad + params.gate_yaw_per_m * travelled
-  err_m = jnp.linalg.norm(predicted[:, :2] - targets[:, :2], axis=-1)
-  err_yaw = jnp.abs(geometry.angle_diff(predicted[:, 2], targets[:, 2]))
-  accepted = has_match & (err_m <= radius_m) & (err_yaw <= radius_yaw)
-  idx = jnp.arange(accepted.shape[0])
-  last = jnp.max(jnp.where(accepted, idx, -1))
-  since = jnp.where(last >= 0, cum[-1] - cum[jnp.maximum(last, 0)], since_accept_m + cum[-1])
-  return accepted, since
+  s = predicted.shape[0]
+  err = jnp.linalg.norm(predicted[:, :2] - targets[:, :2], axis=-1)
+  far = (weights >= params.reset_confidence) & (err > params.reset_m)
+  k = jnp.max(jnp.where(far, jnp.arange(s), -1))
+  reset = k >= 0
+  kk = jnp.maximum(k, 0)
+  T = geometry.compose(targets[kk], geometry.inverse(predicted[kk]))
+
+  def move(args):
+    window, z, poses, predicted = args
+    # The jump goes into the first real increment (virtual slots before the first frame stay).
+    j0 = jnp.argmax(window.valid > 0)
+    rows = jnp.arange(poses.shape[0])
+    moved = jnp.where((rows >= j0)[:, None], geometry.compose(T, poses), poses)
+    prev = jnp.where(j0 > 0, poses[jnp.maximum(j0 - 1, 0)], window.anchor)
+    first = geometry.between(prev, moved[j0])
+    window = window.replace(increments=window.increments.at[j0].set(first))
+    return window, z.at[j0].set(0.0), moved, geometry.compose(T, predicted)
+
+  window, z, poses, predicted = jax.lax.cond(reset, move, lambda a: a,
+                                             (window, z, poses, predicted))
+  return window, z, poses, predicted, reset
 
 
-def block_update(state: SolverState, increments, targets, has_match, params: FusionParams, H):
+def block_update(state: SolverState, increments, targets, weights, params: FusionParams, H):
   """Slides the window by `s = params.stride` new frames and re-solves it.
 
   Args:
     state: the solver state.
-    increments: `[s, 3]` VO increments of the new frames.
-    targets: `[s, 3]` their node poses; has_match: `[s]` bool confident matches.
+    increments: `[s, 3]` raw VO increments of the new frames.
+    targets: `[s, 3]` their match targets; weights: `[s]` match weights (0: no match).
     H: the window's LOESS matrix (`cost.window_smoother`).
 
   Returns:
     `(state, out)` with out a dict: `finalized` `[s, 3]` the poses leaving the window (the
-    virtual slots before the first frame included), `filtered` `[s, 3]` the causal estimates of
-    the new frames and `accepted` `[s]` bool.
+    virtual slots before the first frame included) and `finalized_increments` `[s, 3]` their
+    increments, `filtered` `[s, 3]` the causal estimates of the new frames, `accepted` `[s]`
+    bool and `scale` `[s]` the scale estimate applied to the new frames.
   """
   s = params.stride
   w = state.window
-  poses = state.poses
-  finalized = poses[:s]
-  anchor = poses[s - 1]
-  predicted = cost.chain(poses[-1], increments)
-  step_m = jnp.linalg.norm(increments[:, :2], axis=-1)
-  accepted, since = gate(predicted, targets, has_match, state.since_accept_m, step_m, params)
-  dtype = poses.dtype
+  dtype = state.poses.dtype
+  weights = weights.astype(dtype)
+  finalized = state.poses[:s]
+  finalized_inc = (w.increments + corrections(w, state.z, params))[:s]
+  anchor = state.poses[s - 1]
+  cal = calibrate(increments.astype(dtype), state.log_scale, state.yaw_rate)
+  predicted = cost.chain(state.poses[-1], cal)
   shift = lambda old, new: jnp.concatenate([old[s:], new.astype(dtype)], axis=0)
-  window = Window(anchor, shift(w.increments, increments), shift(w.targets, targets),
-                  shift(w.weights, accepted), shift(w.valid, jnp.ones((s,), dtype)))
+  window = Window(anchor, shift(w.increments, cal), shift(w.targets, targets),
+                  shift(w.weights, weights), shift(w.valid, jnp.ones((s,), dtype)))
   z0 = shift(state.z, jnp.zeros((s, 3), dtype))
+  kept = state.poses[s:]
+  window, z0, kept, predicted, _ = _relocalize(window, z0, kept, predicted, targets, weights,
+                                               params)
   # The shifted window's poses before solving: the kept poses and the VO predictions.
-  poses0 = jnp.concatenate([poses[s:], predicted], axis=0)
+  poses0 = jnp.concatenate([kept, predicted], axis=0)
   z = solve_window(window, z0, params, H, poses0)
   solved = window_poses(window, z, params)
+  # Odometry calibration from the solution (rows after the first, which may hold a jump).
+  d = corrections(window, z, params)[1:]
+  inc = window.increments[1:]
+  valid = window.valid[1:]
+  vo_len = jnp.sum(valid * jnp.linalg.norm(inc[:, :2], axis=-1))
+  sol_len = jnp.sum(valid * jnp.linalg.norm(inc[:, :2] + d[:, :2], axis=-1))
+  share = jnp.sum(window.weights > 0) / params.window
+  gain = params.calib_rate * jnp.minimum(1.0, 2.0 * share)
+  ok = vo_len > 1e-3
+  ratio = jnp.log(jnp.where(ok, sol_len, 1.0) / jnp.where(ok, vo_len, 1.0))
+  yaw_fix = jnp.where(ok, jnp.sum(valid * d[:, 2]) / jnp.where(ok, vo_len, 1.0), 0.0)
+  log_scale = jnp.clip(state.log_scale + gain * ratio, -_MAX_LOG_SCALE, _MAX_LOG_SCALE)
+  yaw_rate = jnp.clip(state.yaw_rate + gain * yaw_fix, -_MAX_YAW_RATE, _MAX_YAW_RATE)
   filtered = predicted.at[-1].set(solved[-1])
-  return SolverState(window, z, since, solved), {"finalized": finalized, "filtered": filtered,
-                                                 "accepted": accepted}
+  out = {"finalized": finalized, "finalized_increments": finalized_inc, "filtered": filtered,
+         "accepted": weights > 0,
+         "scale": jnp.full((s,), jnp.exp(state.log_scale), dtype)}
+  return SolverState(window, z, solved, log_scale, yaw_rate), out
 
 
 def window_trajectory(state: SolverState, params: FusionParams):
   """The poses `[t_w, 3]` currently in the window (virtual slots included)."""
   del params
   return state.poses
+
+
+def window_increments(state: SolverState, params: FusionParams):
+  """The increments `[t_w, 3]` of the poses currently in the window (virtual slots: 0)."""
+  return state.window.increments + corrections(state.window, state.z, params)
 
 
 def init_paper_state(origin, params: FusionParams) -> PaperState:
@@ -331,35 +405,40 @@ def fuse_matches(increments, targets, has_match, origin, params: FusionParams,
 
   Args:
     increments: `[N - 1, 3]` VO increments; row i links frame i to frame i + 1.
-    targets: `[N, 3]` the matched node's pose per frame (anything where unmatched).
-    has_match: `[N]` bool, frames with a confident, unambiguous match (`matching`). Frame 0 is
-      the fixed origin: its match is not used.
+    targets: `[N, 3]` per-frame match targets (node poses; anything where unmatched).
+    has_match: `[N]` bool, or float match weights in [0, 1] (`Matches.probability` of the
+      place filter); the paper mode uses `weight > 0`. Frame 0 is the fixed origin: its match is
+      not used.
     origin: `[3]` the pose of frame 0.
     params: `FusionParams`; mode: "default" or "paper".
 
   Returns:
-    `FusionResult` with `[N, 3]` poses and filtered poses and `[N]` accepted flags.
+    `FusionResult` with `[N, 3]` poses and filtered poses, `[N]` accepted flags, `[N - 1, 3]`
+    increments and `[N]` scale estimates (in the dtype of the increments, at least float32).
   """
   _check_mode(mode)
   params.validate()
   dtype = jnp.result_type(increments.dtype, jnp.float32)
   increments = increments.astype(dtype)
   targets = targets.astype(dtype)[1:]
-  has_match = has_match.astype(bool)[1:]
+  weights = (has_match.astype(dtype) if has_match.dtype != jnp.bool_
+             else has_match.astype(dtype))[1:]
   origin = jnp.asarray(origin, dtype)
   m = increments.shape[0]
   H = cost.window_smoother(params, dtype)
   if mode == "paper":
-    def step(state, xs):
+    def pstep(state, xs):
       return paper_step(state, *xs, params, H)
-    state, out = jax.lax.scan(step, init_paper_state(origin, params),
-                              (increments, targets, has_match))
+    has = weights > 0
+    state, out = jax.lax.scan(pstep, init_paper_state(origin, params),
+                              (increments, targets, has))
     tail = state.poses
     finalized = jnp.concatenate([out["finalized"], tail], axis=0)[params.window + 1:]
     poses = jnp.concatenate([origin[None], finalized], axis=0)
     filtered = jnp.concatenate([origin[None], out["filtered"]], axis=0)
-    accepted = jnp.concatenate([jnp.zeros((1,), bool), has_match])
-    return FusionResult(poses, filtered, accepted)
+    accepted = jnp.concatenate([jnp.zeros((1,), bool), has])
+    return FusionResult(poses, filtered, accepted, geometry.increments(poses),
+                        jnp.ones((m + 1,), dtype))
 
   s = params.stride
   num_blocks = -(-m // s)
@@ -368,19 +447,23 @@ def fuse_matches(increments, targets, has_match, origin, params: FusionParams,
   # (the streaming localizer's `trajectory()` does the same), then the padding is dropped.
   inc_b = jnp.concatenate([increments, jnp.zeros((pad, 3), dtype)]).reshape(num_blocks, s, 3)
   tgt_b = jnp.concatenate([targets, jnp.zeros((pad, 3), dtype)]).reshape(num_blocks, s, 3)
-  has_b = jnp.concatenate([has_match, jnp.zeros((pad,), bool)]).reshape(num_blocks, s)
+  w_b = jnp.concatenate([weights, jnp.zeros((pad,), dtype)]).reshape(num_blocks, s)
 
   def step(state, xs):
     return block_update(state, *xs, params, H)
 
-  state, out = jax.lax.scan(step, init_state(origin, params), (inc_b, tgt_b, has_b))
+  state, out = jax.lax.scan(step, init_state(origin, params), (inc_b, tgt_b, w_b))
   finalized = jnp.concatenate([out["finalized"].reshape(-1, 3),
                                window_trajectory(state, params)], axis=0)
   finalized = finalized[params.window:params.window + m]
+  fin_inc = jnp.concatenate([out["finalized_increments"].reshape(-1, 3),
+                             window_increments(state, params)], axis=0)
+  fin_inc = fin_inc[params.window:params.window + m]
   poses = jnp.concatenate([origin[None], finalized], axis=0)
   filtered = jnp.concatenate([origin[None], out["filtered"].reshape(-1, 3)[:m]], axis=0)
   accepted = jnp.concatenate([jnp.zeros((1,), bool), out["accepted"].reshape(-1)[:m]])
-  return FusionResult(poses, filtered, accepted)
+  scale = jnp.concatenate([jnp.ones((1,), dtype), out["scale"].reshape(-1)[:m]])
+  return FusionResult(poses, filtered, accepted, fin_inc, scale)
 
 
 def fuse_batch(increments, targets, has_match, origin, params: FusionParams,
@@ -393,18 +476,51 @@ def fuse_batch(increments, targets, has_match, origin, params: FusionParams,
       increments, targets, has_match, origin)
 
 
-def prepare_inputs(increments, node_poses, *, place_probs=None, detections=None, origin=None,
-                   params: FusionParams = FusionParams(), mode: str = "default"):
-  """Validates `fuse_offline`'s inputs and extracts the per-frame matches (numpy, no jit).
+@functools.partial(jax.jit, static_argnames=("mode",))
+def fuse_places(increments, obs_nodes, obs_probs, graph: placefilter.PlaceGraph, origin,
+                params: FusionParams, mode: str = "default") -> tuple[FusionResult,
+                                                                      matching.Matches]:
+  """The whole fusion from detections, jitted: place filter (default mode) or delta, then solve.
+
+  Args:
+    increments: `[N - 1, 3]`; obs_nodes: `[N, M]` int node indices (-1: none); obs_probs:
+      `[N, M]` (see `placefilter.observations_from_probs` / `observations_from_detections`);
+    graph: `placefilter.build_graph` of the nodes (in the frame of `origin`); origin: `[3]`.
 
   Returns:
-    `(increments [N - 1, 3] float64, matching.Matches of N frames, origin [3])`.
+    `(FusionResult, Matches)`: the fused trajectory and the per-frame matches it used.
+  """
+  if mode == "paper":
+    ok = obs_nodes[:, 0] >= 0
+    p = jnp.where(ok, obs_probs[:, 0], 0.0)
+    node = jnp.where(ok, obs_nodes[:, 0], 0)
+    has = ok & (p >= params.delta)
+    m = matching.Matches(graph.poses[node], has, p, jnp.where(has, node, -1))
+    weights = has
+  else:
+    m = placefilter.filter_places(increments, obs_nodes, obs_probs, graph, origin, params,
+                                  smooth=params.filter_smooth)
+    weights = m.probability
+  return fuse_matches(increments, m.targets, weights, origin, params, mode), m
+
+
+def prepare_inputs(increments, node_poses, *, place_probs=None, detections=None, origin=None,
+                   params: FusionParams = FusionParams(), mode: str = "default"):
+  """Validates `fuse_offline`'s inputs and extracts the per-frame detections (numpy, no jit).
+
+  Returns:
+    `(increments [N - 1, 3] float64, nodes [K, 3] float64, obs_nodes [N, M] int32,
+    obs_probs [N, M] float32, origin [3] float64)`; `M = params.filter_top` (1 in the paper
+    mode: its rule looks at the best node only).
 
   Raises:
     FusionInputError: for any malformed input (never another exception for array inputs).
   """
   _check_mode(mode)
-  params.validate()
+  try:
+    params.validate()
+  except ValueError as e:
+    raise FusionInputError(None, str(e), key="params") from None
   inc = inputs.check_increments(increments)
   n = inc.shape[0] + 1
   nodes = inputs.check_poses(node_poses, "node_poses")
@@ -417,13 +533,13 @@ def prepare_inputs(increments, node_poses, *, place_probs=None, detections=None,
     if o.shape != (3,):
       raise FusionInputError(None, f"must have shape [3], got {o.shape}", key="origin")
     origin = inputs.check_poses(o[None], "origin", "[3]")[0]
-  literal = mode == "paper"
   if place_probs is not None and detections is not None:
     raise FusionInputError(None, "pass place_probs or detections, not both", key="place_probs")
+  top = 1 if mode == "paper" else params.filter_top
   if place_probs is not None:
     probs = inputs.check_probabilities(place_probs, n, nodes.shape[0])
-    m = matching.matches_from_probs(probs, nodes, params, literal)
-    m = jax.tree.map(np.asarray, m)
+    obs_nodes, obs_probs = placefilter.observations_from_probs(probs, top)
+    obs_nodes, obs_probs = np.asarray(obs_nodes), np.asarray(obs_probs)
   else:
     if detections is None:
       fi, ni, p = np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0)
@@ -432,8 +548,13 @@ def prepare_inputs(increments, node_poses, *, place_probs=None, detections=None,
         raise FusionInputError(None, "must be (frame_index, node_index, probabilities)",
                                key="detections")
       fi, ni, p = inputs.check_detections(*detections, n, nodes.shape[0])
-    m = matching.matches_from_detections(fi, ni, p, nodes, n, params, literal)
-  return inc, m, origin
+    obs_nodes, obs_probs = placefilter.observations_from_detections(fi, ni, p, n, top)
+  return inc, nodes, obs_nodes, obs_probs, origin
+
+
+def to_local(poses, origin):
+  """World poses `[..., 3]` -> the frame of `origin` `[3]` (float64)."""
+  return geometry.between_np(np.broadcast_to(origin, np.shape(poses)), poses)
 
 
 def fuse_offline(increments, node_poses, *, place_probs=None, detections=None, origin=None,
@@ -442,22 +563,24 @@ def fuse_offline(increments, node_poses, *, place_probs=None, detections=None, o
 
   Args:
     increments: `[N - 1, 3]` VO increments `(dx_m, dy_m, dyaw_rad)`, row i from frame i to
-      frame i + 1 in frame i's axes (`geometry.increments` of an absolute VO trajectory, or
+      frame i + 1 in frame i's axes (`geometry.increments_np` of an absolute VO trajectory, or
       VONet's decoded predictions).
     node_poses: `[K, 3]` poses of the topological map's nodes (LocNet's classes), world frame.
     place_probs: `[N, K]` per-frame node probabilities in [0, 1] (LocNet's softmax), or
     detections: `(frame_index [D], node_index [D], probabilities [D])`, sparse rows (row
       indices into frames and nodes). Exactly one of the two, or neither (pure VO).
     origin: `[3]` the pose of frame 0 in the map's frame (zeros by default). It is fixed.
-    params: `FusionParams` (the defaults are the tuned default-mode values).
-    mode: "default" (our cost with odometry term, gate and ambiguity test) or "paper".
+    params: `FusionParams` (the defaults are the default mode's values).
+    mode: "default" (place filter, robust cost, calibration, re-localization) or "paper".
 
   Returns:
-    `FusionResult` of numpy float64 arrays: `poses` `[N, 3]`, `filtered` `[N, 3]`,
-    `accepted` `[N]` bool.
+    `FusionResult` of numpy arrays: `poses` `[N, 3]` float64 (the VO increments plus the
+    solved corrections, chained from `origin` in float64), `filtered` `[N, 3]`, `accepted`
+    `[N]` bool, `increments` `[N - 1, 3]`, `scale` `[N]`.
 
   Raises:
-    FusionInputError: NaN/inf, wrong shapes, probabilities outside [0, 1], indices out of range.
+    FusionInputError: NaN/inf, wrong shapes, probabilities outside [0, 1], indices out of range,
+      parameters out of range.
 
   >>> import numpy as np
   >>> inc = np.tile([1.0, 0.0, 0.0], (9, 1))
@@ -467,12 +590,26 @@ def fuse_offline(increments, node_poses, *, place_probs=None, detections=None, o
   >>> r.poses.shape, bool(r.accepted[5]), bool(0.0 < r.poses[5, 1] < 1.0)
   ((10, 3), True, True)
   """
-  inc, m, origin = prepare_inputs(increments, node_poses, place_probs=place_probs,
-                                  detections=detections, origin=origin, params=params, mode=mode)
-  out = fuse_matches(jnp.asarray(inc, jnp.float32), jnp.asarray(m.targets, jnp.float32),
-                     jnp.asarray(m.has_match), jnp.asarray(origin, jnp.float32), params, mode)
-  poses = np.asarray(out.poses, np.float64)
-  if not np.isfinite(poses).all():
+  inc, nodes, obs_nodes, obs_probs, origin = prepare_inputs(
+      increments, node_poses, place_probs=place_probs, detections=detections, origin=origin,
+      params=params, mode=mode)
+  n = inc.shape[0] + 1
+  if len(nodes) == 0:
+    nodes = np.zeros((1, 3))
+    obs_nodes = np.full_like(obs_nodes, -1)
+  graph = placefilter.build_graph(to_local(nodes, origin), params.filter_neighbours)
+  inc32 = jnp.asarray(inc, jnp.float32)
+  out, _ = fuse_places(inc32, jnp.asarray(obs_nodes), jnp.asarray(obs_probs), graph,
+                       jnp.zeros(3, jnp.float32), params, mode)
+  fused_inc = np.asarray(out.increments)
+  if not np.isfinite(fused_inc).all() or not np.isfinite(np.asarray(out.filtered)).all():
     raise NumericalError("the fusion produced non-finite poses; check the odometry weights "
                          "and the learning rate")
-  return FusionResult(poses, np.asarray(out.filtered, np.float64), np.asarray(out.accepted))
+  # VO plus the solver's correction, so an untouched increment is the VO's to the last bit.
+  delta = (fused_inc - np.asarray(inc32)).astype(np.float64)
+  final_inc = inc + delta
+  poses = geometry.accumulate_np(final_inc, origin)
+  filtered = geometry.compose_np(np.broadcast_to(origin, (n, 3)),
+                                 np.asarray(out.filtered, np.float64))
+  return FusionResult(poses, filtered, np.asarray(out.accepted), final_inc,
+                      np.asarray(out.scale, np.float64))

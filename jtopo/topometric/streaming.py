@@ -1,14 +1,17 @@
 """The streaming topometric localizer: one frame in, the corrected current pose out.
 
-The state machine is the offline solver's (`solver.block_update` / `solver.paper_step`), fed
-one frame at a time, so `StreamingLocalizer` and `solver.fuse_matches` agree on the same inputs:
-the poses `step` returns are the offline result's `filtered` poses and `trajectory()` its
-`poses`. In the default mode the window is re-solved every `params.stride` frames; in between,
-the returned pose is the last solution propagated by the VO increments (so a match corrects the
-returned pose at most `stride - 1` frames late; `stride=1` solves every frame).
+The state machine is the offline solver's (`placefilter.step`, `solver.block_update`,
+`solver.paper_step`), fed one frame at a time, so `StreamingLocalizer` and
+`solver.fuse_offline` agree on the same inputs: the poses `step` returns are the offline
+result's `filtered` poses and `trajectory()` its `poses` (with the causal place filter, the
+default; `filter_smooth=True` is an offline-only smoother). In the default mode the window is
+re-solved every `params.stride` frames; in between, the returned pose is the last solution
+propagated by the VO increments (so a match corrects the returned pose at most `stride - 1`
+frames late; `stride=1` solves every frame).
 
 The pure functions `init` and `step` are jit- and vmap-safe (many robots at once); the class
-wraps them with a compiled step and keeps the finished poses for `trajectory()`.
+wraps them with a compiled step, works in the frame of its start pose (float64 outside) and
+keeps the finished increments for `trajectory()`.
 
 >>> import numpy as np
 >>> loc = StreamingLocalizer(np.array([[3.0, 0.5, 0.0]]), FusionParams(window=8, stride=4))
@@ -28,7 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jtopo import geometry
-from jtopo.topometric import cost, inputs, matching, solver
+from jtopo.topometric import cost, inputs, matching, placefilter, solver
 from jtopo.topometric.cost import FusionParams
 
 Array = jax.Array
@@ -40,20 +43,23 @@ class StreamState:
 
   Attributes:
     core: `solver.SolverState` (default mode) or `solver.PaperState` (paper mode).
+    places: `placefilter.FilterState` (default mode; carried unused in the paper mode).
     pending_increments, pending_targets: `[stride, 3]` the frames since the last solve.
-    pending_has: `[stride]` bool, their confident matches.
+    pending_weights: `[stride]` their match weights.
     count: int32, frames pending (0 .. stride - 1).
     pose: `[3]` the current corrected pose (what `step` returned last).
   """
   core: solver.SolverState | solver.PaperState
+  places: placefilter.FilterState
   pending_increments: Array
   pending_targets: Array
-  pending_has: Array
+  pending_weights: Array
   count: Array
   pose: Array
 
 
-def init(origin, params: FusionParams, mode: str = "default") -> StreamState:
+def init(origin, graph: placefilter.PlaceGraph, params: FusionParams,
+         mode: str = "default") -> StreamState:
   """The state before the first increment; `origin` `[3]` is frame 0's (fixed) pose."""
   solver._check_mode(mode)
   params.validate()
@@ -61,43 +67,49 @@ def init(origin, params: FusionParams, mode: str = "default") -> StreamState:
   s = params.stride if mode == "default" else 1
   core = (solver.init_state(origin, params) if mode == "default"
           else solver.init_paper_state(origin, params))
-  return StreamState(core, jnp.zeros((s, 3), origin.dtype), jnp.zeros((s, 3), origin.dtype),
-                     jnp.zeros((s,), bool), jnp.zeros((), jnp.int32), origin)
+  return StreamState(core, placefilter.init(graph, origin, params),
+                     jnp.zeros((s, 3), origin.dtype), jnp.zeros((s, 3), origin.dtype),
+                     jnp.zeros((s,), origin.dtype), jnp.zeros((), jnp.int32), origin)
 
 
-def step(state: StreamState, increment, target, has_match, params: FusionParams,
-         mode: str = "default"):
+def step(state: StreamState, increment, obs_nodes, obs_probs, graph: placefilter.PlaceGraph,
+         params: FusionParams, mode: str = "default"):
   """Advances by one frame.
 
   Args:
     state: the localizer state.
     increment: `[3]` the VO increment from the previous frame to this one.
-    target: `[3]` the pose of this frame's matched node; has_match: bool, a confident,
-      unambiguous match (`matching.matches_from_probs`).
+    obs_nodes, obs_probs: `[M]` this frame's detections (node indices, -1 for none).
 
   Returns:
-    `(state, pose [3], finalized)`: the corrected pose of this frame, and the poses that left
-    the window at this step (`[stride, 3]` in the default mode, valid when `count` wrapped to
-    0; `[1, 3]` in the paper mode).
+    `(state, pose [3], finalized)`: the corrected pose of this frame, and the increments of the
+    poses that left the window at this step (`[stride, 3]` in the default mode, valid when
+    `count` wrapped to 0), or the pose that left it (`[1, 3]`, paper mode).
   """
   dtype = state.pose.dtype
   increment = jnp.asarray(increment, dtype)
-  target = jnp.asarray(target, dtype)
-  has_match = jnp.asarray(has_match, bool)
   H = cost.window_smoother(params, dtype)
   if mode == "paper":
-    core, out = solver.paper_step(state.core, increment, target, has_match, params, H)
+    ok = obs_nodes[0] >= 0
+    p = jnp.where(ok, obs_probs[0], 0.0)
+    target = graph.poses[jnp.where(ok, obs_nodes[0], 0)]
+    core, out = solver.paper_step(state.core, increment, target, ok & (p >= params.delta),
+                                  params, H)
     return (state.replace(core=core, pose=out["filtered"]), out["filtered"],
             out["finalized"][None])
+  places, fout = placefilter.step(state.places, increment, obs_nodes, obs_probs, graph, params)
+  target, confident, mass, _ = placefilter.match_from_belief(fout["belief"], obs_nodes,
+                                                             obs_probs, graph, params)
   k = state.count
   inc = state.pending_increments.at[k].set(increment)
-  tgt = state.pending_targets.at[k].set(target)
-  has = state.pending_has.at[k].set(has_match)
-  predicted = geometry.compose(state.pose, increment)
+  tgt = state.pending_targets.at[k].set(target.astype(dtype))
+  wts = state.pending_weights.at[k].set(jnp.where(confident, mass, 0.0).astype(dtype))
+  predicted = geometry.compose(state.pose, solver.calibrate(increment[None], state.core.log_scale,
+                                                            state.core.yaw_rate)[0])
 
   def solve(core):
-    core, out = solver.block_update(core, inc, tgt, has, params, H)
-    return core, out["filtered"][-1], out["finalized"]
+    core, out = solver.block_update(core, inc, tgt, wts, params, H)
+    return core, out["filtered"][-1], out["finalized_increments"]
 
   def wait(core):
     return core, predicted, jnp.zeros((params.stride, 3), dtype)
@@ -105,16 +117,16 @@ def step(state: StreamState, increment, target, has_match, params: FusionParams,
   full = k == params.stride - 1
   core, pose, finalized = jax.lax.cond(full, solve, wait, state.core)
   count = jnp.where(full, 0, k + 1).astype(jnp.int32)
-  state = StreamState(core, inc, tgt, has, count, pose)
+  state = StreamState(core, places, inc, tgt, wts, count, pose)
   return state, pose, finalized
 
 
 def flush(state: StreamState, params: FusionParams, mode: str = "default"):
-  """The poses still open in the window, as the offline call ends them: `[t_w + count, 3]`.
+  """What is still open in the window, as the offline call ends it.
 
-  Default mode: pending frames are padded with standing-still frames and solved once, then the
-  window's poses (virtual slots first when the sequence is short) and the pending frames' are
-  returned. Paper mode: the window `[t_w + 1, 3]`.
+  Default mode: the pending frames are padded with standing-still frames and solved once; returns
+  the increments `[stride + t_w, 3]` of the poses leaving then and of the window. Paper mode:
+  the window's poses `[t_w + 1, 3]`.
   """
   if mode == "paper":
     return state.core.poses
@@ -122,9 +134,10 @@ def flush(state: StreamState, params: FusionParams, mode: str = "default"):
   s = params.stride
   keep = jnp.arange(s) < state.count
   inc = jnp.where(keep[:, None], state.pending_increments, 0.0)
-  has = keep & state.pending_has
-  core, out = solver.block_update(state.core, inc, state.pending_targets, has, params, H)
-  return jnp.concatenate([out["finalized"], solver.window_trajectory(core, params)], axis=0)
+  wts = jnp.where(keep, state.pending_weights, 0.0)
+  core, out = solver.block_update(state.core, inc, state.pending_targets, wts, params, H)
+  return jnp.concatenate([out["finalized_increments"], solver.window_increments(core, params)],
+                         axis=0)
 
 
 class StreamingLocalizer:
@@ -138,43 +151,61 @@ class StreamingLocalizer:
 
   def __init__(self, node_poses, params: FusionParams = FusionParams(), mode: str = "default",
                origin=None):
+    solver._check_mode(mode)
     self.params = params.validate()
     self.mode = mode
-    self.node_poses = jnp.asarray(inputs.check_poses(node_poses, "node_poses"), jnp.float32)
-    origin = np.zeros(3) if origin is None else np.asarray(origin, np.float64)
-    self.state = init(origin, params, mode)
-    self._origin = jnp.asarray(origin, jnp.float32)
+    nodes = inputs.check_poses(node_poses, "node_poses")
+    if len(nodes) == 0:
+      raise inputs.FusionInputError(None, "the map has no nodes", key="node_poses")
+    self._origin = np.zeros(3) if origin is None else np.asarray(origin, np.float64)
+    self.num_nodes = len(nodes)
+    self.graph = placefilter.build_graph(solver.to_local(nodes, self._origin),
+                                         params.filter_neighbours)
+    self.state = init(np.zeros(3), self.graph, params, mode)
+    self._top = 1 if mode == "paper" else params.filter_top
     self._finalized = []
-    self._frames = 0
-    self._step = jax.jit(functools.partial(_step_probs, params=params, mode=mode))
+    self._increments = []
+    self._step = jax.jit(functools.partial(_step_probs, params=params, mode=mode,
+                                           top=self._top))
     self._flush = jax.jit(functools.partial(flush, params=params, mode=mode))
 
   def step(self, increment, place_probs=None) -> np.ndarray:
     """One frame: `increment` `[3]` VO motion since the last frame, `place_probs` `[K]` or None.
 
-    Returns the corrected pose `[3]` of this frame (a numpy array).
+    Returns the corrected pose `[3]` of this frame (a numpy float64 array, world frame).
     """
     inc = inputs.check_increments(np.reshape(np.asarray(increment), (1, -1)), "increment")[0]
-    k = self.node_poses.shape[0]
     observed = place_probs is not None
-    probs = (inputs.check_probabilities(np.reshape(np.asarray(place_probs), (1, -1)), 1, k)[0]
-             if observed else np.zeros(k))
+    probs = (inputs.check_probabilities(np.reshape(np.asarray(place_probs), (1, -1)), 1,
+                                        self.num_nodes)[0]
+             if observed else np.zeros(self.num_nodes))
     self.state, pose, finalized = self._step(self.state, jnp.asarray(inc, jnp.float32),
                                              jnp.asarray(probs, jnp.float32), observed,
-                                             self.node_poses)
-    self._frames += 1
-    if self.mode == "paper" or self._frames % self.params.stride == 0:
+                                             self.graph)
+    self._increments.append(inc)
+    if self.mode == "paper" or len(self._increments) % self.params.stride == 0:
       self._finalized.append(finalized)
-    return np.asarray(pose, np.float64)
+    return geometry.compose_np(self._origin, np.asarray(pose, np.float64))
 
   def trajectory(self) -> np.ndarray:
-    """All poses so far `[frames + 1, 3]`, equal to the offline `fuse_matches(...).poses`."""
-    rows = [self._origin[None]] + self._finalized + [self._flush(self.state)]
-    lead = self.params.window if self.mode == "default" else self.params.window + 1
-    return np.asarray(jnp.concatenate(rows, axis=0), np.float64)[
-        np.r_[0, np.arange(lead + 1, lead + 1 + self._frames)]]
+    """All poses so far `[frames + 1, 3]`, equal to the offline `fuse_offline(...).poses`."""
+    n = len(self._increments)
+    inc = np.asarray(self._increments, np.float64).reshape(n, 3)
+    rows = self._finalized + [self._flush(self.state)]
+    if self.mode == "paper":
+      lead = self.params.window + 1
+      local = jnp.concatenate([jnp.zeros((1, 3))] + rows, axis=0)
+      local = local[np.r_[0, np.arange(lead + 1, lead + 1 + n)]]
+      fused = np.asarray(geometry.increments(local))
+    else:
+      lead = self.params.window
+      fused = np.asarray(jnp.concatenate(rows, axis=0))[lead:lead + n]
+    delta = (fused - inc.astype(np.float32)).astype(np.float64)
+    return geometry.accumulate_np(inc + delta, self._origin)
 
 
-def _step_probs(state, increment, probs, observed, node_poses, *, params, mode):
-  m = matching.matches_from_probs(probs, node_poses, params, literal=mode == "paper")
-  return step(state, increment, m.targets, m.has_match & observed, params, mode)
+def _step_probs(state, increment, probs, observed, graph, *, params, mode, top):
+  obs_nodes, obs_probs = placefilter.observations_from_probs(probs[None], top)
+  obs_nodes = jnp.where(observed, obs_nodes[0], -1)
+  obs_probs = jnp.where(observed, obs_probs[0], 0.0)
+  return step(state, increment, obs_nodes, obs_probs, graph, params, mode)

@@ -1,0 +1,324 @@
+"""A discrete Bayes filter over the map's nodes: which place the robot is at, from VO and places.
+
+The belief `b [K]` is the probability that node k is the robot's nearest node. Two updates:
+
+* Motion (the odometry): the VO increments are composed into `travel` until it covers the map's
+  node spacing; then the belief moves along the map, node i sending its mass to the nodes near
+  the predicted position `n_i ⊕ travel` (Gaussian weights, sigma growing with the distance, so
+  a scale error of the odometry is absorbed), and a small share `floor` of the mass is spread
+  over the whole map: the filter can always find its place again (global re-localization after
+  a kidnapping, a long stretch of wrong matches or a large odometry error).
+* Observation (the place recogniser): a frame's top-M node probabilities, blurred over the
+  neighbouring nodes (`filter_obs_sigma` node spacings: a neighbouring key-frame is nearly
+  right), multiply the belief by
+  the likelihood `1 + gain * score`. The likelihood never falls below 1, so a wrong detection
+  can only raise a wrong node, never erase the right one.
+
+The filter emits a match at a frame when one of the frame's detected nodes holds, with the nodes
+within `filter_radius` node spacings of it, a belief mass of at least `filter_confidence`; the
+match's target is that node's pose and its weight the mass. This replaces hard gates: a match is used
+because the sequence of detections and the odometry agree on it, not because it lies near a
+drifting estimate.
+
+`filter_places` runs forward (causal, what the streaming localizer does). With
+`smooth=True` it also runs the backward pass (forward-backward smoothing, offline only).
+
+The neighbour graph (`build_graph`) keeps the `max_neighbours` nearest nodes of every node, so
+each update costs O(K * max_neighbours), whatever the map's shape (loops, crossings, branches).
+
+>>> import numpy as np
+>>> nodes = np.stack([np.arange(20.0) * 2.0, np.zeros(20), np.zeros(20)], -1)
+>>> g = build_graph(nodes)
+>>> inc = np.tile([0.5, 0.0, 0.0], (39, 1))
+>>> obs_nodes = np.minimum(np.arange(40) // 4, 19)[:, None]
+>>> m = filter_places(inc, obs_nodes, np.full((40, 1), 0.9), g, np.zeros(3), FusionParams())
+>>> int(m.has_match.sum()) > 30, float(abs(m.targets[39, 0] - 19.5)) < 1.5
+(True, True)
+"""
+
+from __future__ import annotations
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+import numpy as np
+from scipy import spatial
+
+from jtopo import geometry
+from jtopo.topometric.cost import FusionParams
+from jtopo.topometric.matching import Matches
+
+Array = jax.Array
+
+
+@flax.struct.dataclass
+class PlaceGraph:
+  """The map's nodes with their nearest neighbours (the filter's motion and blur support).
+
+  Attributes:
+    poses: `[K, 3]` node poses in the fusion's (local) frame.
+    nbr: `[K, M]` int32 indices of each node's M nearest nodes, itself first.
+    nbr_d2: `[K, M]` their squared distances (m^2).
+    nbr_ok: `[K, M]` bool, real neighbours (False for padding on maps with fewer nodes).
+    spacing_m: the median distance of a node to its nearest other node.
+  """
+  poses: Array
+  nbr: Array
+  nbr_d2: Array
+  nbr_ok: Array
+  spacing_m: Array
+
+
+def build_graph(node_poses, max_neighbours: int = 16) -> PlaceGraph:
+  """The `PlaceGraph` of `[K, 3]` node poses (numpy, k-d tree; run once per map)."""
+  poses = np.asarray(node_poses, np.float64)
+  k = len(poses)
+  if k == 0:
+    raise ValueError("the map has no nodes")
+  m = min(max_neighbours, k)
+  tree = spatial.cKDTree(poses[:, :2])
+  dist, idx = tree.query(poses[:, :2], k=m)
+  dist, idx = np.reshape(dist, (k, m)), np.reshape(idx, (k, m))
+  # Put each node first in its own row (duplicated positions may order it second).
+  self_col = np.argmax(idx == np.arange(k)[:, None], axis=1)
+  rows = np.arange(k)
+  idx[rows, self_col], idx[rows, 0] = idx[rows, 0], rows
+  dist[rows, self_col], dist[rows, 0] = dist[rows, 0], 0.0
+  spacing = float(np.median(dist[:, 1])) if m > 1 else 1.0
+  spacing = spacing if spacing > 1e-6 else 1.0
+  pad = max_neighbours - m
+  ok = np.ones((k, m), bool)
+  if pad:
+    idx = np.pad(idx, ((0, 0), (0, pad)), constant_values=0)
+    dist = np.pad(dist, ((0, 0), (0, pad)), constant_values=np.inf)
+    ok = np.pad(ok, ((0, 0), (0, pad)), constant_values=False)
+  d2 = np.where(ok, dist, 0.0) ** 2
+  return PlaceGraph(jnp.asarray(poses, jnp.float32), jnp.asarray(idx, jnp.int32),
+                    jnp.asarray(d2, jnp.float32), jnp.asarray(ok), jnp.float32(spacing))
+
+
+@flax.struct.dataclass
+class FilterState:
+  """The filter between two frames.
+
+  Attributes:
+    belief: `[K]` the posterior over the nodes.
+    travel: `[3]` the odometry not yet applied by a motion update.
+    unobserved_m: VO metres since the last frame with a detection.
+  """
+  belief: Array
+  travel: Array
+  unobserved_m: Array
+
+
+def init_belief(graph: PlaceGraph, origin, params: FusionParams):
+  """The belief at frame 0: around `origin` (sigma `filter_init_sigma_m`; inf = anywhere)."""
+  d2 = jnp.sum((graph.poses[:, :2] - jnp.asarray(origin, jnp.float32)[:2]) ** 2, axis=-1)
+  sigma = jnp.asarray(params.filter_init_sigma_m, jnp.float32)
+  logb = jnp.where(jnp.isfinite(sigma), -0.5 * d2 / jnp.square(sigma), 0.0)
+  b = jnp.exp(logb - jnp.max(logb))
+  b = b / jnp.sum(b)
+  k = b.shape[0]
+  return (1.0 - params.filter_floor) * b + params.filter_floor / k
+
+
+def init(graph: PlaceGraph, origin, params: FusionParams) -> FilterState:
+  return FilterState(init_belief(graph, origin, params), jnp.zeros(3, jnp.float32),
+                     graph.spacing_m)
+
+
+def _transition_weights(graph: PlaceGraph, travel, params: FusionParams):
+  """`[K, M]` row-stochastic weights from node i to its neighbours after moving by `travel`."""
+  n = graph.poses
+  c, s = jnp.cos(n[:, 2]), jnp.sin(n[:, 2])
+  pred = n[:, :2] + jnp.stack([c * travel[0] - s * travel[1], s * travel[0] + c * travel[1]],
+                              axis=-1)
+  d2 = jnp.sum((n[graph.nbr, :2] - pred[:, None]) ** 2, axis=-1)
+  dist = jnp.linalg.norm(travel[:2])
+  var = params.filter_motion_sigma_m ** 2 + (params.filter_scale_sigma * dist) ** 2
+  logw = jnp.where(graph.nbr_ok, -0.5 * d2 / var, -jnp.inf)
+  return jax.nn.softmax(logw, axis=-1)
+
+
+def predict(belief, graph: PlaceGraph, travel, params: FusionParams):
+  """The motion update `b'_j = sum_i b_i T_ij`, then the re-localization floor."""
+  w = _transition_weights(graph, travel, params)
+  moved = jnp.zeros_like(belief).at[graph.nbr].add(belief[:, None] * w)
+  k = belief.shape[0]
+  return (1.0 - params.filter_floor) * moved + params.filter_floor / k
+
+
+def retrodict(message, graph: PlaceGraph, travel, params: FusionParams):
+  """The backward message through the same transition: `m'_i = sum_j T_ij m_j`."""
+  w = _transition_weights(graph, travel, params)
+  k = message.shape[0]
+  return ((1.0 - params.filter_floor) * jnp.sum(w * message[graph.nbr], axis=-1)
+          + params.filter_floor * jnp.sum(message) / k)
+
+
+def observation_score(graph: PlaceGraph, obs_nodes, obs_probs, params: FusionParams):
+  """`[K]` score in [0, 1]: the frame's detections `[M]` (node index or -1) blurred to neighbours."""
+  ok = obs_nodes >= 0
+  nodes = jnp.where(ok, obs_nodes, 0)
+  p = jnp.where(ok, obs_probs, 0.0)
+  sigma_m = params.filter_obs_sigma * graph.spacing_m
+  blur = jnp.exp(-0.5 * graph.nbr_d2[nodes] / sigma_m ** 2)
+  blur = jnp.where(graph.nbr_ok[nodes], blur, 0.0)
+  k = graph.poses.shape[0]
+  score = jnp.zeros((k,), p.dtype).at[graph.nbr[nodes]].max(p[:, None] * blur)
+  return score
+
+
+def likelihood(score, params: FusionParams, weight=1.0):
+  """`(1 + gain * score) ** weight`: `weight` in [0, 1] is the detection's share of evidence."""
+  return jnp.exp(weight * jnp.log1p(params.filter_obs_gain * score))
+
+
+def evidence_weight(unobserved_m, graph: PlaceGraph):
+  """The weight of a frame's detection: the VO distance since the last one, in node spacings.
+
+  Consecutive frames of one place see nearly the same image, so their detections are not
+  independent: a recogniser says about one thing per node passed, however often it is asked.
+  Capped at 1, so sparse detections (one a key-frame) count fully.
+  """
+  return jnp.clip(unobserved_m / graph.spacing_m, 0.0, 1.0)
+
+
+def _normalize(b):
+  return b / jnp.maximum(jnp.sum(b), 1e-30)
+
+
+def _step_travel(state: FilterState, increment, graph: PlaceGraph, params: FusionParams):
+  """Composes the increment into `travel`; returns (applied?, travel to apply, new travel)."""
+  travel = geometry.compose(state.travel, increment)
+  move = jnp.linalg.norm(travel[:2]) >= graph.spacing_m
+  return move, travel, jnp.where(move, jnp.zeros_like(travel), travel)
+
+
+def step(state: FilterState, increment, obs_nodes, obs_probs, graph: PlaceGraph,
+         params: FusionParams):
+  """One frame: motion by `increment` `[3]`, then the detections `[M]`. Returns (state, out).
+
+  `out` holds the posterior `belief [K]`, the prior `prior [K]`, the `score [K]`, `moved`
+  (whether the motion update ran) and `travel [3]` (what it moved by).
+  """
+  move, travel, rest = _step_travel(state, increment, graph, params)
+  prior = jax.lax.cond(move, lambda b: predict(b, graph, travel, params), lambda b: b,
+                       state.belief)
+  score = observation_score(graph, obs_nodes, obs_probs, params)
+  has_obs = jnp.any((obs_nodes >= 0) & (obs_probs > 0))
+  unobserved = state.unobserved_m + jnp.linalg.norm(increment[:2])
+  weight = jnp.where(has_obs, evidence_weight(unobserved, graph), 0.0)
+  belief = _normalize(prior * likelihood(score, params, weight))
+  state = FilterState(belief, rest, jnp.where(has_obs, 0.0, unobserved))
+  return state, {"belief": belief, "score": score, "weight": weight, "moved": move,
+                 "travel": travel}
+
+
+def match_from_belief(belief, obs_nodes, obs_probs, graph: PlaceGraph, params: FusionParams):
+  """The frame's match from its posterior: `(target [3], confident bool, mass, node)`.
+
+  The candidate is the frame's detected node (of its top `M`) that the posterior believes most;
+  its mass is the posterior within `filter_radius` node spacings of it. The target is that
+  node's pose: the recogniser says where, the filter says whether.
+  """
+  ok = (obs_nodes >= 0) & (obs_probs > 0)
+  nodes = jnp.where(ok, obs_nodes, 0)
+  j = jnp.argmax(jnp.where(ok, belief[nodes], -1.0))
+  node = nodes[j]
+  radius_m = params.filter_radius * graph.spacing_m
+  near = graph.nbr_ok[node] & (graph.nbr_d2[node] <= radius_m ** 2)
+  mass = jnp.sum(jnp.where(near, belief[graph.nbr[node]], 0.0))
+  confident = jnp.any(ok) & (mass >= params.filter_confidence)
+  return graph.poses[node], confident, mass, node.astype(jnp.int32)
+
+
+def filter_places(increments, obs_nodes, obs_probs, graph: PlaceGraph, origin,
+                  params: FusionParams, smooth: bool = False) -> Matches:
+  """Per-frame matches of an `N`-frame sequence from VO and detections (jit/vmap-safe).
+
+  Args:
+    increments: `[N - 1, 3]` VO increments; obs_nodes: `[N, M]` int node indices (-1: none);
+    obs_probs: `[N, M]` their probabilities; graph: `build_graph` of the nodes (same frame as
+    `origin`); origin: `[3]` the pose of frame 0; smooth: forward-backward (offline).
+
+  Returns:
+    `Matches` with `[N]` fields; `probability` is the belief mass of the match (its weight).
+  """
+  increments = jnp.asarray(increments, jnp.float32)
+  obs_nodes = jnp.asarray(obs_nodes, jnp.int32)
+  obs_probs = jnp.asarray(obs_probs, jnp.float32)
+  state0 = init(graph, origin, params)
+  # Frame 0 is the fixed origin: the filter starts there and its detections are not used (so
+  # the streaming localizer, which starts at the origin, runs the same updates).
+  score0 = jnp.zeros_like(state0.belief)
+
+  def fwd(state, xs):
+    inc, on, op = xs
+    state, out = step(state, inc, on, op, graph, params)
+    return state, (out["belief"], out["score"], out["weight"], out["moved"], out["travel"])
+
+  _, (beliefs, scores, weights, moved, travel) = jax.lax.scan(
+      fwd, state0, (increments, obs_nodes[1:], obs_probs[1:]))
+  beliefs = jnp.concatenate([state0.belief[None], beliefs], axis=0)
+  scores = jnp.concatenate([score0[None], scores], axis=0)
+  if smooth:
+    beliefs = _smooth(beliefs, scores, weights, moved, travel, graph, params)
+  target, confident, mass, node = jax.vmap(
+      lambda b, on, op: match_from_belief(b, on, op, graph, params))(beliefs, obs_nodes,
+                                                                      obs_probs)
+  confident = confident.at[0].set(False)
+  return Matches(target, confident, jnp.where(confident, mass, 0.0),
+                 jnp.where(confident, node, -1))
+
+
+def _smooth(beliefs, scores, weights, moved, travel, graph, params):
+  """Forward-backward: `gamma_t ∝ alpha_t * beta_t`, beta through the same transitions.
+
+  `scores [N, K]`, `weights [N - 1]`, `moved [N - 1]`, `travel [N - 1, 3]` of frames 1..N-1
+  (scores include frame 0).
+  """
+  k = beliefs.shape[1]
+
+  def bwd(beta, xs):
+    score_next, weight_next, moved_next, travel_next = xs
+    m = beta * likelihood(score_next, params, weight_next)
+    m = jax.lax.cond(moved_next, lambda v: retrodict(v, graph, travel_next, params),
+                     lambda v: v, m)
+    m = _normalize(m)
+    return m, m
+
+  beta_last = jnp.full((k,), 1.0 / k, beliefs.dtype)
+  _, betas = jax.lax.scan(bwd, beta_last, (scores[1:], weights, moved, travel), reverse=True)
+  betas = jnp.concatenate([betas, beta_last[None]], axis=0)
+  return jax.vmap(_normalize)(beliefs * betas)
+
+
+def observations_from_probs(probs, top: int = 8):
+  """Dense `[N, K]` probabilities -> `([N, top] node indices, [N, top] probabilities)`."""
+  probs = jnp.asarray(probs, jnp.float32)
+  top = min(top, probs.shape[-1])
+  p, idx = jax.lax.top_k(probs, top)
+  return jnp.where(p > 0, idx, -1).astype(jnp.int32), p
+
+
+def observations_from_detections(frame_index, node_index, probabilities, num_frames: int,
+                                 top: int = 8):
+  """Sparse `(frame, node, p)` rows (numpy) -> `[N, top]` node indices (-1: none), probabilities.
+
+  A frame keeps its `top` most probable rows (ties to the lower node index).
+  """
+  fi = np.asarray(frame_index, np.int64)
+  ni = np.asarray(node_index, np.int64)
+  p = np.asarray(probabilities, np.float64)
+  nodes = np.full((num_frames, top), -1, np.int32)
+  probs = np.zeros((num_frames, top), np.float32)
+  if len(fi):
+    order = np.lexsort((ni, -p, fi))
+    fi, ni, p = fi[order], ni[order], p[order]
+    starts = np.r_[0, np.nonzero(np.diff(fi))[0] + 1]
+    rank = np.arange(len(fi)) - np.repeat(starts, np.diff(np.r_[starts, len(fi)]))
+    keep = rank < top
+    nodes[fi[keep], rank[keep]] = ni[keep]
+    probs[fi[keep], rank[keep]] = p[keep]
+  return nodes, probs
