@@ -75,7 +75,7 @@ class FusionParams:
   lambda_tr: float = _param(0.02, "decay per frame of B's translation weights", lo=0.0)
   lambda_theta: float = _param(0.02, "decay per frame of B's yaw weights", lo=0.0)
   lambda_smooth: float = _param(0.1, "weight lambda of the LOESS smoothness term S", lo=0.0)
-  odo_weight_tr: float = _param(20.0, "O's weight of one VO step's translation error [1/m^2]",
+  odo_weight_tr: float = _param(100.0, "O's weight of one VO step's translation error [1/m^2]",
                                 lo=0.0, open_lo=True)
   odo_weight_theta: float = _param(4.0e3, "O's weight of one VO step's yaw error [1/rad^2]",
                                    lo=0.0, open_lo=True)
@@ -85,12 +85,14 @@ class FusionParams:
                                       "heading [rad]", lo=0.0, open_lo=True)
   robust_scale: float = _param(3.0, "Cauchy kernel scale of the place terms, in standard "
                                "deviations", lo=0.0, open_lo=True)
-  filter_obs_gain: float = _param(3.0, "place filter: likelihood gain of a detection "
+  filter_obs_gain: float = _param(30.0, "place filter: likelihood gain of a detection "
                                   "(1 + gain * probability)", lo=0.0)
   filter_obs_sigma: float = _param(0.7, "place filter: blur of a detection over neighbouring "
                                    "nodes, in node spacings", lo=0.0, open_lo=True)
   filter_motion_sigma_m: float = _param(0.5, "place filter: motion noise [m]", lo=0.0,
                                         open_lo=True)
+  filter_heading_sigma_rad: float = _param(0.5, "place filter: heading noise of a motion "
+                                           "update [rad]", lo=0.0, open_lo=True)
   filter_scale_sigma: float = _param(0.3, "place filter: motion noise per metre travelled "
                                      "(odometry scale error)", lo=0.0)
   filter_floor: float = _param(1e-3, "place filter: belief share spread over the whole map at "
@@ -103,10 +105,14 @@ class FusionParams:
   filter_init_sigma_m: float = _param(5.0, "place filter: spread of the start belief around "
                                       "the origin [m] (inf: unknown start)", lo=0.0,
                                       open_lo=True, allow_inf=True)
-  calib_rate: float = _param(0.1, "gain of the online odometry scale and yaw-bias estimate per "
-                             "window solve (0: off)", lo=0.0, hi=1.0)
+  calib_rate: float = _param(0.2, "gain of the online odometry scale estimate per window solve "
+                             "(0: off)", lo=0.0, hi=1.0)
+  calib_yaw_rate: float = _param(0.0, "gain of the online odometry yaw-bias estimate per "
+                                 "window solve (0: off)", lo=0.0, hi=1.0)
   reset_m: float = _param(8.0, "a confident match this far from the estimate re-localizes "
                           "the window [m]", lo=0.0, open_lo=True, allow_inf=True)
+  reset_yaw_rad: float = _param(1.0, "a re-localizing match must agree with the estimate's "
+                                "heading within this [rad]", lo=0.0)
   reset_confidence: float = _param(0.9, "belief mass a re-localizing match needs", lo=0.0,
                                    hi=1.0)
   learning_rate: float = _param(1.0, "factor on the sgd rate derived from the window's "
@@ -120,8 +126,8 @@ class FusionParams:
   linesearch_steps: int = _param(8, "L-BFGS zoom line-search steps", static=True, lo=1)
   span: float = _param(0.75, "LOESS span over the t_w + 1 window points", static=True, lo=0.0,
                        hi=1.0, open_lo=True)
-  filter_neighbours: int = _param(16, "place filter: neighbours kept per node", static=True,
-                                  lo=2)
+  filter_neighbours: int = _param(24, "place filter: neighbours kept per state (node and "
+                                  "direction)", static=True, lo=2)
   filter_top: int = _param(8, "place filter: detections kept per frame", static=True, lo=1)
   filter_smooth: bool = _param(False, "place filter: forward-backward smoothing (offline only; "
                                "the streaming localizer is causal)", static=True)

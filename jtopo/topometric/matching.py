@@ -37,11 +37,15 @@ class Matches:
     probability: `[N]` the match's weight: the best node's probability (paper rule) or the
       place filter's belief mass (0 where none).
     node: `[N]` int32 index of the matched node (-1 where none).
+    weight: `[N]` the match's weight in the cost: 1 for a confident match by the paper rule;
+      the belief mass times the detection's share of evidence (`placefilter.evidence_weight`)
+      for the place filter.
   """
   targets: Array
   has_match: Array
   probability: Array
   node: Array
+  weight: Array
 
 
 def matches_from_probs(probs, node_poses, params: FusionParams = FusionParams()) -> Matches:
@@ -53,7 +57,8 @@ def matches_from_probs(probs, node_poses, params: FusionParams = FusionParams())
   node_poses = jnp.asarray(node_poses, jnp.result_type(probs.dtype, jnp.float32))
   best = jnp.argmax(probs, axis=-1)
   best_p = jnp.take_along_axis(probs, best[..., None], axis=-1)[..., 0]
-  return Matches(node_poses[best], best_p >= params.delta, best_p, best.astype(jnp.int32))
+  has = best_p >= params.delta
+  return Matches(node_poses[best], has, best_p, best.astype(jnp.int32), has.astype(best_p.dtype))
 
 
 def matches_from_detections(frame_index, node_index, probabilities, node_poses, num_frames: int,
@@ -78,4 +83,4 @@ def matches_from_detections(frame_index, node_index, probabilities, node_poses, 
     best_p[frames] = p[starts]
     node[frames] = ni[starts]
   has = (best_p >= params.delta) & (node >= 0)
-  return Matches(targets, has, best_p, node)
+  return Matches(targets, has, best_p, node, has.astype(np.float64))

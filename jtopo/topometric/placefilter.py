@@ -53,48 +53,70 @@ Array = jax.Array
 
 @flax.struct.dataclass
 class PlaceGraph:
-  """The map's nodes with their nearest neighbours (the filter's motion and blur support).
+  """The filter's states with their nearest neighbours (its motion and blur support).
+
+  A state is a node with a direction: `2 K` states, state `k < K` being node k as mapped (the
+  robot sees what the key-frame saw) and state `K + k` the same place travelled the other way
+  (a corridor the mapping run passed only in the opposite direction; no detection can show it,
+  the filter crosses it on the odometry).
 
   Attributes:
-    poses: `[K, 3]` node poses in the fusion's (local) frame.
-    nbr: `[K, M]` int32 indices of each node's M nearest nodes, itself first.
-    nbr_d2: `[K, M]` their squared distances (m^2).
-    nbr_ok: `[K, M]` bool, real neighbours (False for padding on maps with fewer nodes).
+    poses: `[2K, 3]` state poses in the fusion's (local) frame (`K + k` has node k's yaw + pi).
+    nbr: `[2K, M]` int32 indices of each state's M nearest states, itself first.
+    nbr_d2: `[2K, M]` their squared distances (m^2).
+    nbr_same: `[2K, M]` bool, the neighbour faces within 90 degrees of the state's heading.
+    nbr_ok: `[2K, M]` bool, real neighbours (False for padding on maps with few nodes).
     spacing_m: the median distance of a node to its nearest other node.
   """
   poses: Array
   nbr: Array
   nbr_d2: Array
+  nbr_same: Array
   nbr_ok: Array
   spacing_m: Array
+
+  @property
+  def num_nodes(self) -> int:
+    return self.poses.shape[0] // 2
 
 
 def build_graph(node_poses, max_neighbours: int = 16) -> PlaceGraph:
   """The `PlaceGraph` of `[K, 3]` node poses (numpy, k-d tree; run once per map)."""
-  poses = np.asarray(node_poses, np.float64)
-  k = len(poses)
+  nodes = np.asarray(node_poses, np.float64)
+  k = len(nodes)
   if k == 0:
     raise ValueError("the map has no nodes")
-  m = min(max_neighbours, k)
-  tree = spatial.cKDTree(poses[:, :2])
-  dist, idx = tree.query(poses[:, :2], k=m)
-  dist, idx = np.reshape(dist, (k, m)), np.reshape(idx, (k, m))
-  # Put each node first in its own row (duplicated positions may order it second).
-  self_col = np.argmax(idx == np.arange(k)[:, None], axis=1)
-  rows = np.arange(k)
+  if k > 1:
+    d, _ = spatial.cKDTree(nodes[:, :2]).query(nodes[:, :2], k=2)
+    spacing = float(np.median(d[:, 1]))
+  else:
+    spacing = 1.0
+  spacing = spacing if spacing > 1e-6 else 1.0
+  flipped = nodes.copy()
+  flipped[:, 2] = np.mod(nodes[:, 2] + 2 * np.pi, 2 * np.pi) - np.pi
+  poses = np.concatenate([nodes, flipped])
+  n = 2 * k
+  m = min(max_neighbours, n)
+  dist, idx = spatial.cKDTree(poses[:, :2]).query(poses[:, :2], k=m)
+  dist, idx = np.reshape(dist, (n, m)), np.reshape(idx, (n, m))
+  # Put each state first in its own row (its twin shares its position).
+  rows = np.arange(n)
+  hit = idx == rows[:, None]
+  missing = ~hit.any(axis=1)
+  idx[missing, -1], dist[missing, -1] = rows[missing], 0.0
+  self_col = np.argmax(idx == rows[:, None], axis=1)
   idx[rows, self_col], idx[rows, 0] = idx[rows, 0], rows
   dist[rows, self_col], dist[rows, 0] = dist[rows, 0], 0.0
-  spacing = float(np.median(dist[:, 1])) if m > 1 else 1.0
-  spacing = spacing if spacing > 1e-6 else 1.0
   pad = max_neighbours - m
-  ok = np.ones((k, m), bool)
+  ok = np.ones((n, m), bool)
   if pad:
     idx = np.pad(idx, ((0, 0), (0, pad)), constant_values=0)
-    dist = np.pad(dist, ((0, 0), (0, pad)), constant_values=np.inf)
+    dist = np.pad(dist, ((0, 0), (0, pad)), constant_values=0.0)
     ok = np.pad(ok, ((0, 0), (0, pad)), constant_values=False)
-  d2 = np.where(ok, dist, 0.0) ** 2
+  same = np.cos(poses[idx, 2] - poses[:, None, 2]) > 0
   return PlaceGraph(jnp.asarray(poses, jnp.float32), jnp.asarray(idx, jnp.int32),
-                    jnp.asarray(d2, jnp.float32), jnp.asarray(ok), jnp.float32(spacing))
+                    jnp.asarray(dist ** 2, jnp.float32), jnp.asarray(same & ok),
+                    jnp.asarray(ok), jnp.float32(spacing))
 
 
 @flax.struct.dataclass
@@ -112,10 +134,14 @@ class FilterState:
 
 
 def init_belief(graph: PlaceGraph, origin, params: FusionParams):
-  """The belief at frame 0: around `origin` (sigma `filter_init_sigma_m`; inf = anywhere)."""
-  d2 = jnp.sum((graph.poses[:, :2] - jnp.asarray(origin, jnp.float32)[:2]) ** 2, axis=-1)
+  """The belief at frame 0: around `origin` (sigma `filter_init_sigma_m`; inf = anywhere),
+  facing its yaw (sigma `filter_heading_sigma_rad`)."""
+  origin = jnp.asarray(origin, jnp.float32)
+  d2 = jnp.sum((graph.poses[:, :2] - origin[:2]) ** 2, axis=-1)
   sigma = jnp.asarray(params.filter_init_sigma_m, jnp.float32)
-  logb = jnp.where(jnp.isfinite(sigma), -0.5 * d2 / jnp.square(sigma), 0.0)
+  dyaw = geometry.angle_diff(graph.poses[:, 2], origin[2])
+  logb = (jnp.where(jnp.isfinite(sigma), -0.5 * d2 / jnp.square(sigma), 0.0)
+          - 0.5 * jnp.square(dyaw / params.filter_heading_sigma_rad))
   b = jnp.exp(logb - jnp.max(logb))
   b = b / jnp.sum(b)
   k = b.shape[0]
@@ -134,9 +160,11 @@ def _transition_weights(graph: PlaceGraph, travel, params: FusionParams):
   pred = n[:, :2] + jnp.stack([c * travel[0] - s * travel[1], s * travel[0] + c * travel[1]],
                               axis=-1)
   d2 = jnp.sum((n[graph.nbr, :2] - pred[:, None]) ** 2, axis=-1)
+  dyaw = geometry.angle_diff(n[graph.nbr, 2], (n[:, 2] + travel[2])[:, None])
   dist = jnp.linalg.norm(travel[:2])
   var = params.filter_motion_sigma_m ** 2 + (params.filter_scale_sigma * dist) ** 2
-  logw = jnp.where(graph.nbr_ok, -0.5 * d2 / var, -jnp.inf)
+  logw = -0.5 * d2 / var - 0.5 * jnp.square(dyaw / params.filter_heading_sigma_rad)
+  logw = jnp.where(graph.nbr_ok, logw, -jnp.inf)
   return jax.nn.softmax(logw, axis=-1)
 
 
@@ -157,13 +185,14 @@ def retrodict(message, graph: PlaceGraph, travel, params: FusionParams):
 
 
 def observation_score(graph: PlaceGraph, obs_nodes, obs_probs, params: FusionParams):
-  """`[K]` score in [0, 1]: the frame's detections `[M]` (node index or -1) blurred to neighbours."""
+  """`[2K]` score in [0, 1]: the frame's detections `[M]` (node index or -1) blurred to the
+  neighbouring states that face the same way."""
   ok = obs_nodes >= 0
   nodes = jnp.where(ok, obs_nodes, 0)
   p = jnp.where(ok, obs_probs, 0.0)
   sigma_m = params.filter_obs_sigma * graph.spacing_m
   blur = jnp.exp(-0.5 * graph.nbr_d2[nodes] / sigma_m ** 2)
-  blur = jnp.where(graph.nbr_ok[nodes], blur, 0.0)
+  blur = jnp.where(graph.nbr_same[nodes], blur, 0.0)
   k = graph.poses.shape[0]
   score = jnp.zeros((k,), p.dtype).at[graph.nbr[nodes]].max(p[:, None] * blur)
   return score
@@ -227,7 +256,7 @@ def match_from_belief(belief, obs_nodes, obs_probs, graph: PlaceGraph, params: F
   j = jnp.argmax(jnp.where(ok, belief[nodes], -1.0))
   node = nodes[j]
   radius_m = params.filter_radius * graph.spacing_m
-  near = graph.nbr_ok[node] & (graph.nbr_d2[node] <= radius_m ** 2)
+  near = graph.nbr_same[node] & (graph.nbr_d2[node] <= radius_m ** 2)
   mass = jnp.sum(jnp.where(near, belief[graph.nbr[node]], 0.0))
   confident = jnp.any(ok) & (mass >= params.filter_confidence)
   return graph.poses[node], confident, mass, node.astype(jnp.int32)
@@ -268,8 +297,9 @@ def filter_places(increments, obs_nodes, obs_probs, graph: PlaceGraph, origin,
       lambda b, on, op: match_from_belief(b, on, op, graph, params))(beliefs, obs_nodes,
                                                                       obs_probs)
   confident = confident.at[0].set(False)
+  share = jnp.concatenate([jnp.zeros((1,), weights.dtype), weights])
   return Matches(target, confident, jnp.where(confident, mass, 0.0),
-                 jnp.where(confident, node, -1))
+                 jnp.where(confident, node, -1), jnp.where(confident, mass * share, 0.0))
 
 
 def _smooth(beliefs, scores, weights, moved, travel, graph, params):

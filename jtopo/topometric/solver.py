@@ -12,8 +12,8 @@ Default mode (`mode="default"`):
 3. `iterations` steps of optax minimise C = F + B + lambda * S + O (`jtopo.topometric.cost`)
    over the window, warm-started from the previous window's solution.
 4. The solution updates the calibration: the log of the ratio of the solved to the VO path
-   length and the solved yaw correction per metre, each fed back with gain `calib_rate` times
-   the window's share of matched frames.
+   length (gain `calib_rate`) and the yaw correction per metre of the poses leaving the window
+   (gain `calib_yaw_rate`), each times the window's share of matched frames.
 
 The unknowns are the whitened corrections z of the VO increments: window pose k is
 `anchor ⊕ (u_0 + d_0) ⊕ ... ⊕ (u_k + d_k)` with `d = z * (1/sqrt(w_tr), 1/sqrt(w_tr),
@@ -257,13 +257,17 @@ def _relocalize(window: Window, z, poses, predicted, targets, weights, params: F
   """Moves the window rigidly onto the newest far, near-certain match, if there is one.
 
   Returns `(window, z, poses, predicted, reset)`: when a new frame k has a match with weight >=
-  `reset_confidence` whose target is farther than `reset_m` from its prediction, the free poses
+  `reset_confidence` whose target is farther than `reset_m` from its prediction and within
+  `reset_yaw_rad` of its heading (odometry keeps the heading far better than the position, so a
+  match that turns the robot around is a wrong one), the free poses
   and predictions are moved by `T = target_k ⊖ predicted_k` (left-composed), the first window
   increment taking the jump.
   """
   s = predicted.shape[0]
   err = jnp.linalg.norm(predicted[:, :2] - targets[:, :2], axis=-1)
-  far = (weights >= params.reset_confidence) & (err > params.reset_m)
+  turn = jnp.abs(geometry.angle_diff(targets[:, 2], predicted[:, 2]))
+  far = (weights >= params.reset_confidence) & (err > params.reset_m) & (
+      turn <= params.reset_yaw_rad)
   k = jnp.max(jnp.where(far, jnp.arange(s), -1))
   reset = k >= 0
   kk = jnp.maximum(k, 0)
@@ -285,7 +289,8 @@ def _relocalize(window: Window, z, poses, predicted, targets, weights, params: F
   return window, z, poses, predicted, reset
 
 
-def block_update(state: SolverState, increments, targets, weights, params: FusionParams, H):
+def block_update(state: SolverState, increments, targets, weights, params: FusionParams, H,
+                 certainty=None):
   """Slides the window by `s = params.stride` new frames and re-solves it.
 
   Args:
@@ -293,6 +298,7 @@ def block_update(state: SolverState, increments, targets, weights, params: Fusio
     increments: `[s, 3]` raw VO increments of the new frames.
     targets: `[s, 3]` their match targets; weights: `[s]` match weights (0: no match).
     H: the window's LOESS matrix (`cost.window_smoother`).
+    certainty: `[s]` how sure the matches are (re-localization); the weights by default.
 
   Returns:
     `(state, out)` with out a dict: `finalized` `[s, 3]` the poses leaving the window (the
@@ -314,25 +320,35 @@ def block_update(state: SolverState, increments, targets, weights, params: Fusio
                   shift(w.weights, weights), shift(w.valid, jnp.ones((s,), dtype)))
   z0 = shift(state.z, jnp.zeros((s, 3), dtype))
   kept = state.poses[s:]
-  window, z0, kept, predicted, _ = _relocalize(window, z0, kept, predicted, targets, weights,
+  sure = weights if certainty is None else certainty.astype(dtype) * (weights > 0)
+  window, z0, kept, predicted, _ = _relocalize(window, z0, kept, predicted, targets, sure,
                                                params)
   # The shifted window's poses before solving: the kept poses and the VO predictions.
   poses0 = jnp.concatenate([kept, predicted], axis=0)
   z = solve_window(window, z0, params, H, poses0)
   solved = window_poses(window, z, params)
-  # Odometry calibration from the solution (rows after the first, which may hold a jump).
+  # Odometry calibration. The scale from this solution (rows after the first, which may hold a
+  # jump): the log ratio of the solved to the VO path length. The yaw bias from the poses that
+  # leave the window (solved `t_w / stride` times): their yaw correction per metre, with the
+  # slower gain `calib_yaw_rate`, since a window's yaw correction is mostly the re-alignment
+  # of its heading, which averages out, and a bias is what remains over many windows.
   d = corrections(window, z, params)[1:]
   inc = window.increments[1:]
   valid = window.valid[1:]
   vo_len = jnp.sum(valid * jnp.linalg.norm(inc[:, :2], axis=-1))
   sol_len = jnp.sum(valid * jnp.linalg.norm(inc[:, :2] + d[:, :2], axis=-1))
-  share = jnp.sum(window.weights > 0) / params.window
-  gain = params.calib_rate * jnp.minimum(1.0, 2.0 * share)
+  share = jnp.minimum(1.0, 2.0 * jnp.sum(window.weights > 0) / params.window)
   ok = vo_len > 1e-3
   ratio = jnp.log(jnp.where(ok, sol_len, 1.0) / jnp.where(ok, vo_len, 1.0))
-  yaw_fix = jnp.where(ok, jnp.sum(valid * d[:, 2]) / jnp.where(ok, vo_len, 1.0), 0.0)
-  log_scale = jnp.clip(state.log_scale + gain * ratio, -_MAX_LOG_SCALE, _MAX_LOG_SCALE)
-  yaw_rate = jnp.clip(state.yaw_rate + gain * yaw_fix, -_MAX_YAW_RATE, _MAX_YAW_RATE)
+  log_scale = jnp.clip(state.log_scale + params.calib_rate * share * ratio, -_MAX_LOG_SCALE,
+                       _MAX_LOG_SCALE)
+  d_out = corrections(w, state.z, params)[:s]
+  out_len = jnp.sum(w.valid[:s] * jnp.linalg.norm(w.increments[:s, :2], axis=-1))
+  out_share = jnp.minimum(1.0, 2.0 * jnp.sum(w.weights > 0) / params.window)
+  ok_out = out_len > 1e-3
+  yaw_fix = jnp.where(ok_out, jnp.sum(d_out[:, 2]) / jnp.where(ok_out, out_len, 1.0), 0.0)
+  yaw_rate = jnp.clip(state.yaw_rate + params.calib_yaw_rate * out_share * yaw_fix,
+                      -_MAX_YAW_RATE, _MAX_YAW_RATE)
   filtered = predicted.at[-1].set(solved[-1])
   out = {"finalized": finalized, "finalized_increments": finalized_inc, "filtered": filtered,
          "accepted": weights > 0,
@@ -400,7 +416,7 @@ def _check_mode(mode: str):
 
 @functools.partial(jax.jit, static_argnames=("mode",))
 def fuse_matches(increments, targets, has_match, origin, params: FusionParams,
-                 mode: str = "default") -> FusionResult:
+                 mode: str = "default", certainty=None) -> FusionResult:
   """Offline fusion of one sequence from per-frame matches (jitted; vmap it for many).
 
   Args:
@@ -411,6 +427,8 @@ def fuse_matches(increments, targets, has_match, origin, params: FusionParams,
       not used.
     origin: `[3]` the pose of frame 0.
     params: `FusionParams`; mode: "default" or "paper".
+    certainty: optional `[N]` how sure each match is (the place filter's belief mass), for the
+      re-localization rule; the weights by default.
 
   Returns:
     `FusionResult` with `[N, 3]` poses and filtered poses, `[N]` accepted flags, `[N - 1, 3]`
@@ -421,8 +439,8 @@ def fuse_matches(increments, targets, has_match, origin, params: FusionParams,
   dtype = jnp.result_type(increments.dtype, jnp.float32)
   increments = increments.astype(dtype)
   targets = targets.astype(dtype)[1:]
-  weights = (has_match.astype(dtype) if has_match.dtype != jnp.bool_
-             else has_match.astype(dtype))[1:]
+  weights = has_match.astype(dtype)[1:]
+  sure = weights if certainty is None else jnp.asarray(certainty).astype(dtype)[1:]
   origin = jnp.asarray(origin, dtype)
   m = increments.shape[0]
   H = cost.window_smoother(params, dtype)
@@ -448,11 +466,13 @@ def fuse_matches(increments, targets, has_match, origin, params: FusionParams,
   inc_b = jnp.concatenate([increments, jnp.zeros((pad, 3), dtype)]).reshape(num_blocks, s, 3)
   tgt_b = jnp.concatenate([targets, jnp.zeros((pad, 3), dtype)]).reshape(num_blocks, s, 3)
   w_b = jnp.concatenate([weights, jnp.zeros((pad,), dtype)]).reshape(num_blocks, s)
+  c_b = jnp.concatenate([sure, jnp.zeros((pad,), dtype)]).reshape(num_blocks, s)
 
   def step(state, xs):
-    return block_update(state, *xs, params, H)
+    inc, tgt, w, c = xs
+    return block_update(state, inc, tgt, w, params, H, c)
 
-  state, out = jax.lax.scan(step, init_state(origin, params), (inc_b, tgt_b, w_b))
+  state, out = jax.lax.scan(step, init_state(origin, params), (inc_b, tgt_b, w_b, c_b))
   finalized = jnp.concatenate([out["finalized"].reshape(-1, 3),
                                window_trajectory(state, params)], axis=0)
   finalized = finalized[params.window:params.window + m]
@@ -495,13 +515,13 @@ def fuse_places(increments, obs_nodes, obs_probs, graph: placefilter.PlaceGraph,
     p = jnp.where(ok, obs_probs[:, 0], 0.0)
     node = jnp.where(ok, obs_nodes[:, 0], 0)
     has = ok & (p >= params.delta)
-    m = matching.Matches(graph.poses[node], has, p, jnp.where(has, node, -1))
-    weights = has
+    m = matching.Matches(graph.poses[node], has, p, jnp.where(has, node, -1), has.astype(p.dtype))
+    return fuse_matches(increments, m.targets, has, origin, params, mode), m
   else:
     m = placefilter.filter_places(increments, obs_nodes, obs_probs, graph, origin, params,
                                   smooth=params.filter_smooth)
-    weights = m.probability
-  return fuse_matches(increments, m.targets, weights, origin, params, mode), m
+  return fuse_matches(increments, m.targets, m.weight, origin, params, mode,
+                      certainty=m.probability), m
 
 
 def prepare_inputs(increments, node_poses, *, place_probs=None, detections=None, origin=None,

@@ -45,7 +45,8 @@ class StreamState:
     core: `solver.SolverState` (default mode) or `solver.PaperState` (paper mode).
     places: `placefilter.FilterState` (default mode; carried unused in the paper mode).
     pending_increments, pending_targets: `[stride, 3]` the frames since the last solve.
-    pending_weights: `[stride]` their match weights.
+    pending_weights: `[stride]` their match weights; pending_certainty: `[stride]` their
+      belief mass.
     count: int32, frames pending (0 .. stride - 1).
     pose: `[3]` the current corrected pose (what `step` returned last).
   """
@@ -54,6 +55,7 @@ class StreamState:
   pending_increments: Array
   pending_targets: Array
   pending_weights: Array
+  pending_certainty: Array
   count: Array
   pose: Array
 
@@ -69,7 +71,8 @@ def init(origin, graph: placefilter.PlaceGraph, params: FusionParams,
           else solver.init_paper_state(origin, params))
   return StreamState(core, placefilter.init(graph, origin, params),
                      jnp.zeros((s, 3), origin.dtype), jnp.zeros((s, 3), origin.dtype),
-                     jnp.zeros((s,), origin.dtype), jnp.zeros((), jnp.int32), origin)
+                     jnp.zeros((s,), origin.dtype), jnp.zeros((s,), origin.dtype),
+                     jnp.zeros((), jnp.int32), origin)
 
 
 def step(state: StreamState, increment, obs_nodes, obs_probs, graph: placefilter.PlaceGraph,
@@ -103,12 +106,14 @@ def step(state: StreamState, increment, obs_nodes, obs_probs, graph: placefilter
   k = state.count
   inc = state.pending_increments.at[k].set(increment)
   tgt = state.pending_targets.at[k].set(target.astype(dtype))
-  wts = state.pending_weights.at[k].set(jnp.where(confident, mass, 0.0).astype(dtype))
+  wts = state.pending_weights.at[k].set(
+      jnp.where(confident, mass * fout["weight"], 0.0).astype(dtype))
+  sure = state.pending_certainty.at[k].set(jnp.where(confident, mass, 0.0).astype(dtype))
   predicted = geometry.compose(state.pose, solver.calibrate(increment[None], state.core.log_scale,
                                                             state.core.yaw_rate)[0])
 
   def solve(core):
-    core, out = solver.block_update(core, inc, tgt, wts, params, H)
+    core, out = solver.block_update(core, inc, tgt, wts, params, H, sure)
     return core, out["filtered"][-1], out["finalized_increments"]
 
   def wait(core):
@@ -117,7 +122,7 @@ def step(state: StreamState, increment, obs_nodes, obs_probs, graph: placefilter
   full = k == params.stride - 1
   core, pose, finalized = jax.lax.cond(full, solve, wait, state.core)
   count = jnp.where(full, 0, k + 1).astype(jnp.int32)
-  state = StreamState(core, places, inc, tgt, wts, count, pose)
+  state = StreamState(core, places, inc, tgt, wts, sure, count, pose)
   return state, pose, finalized
 
 
@@ -135,7 +140,8 @@ def flush(state: StreamState, params: FusionParams, mode: str = "default"):
   keep = jnp.arange(s) < state.count
   inc = jnp.where(keep[:, None], state.pending_increments, 0.0)
   wts = jnp.where(keep, state.pending_weights, 0.0)
-  core, out = solver.block_update(state.core, inc, state.pending_targets, wts, params, H)
+  sure = jnp.where(keep, state.pending_certainty, 0.0)
+  core, out = solver.block_update(state.core, inc, state.pending_targets, wts, params, H, sure)
   return jnp.concatenate([out["finalized_increments"], solver.window_increments(core, params)],
                          axis=0)
 
