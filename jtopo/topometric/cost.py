@@ -89,6 +89,9 @@ class FusionParams:
                                   "(1 + gain * probability)", lo=0.0)
   filter_obs_sigma: float = _param(0.7, "place filter: blur of a detection over neighbouring "
                                    "nodes, in node spacings", lo=0.0, open_lo=True)
+  filter_reverse_evidence: float = _param(0.3, "place filter: share of a detection's evidence "
+                                          "for the node travelled the other way", lo=0.0,
+                                          hi=1.0)
   filter_motion_sigma_m: float = _param(0.5, "place filter: motion noise [m]", lo=0.0,
                                         open_lo=True)
   filter_heading_sigma_rad: float = _param(0.5, "place filter: heading noise of a motion "

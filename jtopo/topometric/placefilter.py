@@ -55,10 +55,10 @@ Array = jax.Array
 class PlaceGraph:
   """The filter's states with their nearest neighbours (its motion and blur support).
 
-  A state is a node with a direction: `2 K` states, state `k < K` being node k as mapped (the
-  robot sees what the key-frame saw) and state `K + k` the same place travelled the other way
-  (a corridor the mapping run passed only in the opposite direction; no detection can show it,
-  the filter crosses it on the odometry).
+  A state is a node with a direction: `2 K` states, state `k < K` being node k as mapped and
+  state `K + k` the same place travelled the other way (a corridor the mapping run passed only
+  in the opposite direction). Motion updates move each state along its own heading, so the
+  belief tells the two apart even where the detections cannot.
 
   Attributes:
     poses: `[2K, 3]` state poses in the fusion's (local) frame (`K + k` has node k's yaw + pi).
@@ -186,13 +186,15 @@ def retrodict(message, graph: PlaceGraph, travel, params: FusionParams):
 
 def observation_score(graph: PlaceGraph, obs_nodes, obs_probs, params: FusionParams):
   """`[2K]` score in [0, 1]: the frame's detections `[M]` (node index or -1) blurred to the
-  neighbouring states that face the same way."""
+  neighbouring states; the states facing the other way get `filter_reverse_evidence` of it (a
+  corridor can look alike both ways; the motion tells the directions apart)."""
   ok = obs_nodes >= 0
   nodes = jnp.where(ok, obs_nodes, 0)
   p = jnp.where(ok, obs_probs, 0.0)
   sigma_m = params.filter_obs_sigma * graph.spacing_m
   blur = jnp.exp(-0.5 * graph.nbr_d2[nodes] / sigma_m ** 2)
-  blur = jnp.where(graph.nbr_same[nodes], blur, 0.0)
+  blur = blur * jnp.where(graph.nbr_same[nodes], 1.0, params.filter_reverse_evidence)
+  blur = jnp.where(graph.nbr_ok[nodes], blur, 0.0)
   k = graph.poses.shape[0]
   score = jnp.zeros((k,), p.dtype).at[graph.nbr[nodes]].max(p[:, None] * blur)
   return score
@@ -245,21 +247,26 @@ def step(state: FilterState, increment, obs_nodes, obs_probs, graph: PlaceGraph,
 
 
 def match_from_belief(belief, obs_nodes, obs_probs, graph: PlaceGraph, params: FusionParams):
-  """The frame's match from its posterior: `(target [3], confident bool, mass, node)`.
+  """The frame's match from its posterior: `(target [3], confident bool, mass, state)`.
 
-  The candidate is the frame's detected node (of its top `M`) that the posterior believes most;
-  its mass is the posterior within `filter_radius` node spacings of it. The target is that
-  node's pose: the recogniser says where, the filter says whether.
+  The candidates are the frame's detected nodes (its top `M`), each in both directions; a
+  candidate's mass is the posterior of the states within `filter_radius` node spacings of it
+  that face its way. The best candidate is the match: its node's position, with the node's yaw
+  or its reverse, as the belief says the robot travels. The recogniser says where, the filter
+  says whether (and which way).
   """
+  k = graph.num_nodes
   ok = (obs_nodes >= 0) & (obs_probs > 0)
   nodes = jnp.where(ok, obs_nodes, 0)
-  j = jnp.argmax(jnp.where(ok, belief[nodes], -1.0))
-  node = nodes[j]
+  states = jnp.concatenate([nodes, nodes + k])  # [2M]
   radius_m = params.filter_radius * graph.spacing_m
-  near = graph.nbr_same[node] & (graph.nbr_d2[node] <= radius_m ** 2)
-  mass = jnp.sum(jnp.where(near, belief[graph.nbr[node]], 0.0))
-  confident = jnp.any(ok) & (mass >= params.filter_confidence)
-  return graph.poses[node], confident, mass, node.astype(jnp.int32)
+  near = graph.nbr_same[states] & (graph.nbr_d2[states] <= radius_m ** 2)
+  mass = jnp.sum(jnp.where(near, belief[graph.nbr[states]], 0.0), axis=-1)
+  mass = jnp.where(jnp.concatenate([ok, ok]), mass, -1.0)
+  j = jnp.argmax(mass)
+  state = states[j]
+  confident = jnp.any(ok) & (mass[j] >= params.filter_confidence)
+  return graph.poses[state], confident, jnp.maximum(mass[j], 0.0), state.astype(jnp.int32)
 
 
 def filter_places(increments, obs_nodes, obs_probs, graph: PlaceGraph, origin,
@@ -299,7 +306,8 @@ def filter_places(increments, obs_nodes, obs_probs, graph: PlaceGraph, origin,
   confident = confident.at[0].set(False)
   share = jnp.concatenate([jnp.zeros((1,), weights.dtype), weights])
   return Matches(target, confident, jnp.where(confident, mass, 0.0),
-                 jnp.where(confident, node, -1), jnp.where(confident, mass * share, 0.0))
+                 jnp.where(confident, node % graph.num_nodes, -1),
+                 jnp.where(confident, mass * share, 0.0))
 
 
 def _smooth(beliefs, scores, weights, moved, travel, graph, params):
