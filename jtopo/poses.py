@@ -63,7 +63,8 @@ class RouteTrajectory:
 def _lines(path) -> Iterator[tuple[int, list[str]]]:
   """Yields (1-based line number, fields) for each non-blank, non-comment line."""
   try:
-    with open(path, "r", encoding="utf-8") as f:
+    # utf-8-sig: a byte-order mark (as spreadsheet programs write) is not part of the header.
+    with open(path, "r", encoding="utf-8-sig") as f:
       for lineno, raw in enumerate(f, start=1):
         text = raw.strip()
         if not text or text.startswith("#"):
@@ -75,6 +76,41 @@ def _lines(path) -> Iterator[tuple[int, list[str]]]:
     raise PoseFileError(path, "is a directory, expected a pose file") from None
   except UnicodeDecodeError as e:
     raise PoseFileError(path, f"not a text file ({e.reason} at byte {e.start})") from None
+
+
+# Frame ids and other integers are int64 everywhere; float notation (`12.0`, `1e3`) is exact only
+# below 2**53, the integers float64 holds exactly.
+INT_LIMIT = 2**63
+FLOAT_EXACT_LIMIT = 2**53
+
+
+def parse_int(text: str) -> int:
+  """The int64 that `text` writes, or ValueError whose message says why `text` is not one.
+
+  Integer notation (`12`, `-3`) is read exactly; float notation (`12.0`, `1e3`) only below
+  2**53, where a float64 is exact. The message completes a sentence starting with the text:
+
+  >>> parse_int("9007199254740993"), parse_int("1e3")
+  (9007199254740993, 1000)
+  >>> parse_int("1e300")
+  Traceback (most recent call last):
+  ValueError: is out of range (integers are int64, below 2^63 in magnitude)
+  """
+  try:
+    value = int(text)
+  except ValueError:
+    try:
+      v = float(text)
+    except ValueError:
+      raise ValueError("is not an integer") from None
+    if not math.isfinite(v) or v != int(v):
+      raise ValueError("is not an integer") from None
+    value = int(v)
+    if FLOAT_EXACT_LIMIT <= abs(value) < INT_LIMIT:
+      raise ValueError("is not exact in float notation above 2^53: write it as an integer")
+  if abs(value) >= INT_LIMIT:
+    raise ValueError("is out of range (integers are int64, below 2^63 in magnitude)")
+  return value
 
 
 def parse_floats(path, lineno: int, fields: Sequence[str], names=None,
@@ -115,8 +151,10 @@ def _check_increasing(path, linenos, values, what: str):
   if len(bad):
     i = bad[0] + 1
     kind = "duplicate" if values[i] == values[i - 1] else "unsorted"
-    raise PoseFileError(path, f"{kind} {what}: {values[i]!r} after {values[i - 1]!r} "
-                        "(must be strictly increasing)", line=linenos[i])
+    # .item(): the message prints plain numbers (`0.99995`), not numpy reprs.
+    raise PoseFileError(path, f"{kind} {what}: {values[i].item()!r} after "
+                        f"{values[i - 1].item()!r} (must be strictly increasing)",
+                        line=linenos[i])
 
 
 def _require_rows(path, n: int):
@@ -238,13 +276,19 @@ def read_route_csv(path) -> RouteTrajectory:
     if len(fields) != 5:
       raise PoseFileError(path, f"expected 5 columns ({','.join(ROUTE_CSV_HEADER)}), got "
                           f"{len(fields)}", line=lineno)
-    v = parse_floats(path, lineno, fields, ROUTE_CSV_HEADER)
-    if v[0] != int(v[0]) or v[0] < 0:
+    try:
+      frame = parse_int(fields[0])
+    except ValueError as e:
+      reason = "is not a non-negative integer" if str(e) == "is not an integer" else str(e)
+      raise PoseFileError(path, f"column 1 (frame): {fields[0]!r} {reason}",
+                          line=lineno) from None
+    if frame < 0:
       raise PoseFileError(path, f"column 1 (frame): {fields[0]!r} is not a non-negative integer",
                           line=lineno)
-    frames.append(int(v[0]))
-    stamps.append(v[1])
-    poses.append(v[2:])
+    v = parse_floats(path, lineno, fields[1:], ROUTE_CSV_HEADER[1:], first_column=2)
+    frames.append(frame)
+    stamps.append(v[0])
+    poses.append(v[1:])
     linenos.append(lineno)
   if not header_seen:
     raise PoseFileError(path, "is empty: expected the header "

@@ -191,3 +191,54 @@ def test_route_csv_property_round_trip(tmp_path_factory, rows):
   back = poses.read_route_csv(p)
   np.testing.assert_allclose(back.poses, traj.poses, atol=1e-6)
   np.testing.assert_array_equal(back.frames, traj.frames)
+
+
+def test_frame_ids_are_exact_int64(tmp_path):
+  p = tmp_path / "poses.csv"
+  big = 2**53 + 1  # the first integer float64 cannot hold
+  p.write_text(HEADER + f"{big},0.0,0,0,0\n{big + 2},0.1,1,0,0\n")
+  traj = poses.read_route_csv(p)
+  assert traj.frames.tolist() == [big, big + 2]
+  poses.write_route_csv(tmp_path / "back.csv", traj)
+  assert (tmp_path / "back.csv").read_text().splitlines()[1].startswith(f"{big},")
+  p.write_text(HEADER + "0,0.0,0,0,0\n1e3,0.1,1,0,0\n")  # float notation, exact below 2^53
+  assert poses.read_route_csv(p).frames.tolist() == [0, 1000]
+
+
+@pytest.mark.parametrize("frame, message", [
+    ("100000000000000000000", r"'100000000000000000000' is out of range \(integers are int64"),
+    ("1e300", r"'1e300' is out of range"),
+    ("9.007199254740993e15", r"'9.007199254740993e15' is not exact in float notation above "
+                             r"2\^53: write it as an integer"),
+    ("-1", r"'-1' is not a non-negative integer"),
+    ("nan", r"'nan' is not a non-negative integer"),
+])
+def test_frame_ids_out_of_range_name_the_line(tmp_path, frame, message):
+  p = tmp_path / "poses.csv"
+  p.write_text(HEADER + f"0,0.0,0,0,0\n{frame},0.1,1,0,0\n")
+  with pytest.raises(PoseFileError, match=rf"poses.csv:3: column 1 \(frame\): {message}"):
+    poses.read_route_csv(p)
+
+
+def test_a_byte_order_mark_is_not_part_of_the_first_line(tmp_path):
+  bom = "\ufeff"
+  p = tmp_path / "poses.csv"
+  p.write_text(bom + HEADER + "0,0.0,0,0,0\n1,0.1,1,0,0\n", encoding="utf-8")
+  assert poses.guess_format(p) == "route"
+  assert poses.read_route_csv(p).frames.tolist() == [0, 1]
+  k = tmp_path / "poses.txt"
+  k.write_text(bom + GOOD_KITTI + "\n", encoding="utf-8")
+  assert poses.guess_format(k) == "kitti" and poses.read_kitti(k)[0].shape == (1, 4, 4)
+
+
+@pytest.mark.parametrize("content, message", [
+    (HEADER + "0,1.0,0,0,0\n1,0.99995,1,0,0\n",
+     "unsorted timestamp_s: 0.99995 after 1.0 (must be strictly increasing)"),
+    (HEADER + "3,1.0,0,0,0\n3,1.1,1,0,0\n", "duplicate frame: 3 after 3 (must be"),
+])
+def test_order_errors_print_plain_numbers(tmp_path, content, message):
+  p = tmp_path / "poses.csv"
+  p.write_text(content)
+  with pytest.raises(PoseFileError) as e:
+    poses.read_route_csv(p)
+  assert message in str(e.value) and "np." not in str(e.value)

@@ -25,6 +25,7 @@ import math
 
 import numpy as np
 
+from jtopo import poses
 from jtopo.errors import FusionInputError
 
 NODES_HEADER = ("node", "x_m", "y_m", "yaw_rad")
@@ -65,7 +66,8 @@ class Detections:
 def _rows(path, header):
   """Yields (line number, fields) after checking the header; blank and `#` lines skipped."""
   try:
-    f = open(path, "r", encoding="utf-8")
+    # utf-8-sig: a byte-order mark (as spreadsheet programs write) is not part of the header.
+    f = open(path, "r", encoding="utf-8-sig")
   except FileNotFoundError:
     raise FusionInputError(path, "file not found") from None
   except IsADirectoryError:
@@ -95,15 +97,12 @@ def _rows(path, header):
 
 
 def _int(path, lineno, name, text):
+  # The odometry's frame ids are read by the same rule (`poses.parse_int`), so every frame id
+  # the odometry file can hold can be named here too.
   try:
-    v = float(text)
-  except ValueError:
-    raise FusionInputError(path, f"{name}: {text!r} is not an integer", line=lineno) from None
-  if not math.isfinite(v) or v != int(v):
-    raise FusionInputError(path, f"{name}: {text!r} is not an integer", line=lineno)
-  if abs(v) >= 2**53:
-    raise FusionInputError(path, f"{name}: {text!r} is out of range", line=lineno)
-  return int(v)
+    return poses.parse_int(text)
+  except ValueError as e:
+    raise FusionInputError(path, f"{name}: {text!r} {e}", line=lineno) from None
 
 
 def _float(path, lineno, name, text):
