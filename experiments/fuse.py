@@ -8,14 +8,20 @@
 * DET.csv: `frame,node,probability`, zero or more rows a frame (frames as in VO.csv).
 * FUSED.csv: route CSV with one row per odometry frame (same frames and timestamps).
 
-The first odometry pose is the fixed start. Defaults are the tuned values of the default mode
-(`jtopo.topometric.FusionParams`). Errors in the inputs are printed as `file:line: message`
-and the command exits with status 2.
+The first odometry pose is the fixed start. Every field of `jtopo.topometric.FusionParams` is a
+flag (`lambda_tr` is `--lambda-tr`), its default the tuned value of the default mode. Errors
+are printed as one line and the command exits with status 2: `error: file:line: message` for
+the inputs, `error: --flag: message` for a parameter, `error: FUSED.csv [--out]: message` for
+an output path that is missing its folder, is a folder or is one of the inputs (checked before
+the fusion runs).
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import os
+import re
 import sys
 
 import numpy as np
@@ -24,26 +30,33 @@ from jtopo import geometry, poses, topometric
 from jtopo.errors import FusionInputError, JtopoError
 
 _DEFAULTS = topometric.FusionParams()
-# Flags for the float parameters: (flag, FusionParams field, help).
-_FLOAT_FLAGS = (
-    ("--delta", "delta", "LocNet probability above which a match is confident"),
-    ("--lambda-tr", "lambda_tr", "B's translation weight decay per frame"),
-    ("--lambda-theta", "lambda_theta", "B's yaw weight decay per frame"),
-    ("--lambda-smooth", "lambda_smooth", "weight lambda of the LOESS smoothness term S"),
-    ("--odo-weight-tr", "odo_weight_tr", "odometry term weight per step [1/m^2]"),
-    ("--odo-weight-theta", "odo_weight_theta", "odometry term weight per step [1/rad^2]"),
-    ("--gate-m", "gate_m", "gate radius around the VO prediction [m]"),
-    ("--gate-per-m", "gate_per_m", "gate growth per metre since the last accepted match"),
-    ("--gate-yaw-rad", "gate_yaw_rad", "yaw gate [rad]"),
-    ("--gate-yaw-per-m", "gate_yaw_per_m", "yaw gate growth [rad/m]"),
-    ("--ambiguity-ratio", "ambiguity_ratio", "rival/best probability ratio that is ambiguous"),
-    ("--ambiguity-radius-m", "ambiguity_radius_m", "rivals closer than this are not ambiguous"),
-)
-_INT_FLAGS = (
-    ("--window", "window", "t_w, free poses in the sliding window"),
-    ("--stride", "stride", "frames between two window solves (divides --window)"),
-    ("--iterations", "iterations", "gradient steps per window solve"),
-)
+_SCALARS = {"int": int, "float": float, "str": str, "bool": bool}
+
+
+def _flag(name: str) -> str:
+  return "--" + name.replace("_", "-")
+
+
+def _bool(text: str) -> bool:
+  if text.lower() in ("1", "true", "yes"):
+    return True
+  if text.lower() in ("0", "false", "no"):
+    return False
+  raise argparse.ArgumentTypeError(f"expected true or false, got {text!r}")
+
+
+def _param_fields():
+  """The `FusionParams` fields that take one number or word: one flag each.
+
+  The flag's type is the field's annotation where it names a scalar type, else the type of its
+  default (`3` for a float field would otherwise make `--gate-m 2.5` an error).
+  """
+  for f in dataclasses.fields(topometric.FusionParams):
+    default = getattr(_DEFAULTS, f.name)
+    kind = _SCALARS.get(f.type if isinstance(f.type, str) else getattr(f.type, "__name__", ""),
+                        type(default))
+    if kind in (int, float, str, bool) and isinstance(default, (int, float, str)):
+      yield f, kind, default
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -54,28 +67,79 @@ def build_parser() -> argparse.ArgumentParser:
   ap.add_argument("--detections", required=True, help="DET.csv: frame,node,probability")
   ap.add_argument("--out", required=True, help="FUSED.csv to write (route CSV)")
   ap.add_argument("--mode", choices=topometric.solver.MODES, default="default")
-  for flag, field, text in _FLOAT_FLAGS:
-    ap.add_argument(flag, type=float, default=getattr(_DEFAULTS, field),
-                    help=f"{text} (default {getattr(_DEFAULTS, field)})")
-  for flag, field, text in _INT_FLAGS:
-    ap.add_argument(flag, type=int, default=getattr(_DEFAULTS, field),
-                    help=f"{text} (default {getattr(_DEFAULTS, field)})")
-  ap.add_argument("--span", type=float, default=_DEFAULTS.span, help="LOESS span in (0, 1]")
+  params = ap.add_argument_group("fusion parameters (jtopo.topometric.FusionParams)")
+  for f, kind, default in _param_fields():
+    text = f.metadata.get("help", "")
+    params.add_argument(_flag(f.name), dest=f.name, type=_bool if kind is bool else kind,
+                        default=default, choices=f.metadata.get("choices"),
+                        help=f"{text} (default {default})".strip())
   return ap
 
 
+def _flag_message(message: str) -> str:
+  """`FusionParams.validate`'s message with the field it names spelled as the flag.
+
+  `delta: must be in [0, 1], got nan` -> `--delta: must be in [0, 1], got nan`. The field is
+  the one named first in the message (a message may name others, `stride ... divide window`).
+  """
+  found = []
+  for f, _, _ in _param_fields():
+    m = re.search(rf"(?<![\w-]){re.escape(f.name)}(?![\w-])", message)
+    if m:
+      found.append((m.start(), -len(f.name), f.name))
+  if not found:
+    return message
+  start, _, name = min(found)
+  if start == 0:
+    message = message[len(name):].lstrip(" :")
+  return f"{_flag(name)}: {message}"
+
+
 def params_from_args(args) -> topometric.FusionParams:
-  fields = {field: getattr(args, field) for _, field, _ in _FLOAT_FLAGS + _INT_FLAGS}
-  fields["span"] = args.span
+  values = {f.name: getattr(args, f.name) for f, _, _ in _param_fields()}
   try:
-    return topometric.FusionParams(**fields).validate()
+    return topometric.FusionParams(**values).validate()
   except ValueError as e:
-    raise FusionInputError(None, str(e), key="flags") from None
+    raise FusionInputError(None, _flag_message(str(e))) from None
+
+
+def check_output(out, inputs: dict) -> None:
+  """Refuses an output path that cannot be written, or that is one of the `inputs`.
+
+  Args:
+    out: the file to write.
+    inputs: flag -> path of each input file (`{"--odometry": "vo.csv", ...}`).
+
+  Raises:
+    FusionInputError naming `out` and `--out`, before any work is done.
+  """
+  real = os.path.realpath(out)
+  for flag, path in inputs.items():
+    same = real == os.path.realpath(path)
+    if not same and os.path.exists(out) and os.path.exists(path):
+      same = os.path.samefile(out, path)  # hard links
+    if same:
+      raise FusionInputError(out, f"is also the {flag} input; write the result to another file",
+                             key="--out")
+  if os.path.isdir(out):
+    raise FusionInputError(out, "is a directory; give the path of the CSV file to write",
+                           key="--out")
+  folder = os.path.dirname(os.path.abspath(out))
+  if not os.path.exists(folder):
+    raise FusionInputError(out, f"the folder {folder} does not exist", key="--out")
+  if not os.path.isdir(folder):
+    raise FusionInputError(out, f"{folder} is not a folder", key="--out")
+  if not os.access(folder, os.W_OK | os.X_OK):
+    raise FusionInputError(out, f"cannot write into the folder {folder}", key="--out")
 
 
 def fuse_files(odometry, nodes, detections, out, mode: str = "default",
                params: topometric.FusionParams = _DEFAULTS) -> topometric.FusionResult:
-  """Reads the three files, fuses, writes `out`; returns the `FusionResult`."""
+  """Reads the three files, fuses, writes `out`; returns the `FusionResult`.
+
+  `out` is checked first (`check_output`), so a bad output path costs no fusion.
+  """
+  check_output(out, {"--odometry": odometry, "--nodes": nodes, "--detections": detections})
   vo = poses.read_route_csv(odometry)
   if len(vo) < 2:
     raise FusionInputError(odometry, "needs at least 2 poses to fuse")
@@ -86,7 +150,11 @@ def fuse_files(odometry, nodes, detections, out, mode: str = "default",
   result = topometric.fuse_offline(increments, node_map.poses,
                                    detections=(frame_index, node_index, probs),
                                    origin=vo.poses[0], params=params, mode=mode)
-  poses.write_route_csv(out, poses.RouteTrajectory(vo.frames, vo.timestamps_s, result.poses))
+  try:
+    poses.write_route_csv(out, poses.RouteTrajectory(vo.frames, vo.timestamps_s, result.poses))
+  except OSError as e:
+    raise FusionInputError(out, f"cannot write the result: {e.strerror or e}",
+                           key="--out") from None
   return result
 
 

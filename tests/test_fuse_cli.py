@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+import math
 import os
 import pathlib
 import subprocess
@@ -123,7 +125,8 @@ def test_missing_file_and_bad_flags(tmp_path, capsys):
   os.remove(tmp_path / "nodes.csv")
   _expect_error(tmp_path, capsys, "nodes.csv: file not found")
   _write_inputs(tmp_path)
-  _expect_error(tmp_path, capsys, "stride must be >= 1 and divide window", "--stride", "5")
+  _expect_error(tmp_path, capsys, "error: --stride: must be >= 1 and divide window", "--stride",
+                "5")
 
 
 def test_cli_exits_nonzero_without_traceback(tmp_path):
@@ -160,3 +163,112 @@ def test_garbage_files_only_raise_fusion_input_errors(tmp_path, body, header):
         topometric.inputs.resolve_detections(out, np.arange(50), nodes)
     except FusionInputError:
       continue
+
+
+@pytest.fixture
+def no_fusion(monkeypatch):
+  """Fails the test if the fusion runs: path errors must come before any work."""
+  def fail(*args, **kwargs):
+    raise AssertionError("the fusion ran before the output path was checked")
+
+  monkeypatch.setattr(topometric, "fuse_offline", fail)
+
+
+@pytest.mark.parametrize("flag,name", [("--odometry", "vo.csv"), ("--nodes", "nodes.csv"),
+                                       ("--detections", "det.csv")])
+def test_out_that_is_an_input_is_refused(tmp_path, capsys, no_fusion, flag, name):
+  _write_inputs(tmp_path)
+  before = (tmp_path / name).read_bytes()
+  (tmp_path / "sub").mkdir()
+  out = tmp_path / "sub" / ".." / name  # another spelling of the same file
+  assert fuse.main(["--odometry", str(tmp_path / "vo.csv"), "--nodes", str(tmp_path / "nodes.csv"),
+                    "--detections", str(tmp_path / "det.csv"), "--out", str(out), *FLAGS]) == 2
+  err = capsys.readouterr().err
+  assert err == f"error: {out} [--out]: is also the {flag} input; write the result to another " \
+      "file\n"
+  assert (tmp_path / name).read_bytes() == before
+
+
+@pytest.mark.parametrize("case", ["missing_folder", "existing_folder", "under_a_file"])
+def test_bad_out_path_is_refused_before_fusing(tmp_path, capsys, no_fusion, case):
+  _write_inputs(tmp_path)
+  (tmp_path / "folder").mkdir()
+  out, message = {
+      "missing_folder": (tmp_path / "nope" / "fused.csv",
+                         f"the folder {tmp_path / 'nope'} does not exist"),
+      "existing_folder": (tmp_path / "folder", "is a directory; give the path of the CSV file"),
+      "under_a_file": (tmp_path / "vo.csv" / "fused.csv", f"{tmp_path / 'vo.csv'} is not a folder"),
+  }[case]
+  assert fuse.main(["--odometry", str(tmp_path / "vo.csv"), "--nodes", str(tmp_path / "nodes.csv"),
+                    "--detections", str(tmp_path / "det.csv"), "--out", str(out), *FLAGS]) == 2
+  err = capsys.readouterr().err
+  assert err.startswith(f"error: {out} [--out]: {message}") and err.count("\n") == 1, err
+  assert list((tmp_path / "folder").iterdir()) == []
+
+
+def test_every_fusion_param_is_a_flag():
+  """Each `FusionParams` field has its flag, and the flag's value reaches the params."""
+  defaults = topometric.FusionParams()
+  parser = fuse.build_parser()
+  required = ["--odometry", "v", "--nodes", "n", "--detections", "d", "--out", "o"]
+  for f in dataclasses.fields(topometric.FusionParams):
+    flag = "--" + f.name.replace("_", "-")
+    default = getattr(defaults, f.name)
+    assert getattr(parser.parse_args(required), f.name) == default
+    if f.metadata.get("choices"):
+      value = f.metadata["choices"][-1]
+    elif isinstance(default, str):
+      value = default
+    else:
+      value = type(default)(default * 2 + 1)
+    args = parser.parse_args(required + [flag, str(value)])
+    assert getattr(args, f.name) == value, flag
+    assert type(getattr(args, f.name)) is type(default), flag
+
+
+def test_a_bad_parameter_is_one_line_naming_its_flag(tmp_path, capsys, no_fusion, monkeypatch):
+  _write_inputs(tmp_path)
+  assert _run(tmp_path, "--window", "1") == 2
+  err = capsys.readouterr().err
+  assert err.startswith("error: --window: ") and err.count("\n") == 1, err
+  # The message of any field `FusionParams.validate` refuses is spelled with the field's flag.
+  def refuse(self):
+    if math.isnan(self.ambiguity_radius_m):
+      raise ValueError(f"ambiguity_radius_m: must be >= 0, got {self.ambiguity_radius_m}")
+    return self
+
+  monkeypatch.setattr(topometric.FusionParams, "validate", refuse)
+  assert _run(tmp_path, "--ambiguity-radius-m", "nan") == 2
+  assert capsys.readouterr().err == "error: --ambiguity-radius-m: must be >= 0, got nan\n"
+  assert not (tmp_path / "fused.csv").exists()
+
+
+def test_csv_files_with_a_byte_order_mark_and_int64_ids(tmp_path, capsys):
+  truth, vo = _write_inputs(tmp_path)
+  big = 2**53 + 1  # above float64's exact integers: ids must be read as integers
+  frames = big + np.arange(N)
+  poses.write_route_csv(tmp_path / "vo.csv", poses.RouteTrajectory(frames, 0.1 * np.arange(N), vo))
+  bom = "\ufeff"  # written by spreadsheet programs
+  key = np.arange(10, N, 10)
+  (tmp_path / "nodes.csv").write_text(bom + "node,x_m,y_m,yaw_rad\n" + "".join(
+      f"{big + k},{truth[k, 0]:.6f},{truth[k, 1]:.6f},{truth[k, 2]:.6f}\n" for k in key),
+      encoding="utf-8")
+  (tmp_path / "det.csv").write_text(bom + "frame,node,probability\n" + "".join(
+      f"{big + k},{big + k},0.9\n" for k in key), encoding="utf-8")
+  det = topometric.read_detections_csv(tmp_path / "det.csv")
+  assert det.frames.tolist() == (big + key).tolist()
+  assert topometric.read_nodes_csv(tmp_path / "nodes.csv").ids.tolist() == (big + key).tolist()
+  assert _run(tmp_path) == 0
+  assert f"{len(key)} matches used" in capsys.readouterr().out
+  assert poses.read_route_csv(tmp_path / "fused.csv").frames.tolist() == frames.tolist()
+
+
+@pytest.mark.parametrize("text,message", [
+    ("100000000000000000000", "is out of range (integers are int64, below 2^63 in magnitude)"),
+    ("1e300", "is out of range (integers are int64, below 2^63 in magnitude)"),
+])
+def test_detection_ids_out_of_range(tmp_path, text, message):
+  (tmp_path / "det.csv").write_text(f"frame,node,probability\n{text},3,0.5\n")
+  with pytest.raises(FusionInputError) as e:
+    topometric.read_detections_csv(tmp_path / "det.csv")
+  assert str(e.value) == f"{tmp_path / 'det.csv'}:2: frame: '{text}' {message}"
