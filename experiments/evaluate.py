@@ -6,20 +6,27 @@ r"""Evaluates an estimated trajectory against ground truth with the KITTI odomet
 
 Prints the overall and per-length errors (t_err_percent, r_err_deg_per_m) and the ATE, and
 with `--json` writes them as an object with at least `t_err_percent`, `r_err_deg_per_m`,
-`ate_m`, `num_segments`.
+`ate_m`, `num_segments` (standard JSON: an undefined value, such as the error of a length no
+segment reaches, is `null`).
+
+Poses are paired by timestamp whenever both files have timestamps (TUM, 13-column KITTI, route
+CSV) and they do not already agree pose by pose within `--max-dt`; by index otherwise, which
+needs files of equal length. Bad input prints one line `error: ...` and exits with status 2.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import sys
+import tempfile
 
 import numpy as np
 
 from jtopo import geometry, metrics, poses
-from jtopo.errors import JtopoError, PoseFileError
+from jtopo.errors import JtopoError, LocatedError, PoseFileError
 
 
 def _lengths(text: str) -> tuple[float, ...]:
@@ -30,6 +37,27 @@ def _lengths(text: str) -> tuple[float, ...]:
   if not vals or any(v <= 0 for v in vals):
     raise argparse.ArgumentTypeError(f"--lengths must be positive metres, got {text!r}")
   return vals
+
+
+def _positive_int(text: str) -> int:
+  try:
+    v = int(text)
+  except ValueError:
+    raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+  if v < 1:
+    raise argparse.ArgumentTypeError(f"must be a positive integer (frames between segment "
+                                     f"starts), got {v}")
+  return v
+
+
+def _seconds(text: str) -> float:
+  try:
+    v = float(text)
+  except ValueError:
+    raise argparse.ArgumentTypeError(f"expected seconds, got {text!r}") from None
+  if not (math.isfinite(v) and v >= 0):
+    raise argparse.ArgumentTypeError(f"must be finite seconds >= 0, got {text}")
+  return v
 
 
 def parse_args(argv=None):
@@ -45,27 +73,42 @@ def parse_args(argv=None):
                  help="SE(3)->SE(2) projection: kitti (camera z forward, y down) or z_up")
   p.add_argument("--lengths", type=_lengths, default=metrics.KITTI_LENGTHS_M,
                  help="segment lengths in metres, comma-separated (default 100,...,800)")
-  p.add_argument("--step", type=int, default=10, help="a segment starts every STEP frames")
+  p.add_argument("--step", type=_positive_int, default=10,
+                 help="a segment starts every STEP frames")
   p.add_argument("--align", choices=("se2", "se3"), default=None,
                  help="rigidly align the estimate before computing the ATE")
-  p.add_argument("--max-dt", type=float, default=0.02,
-                 help="max timestamp difference (s) when associating files of unequal length")
+  p.add_argument("--max-dt", type=_seconds, default=0.02,
+                 help="max timestamp difference (s) of two poses paired by timestamp")
   p.add_argument("--json", default=None, help="write the results to this JSON file")
   return p.parse_args(argv)
 
 
 def _associate(gt_path, est_path, gt, gt_t, est, est_t, max_dt):
   """Pairs each estimate with the ground-truth pose closest in time (for TUM-style files)."""
-  if gt_t is None or est_t is None:
-    raise PoseFileError(est_path, f"has {len(est)} poses but {gt_path} has {len(gt)}, and "
-                        "without timestamps the poses cannot be associated")
   idx = np.clip(np.searchsorted(gt_t, est_t), 1, len(gt_t) - 1)
   left_closer = np.abs(gt_t[idx - 1] - est_t) <= np.abs(gt_t[idx] - est_t)
   idx = np.where(left_closer, idx - 1, idx)
   ok = np.abs(gt_t[idx] - est_t) <= max_dt
   if ok.sum() < 2:
-    raise PoseFileError(est_path, f"fewer than 2 timestamps within {max_dt} s of {gt_path}")
+    raise PoseFileError(est_path, f"only {int(ok.sum())} of its {len(est_t)} timestamps "
+                        f"({est_t[0]:.3f}..{est_t[-1]:.3f} s) lie within {max_dt} s of one of "
+                        f"{gt_path} ({gt_t[0]:.3f}..{gt_t[-1]:.3f} s); at least 2 are needed "
+                        "(see --max-dt)")
   return gt[idx[ok]], est[ok]
+
+
+def _pair(args, gt, gt_t, est, est_t):
+  """`(gt, est, pairing)`: the poses paired by index or, when both have them, by timestamp."""
+  if gt_t is not None and est_t is not None:
+    if len(gt) == len(est) and np.all(np.abs(np.asarray(gt_t) - est_t) <= args.max_dt):
+      return gt, est, "index"
+    gt, est = _associate(args.gt, args.est, gt, np.asarray(gt_t), est, np.asarray(est_t),
+                         args.max_dt)
+    return gt, est, "timestamp"
+  if len(gt) != len(est):
+    raise PoseFileError(args.est, f"has {len(est)} poses but {args.gt} has {len(gt)}, and "
+                        "without timestamps in both files the poses cannot be associated")
+  return gt, est, "index"
 
 
 def evaluate(args) -> dict:
@@ -77,21 +120,74 @@ def evaluate(args) -> dict:
     est = geometry.se3_to_se2(est, args.axes) if est.ndim == 3 else est
   elif args.se2 and gt.ndim == 3:
     gt, est = geometry.se3_to_se2(gt, args.axes), geometry.se3_to_se2(est, args.axes)
-  if len(gt) != len(est):
-    gt, est = _associate(args.gt, args.est, gt, gt_t, est, est_t, args.max_dt)
+  num_est = len(est)
+  gt, est, pairing = _pair(args, gt, gt_t, est, est_t)
   result = metrics.kitti_errors(gt, est, lengths=args.lengths, step=args.step)
   ate_m = metrics.ate(gt, est, align=args.align)
   out = result.as_dict()
   out.update(ate_m=ate_m, ate_align=args.align, num_poses=int(len(gt)),
              path_length_m=float(metrics.trajectory_distances(gt)[-1]),
              gt=os.path.abspath(args.gt), est=os.path.abspath(args.est),
-             space="se2" if gt.ndim == 2 else "se3")
+             space="se2" if gt.ndim == 2 else "se3", pairing=pairing,
+             num_est_poses=int(num_est))
   return out
+
+
+def _json_safe(value):
+  """`value` with every NaN or infinite float replaced by None (JSON's null)."""
+  if isinstance(value, dict):
+    return {k: _json_safe(v) for k, v in value.items()}
+  if isinstance(value, (list, tuple)):
+    return [_json_safe(v) for v in value]
+  if isinstance(value, (float, np.floating)):
+    return float(value) if math.isfinite(value) else None
+  if isinstance(value, np.integer):
+    return int(value)
+  return value
+
+
+def check_json_path(path, inputs) -> None:
+  """Refuses a `--json` path that is a folder, lies under a file, or is one of the `inputs`."""
+  for flag, other in inputs.items():
+    if os.path.realpath(path) == os.path.realpath(other):
+      raise LocatedError(path, f"is also the {flag} input; write the results to another file",
+                         key="--json")
+  if os.path.isdir(path):
+    raise LocatedError(path, "is a directory; give the path of the JSON file to write",
+                       key="--json")
+  folder = os.path.dirname(os.path.abspath(path))
+  while not os.path.exists(folder):  # missing folders are created when writing
+    folder = os.path.dirname(folder)
+  if not os.path.isdir(folder):
+    raise LocatedError(path, f"{folder} is a file, not a folder", key="--json")
+  if not os.access(folder, os.W_OK | os.X_OK):
+    raise LocatedError(path, f"cannot write into the folder {folder}", key="--json")
+
+
+def write_json(path, obj) -> None:
+  """Writes `obj` as standard JSON via a temporary file and a rename (no half-written file)."""
+  folder = os.path.dirname(os.path.abspath(path))
+  try:
+    os.makedirs(folder, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{os.path.basename(path)}.", suffix=".tmp", dir=folder)
+  except OSError as e:
+    raise LocatedError(path, f"cannot create the file: {e.strerror or e}", key="--json") from None
+  try:
+    with os.fdopen(fd, "w") as f:
+      json.dump(_json_safe(obj), f, indent=2, allow_nan=False)
+    os.replace(tmp, path)
+  except BaseException as e:
+    os.unlink(tmp)
+    if isinstance(e, OSError):
+      raise LocatedError(path, f"cannot write: {e.strerror or e}", key="--json") from None
+    raise
 
 
 def main(argv=None) -> int:
   args = parse_args(argv)
   try:
+    if args.json:
+      check_json_path(args.json, {"--gt": args.gt, "--est": args.est})
     out = evaluate(args)
   except JtopoError as e:
     print(f"error: {e}", file=sys.stderr)
@@ -106,15 +202,18 @@ def main(argv=None) -> int:
       result, out["ate_m"],
       title=f"{out['est']} vs {out['gt']} ({out['num_poses']} poses, "
       f"{out['path_length_m']:.1f} m, {out['space'].upper()})"))
+  if out["pairing"] == "timestamp":
+    print(f"note: {out['num_poses']} of the {out['num_est_poses']} estimated poses paired with "
+          f"the ground truth by timestamp (within --max-dt {args.max_dt} s)", file=sys.stderr)
   if out["num_segments"] == 0:
     print(f"warning: the route ({out['path_length_m']:.1f} m) is shorter than every segment "
           "length; pass shorter --lengths", file=sys.stderr)
   if args.json:
-    os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
-    tmp = args.json + ".tmp"
-    with open(tmp, "w") as f:
-      json.dump(out, f, indent=2)
-    os.replace(tmp, args.json)
+    try:
+      write_json(args.json, out)
+    except JtopoError as e:
+      print(f"error: {e}", file=sys.stderr)
+      return 2
   return 0
 
 

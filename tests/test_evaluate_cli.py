@@ -73,3 +73,102 @@ def test_unequal_kitti_files_are_refused(tmp_path):
   poses.write_kitti(tmp_path / "a.txt", T)
   poses.write_kitti(tmp_path / "b.txt", T[:3])
   assert evaluate.main(["--gt", str(tmp_path / "a.txt"), "--est", str(tmp_path / "b.txt")]) == 2
+
+
+def _curvy(n, seed=0):
+  """SE(3) poses of a drive that speeds up and turns (so a pairing off by a few frames shows)."""
+  rng = np.random.default_rng(seed)
+  step = 0.3 + 0.5 * rng.random(n)
+  yaw = np.cumsum(0.2 * rng.standard_normal(n))
+  T = np.tile(np.eye(4), (n, 1, 1))
+  T[:, 0, 3] = np.cumsum(step * np.cos(yaw))
+  T[:, 1, 3] = np.cumsum(step * np.sin(yaw))
+  c, s = np.cos(yaw), np.sin(yaw)
+  T[:, 0, 0], T[:, 0, 1], T[:, 1, 0], T[:, 1, 1] = c, -s, s, c
+  return T
+
+
+def _tum_args(tmp_path, *extra):
+  return ["--gt", str(tmp_path / "gt.txt"), "--est", str(tmp_path / "est.txt"), "--format",
+          "tum", "--lengths", "2", *extra]
+
+
+def test_equal_length_files_are_paired_by_timestamp(tmp_path, capsys):
+  """Equal lengths, but the estimate starts 5 frames later: pairs by time, not by row."""
+  T, ts = _curvy(55), np.arange(55) * 0.1
+  poses.write_tum(tmp_path / "gt.txt", ts[:50], T[:50])
+  poses.write_tum(tmp_path / "est.txt", ts[5:], T[5:])
+  out = tmp_path / "r.json"
+  assert evaluate.main(_tum_args(tmp_path, "--json", str(out))) == 0
+  res = json.loads(out.read_text())
+  assert res["pairing"] == "timestamp" and res["num_poses"] == 45
+  assert res["t_err_percent"] == pytest.approx(0.0, abs=1e-6) and res["ate_m"] < 1e-6
+  assert "note: 45 of the 50 estimated poses paired with the ground truth by timestamp" in \
+      capsys.readouterr().err
+
+
+def test_timestamps_that_do_not_overlap_are_refused(tmp_path, capsys):
+  T, ts = _curvy(50), np.arange(50) * 0.1
+  poses.write_tum(tmp_path / "gt.txt", ts, T)
+  poses.write_tum(tmp_path / "est.txt", ts + 1000.0, T)
+  assert evaluate.main(_tum_args(tmp_path)) == 2
+  err = capsys.readouterr().err
+  assert err == (f"error: {tmp_path / 'est.txt'}: only 0 of its 50 timestamps (1000.000..1004.900 "
+                 f"s) lie within 0.02 s of one of {tmp_path / 'gt.txt'} (0.000..4.900 s); at "
+                 "least 2 are needed (see --max-dt)\n")
+
+
+def test_json_path_that_is_a_folder_or_an_input(tmp_path, capsys):
+  T = _curvy(20)
+  poses.write_kitti(tmp_path / "gt.txt", T)
+  poses.write_kitti(tmp_path / "est.txt", T)
+  (tmp_path / "results").mkdir()
+  before = sorted(p.name for p in tmp_path.iterdir())
+  args = ["--gt", str(tmp_path / "gt.txt"), "--est", str(tmp_path / "est.txt"), "--lengths", "2"]
+  assert evaluate.main(args + ["--json", str(tmp_path / "results")]) == 2
+  assert capsys.readouterr().err == (f"error: {tmp_path / 'results'} [--json]: is a directory; "
+                                     "give the path of the JSON file to write\n")
+  gt_bytes = (tmp_path / "gt.txt").read_bytes()
+  assert evaluate.main(args + ["--json", str(tmp_path / "gt.txt")]) == 2
+  assert "[--json]: is also the --gt input" in capsys.readouterr().err
+  assert (tmp_path / "gt.txt").read_bytes() == gt_bytes
+  # Nothing left beside them (no temporary file), the folder still empty.
+  assert sorted(p.name for p in tmp_path.iterdir()) == before
+  assert list((tmp_path / "results").iterdir()) == []
+
+
+@pytest.mark.parametrize("step", ["0", "-5"])
+def test_step_must_be_positive(tmp_path, capsys, step):
+  poses.write_kitti(tmp_path / "gt.txt", _curvy(20))
+  with pytest.raises(SystemExit) as e:
+    evaluate.main(["--gt", str(tmp_path / "gt.txt"), "--est", str(tmp_path / "gt.txt"),
+                   "--step", step])
+  assert e.value.code == 2
+  assert (f"error: argument --step: must be a positive integer (frames between segment starts), "
+          f"got {step}") in capsys.readouterr().err
+
+
+def test_json_is_standard_json_with_null_for_undefined_errors(tmp_path):
+  T = _curvy(20)  # about 11 m: no segment of 100 m
+  poses.write_kitti(tmp_path / "gt.txt", T)
+  poses.write_kitti(tmp_path / "est.txt", T)
+  out = tmp_path / "r.json"
+  assert evaluate.main(["--gt", str(tmp_path / "gt.txt"), "--est", str(tmp_path / "est.txt"),
+                        "--json", str(out)]) == 0
+
+  def refuse(name):
+    raise AssertionError(f"{name} is not standard JSON")
+
+  res = json.loads(out.read_text(), parse_constant=refuse)
+  assert res["num_segments"] == 0 and res["t_err_percent"] is None
+  assert all(p["t_err_percent"] is None for p in res["per_length"])
+
+
+def test_route_csv_with_a_byte_order_mark(tmp_path):
+  traj = poses.kitti_to_route(_curvy(20))
+  poses.write_route_csv(tmp_path / "est.csv", traj)
+  (tmp_path / "gt.csv").write_bytes(b"\xef\xbb\xbf" + (tmp_path / "est.csv").read_bytes())
+  out = tmp_path / "r.json"
+  assert evaluate.main(["--gt", str(tmp_path / "gt.csv"), "--est", str(tmp_path / "est.csv"),
+                        "--lengths", "2", "--json", str(out)]) == 0
+  assert json.loads(out.read_text())["t_err_percent"] == pytest.approx(0.0, abs=1e-9)
