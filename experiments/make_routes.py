@@ -3,16 +3,50 @@
   python -m experiments.make_routes --wad freedoom2 --map MAP01 --out routes/doom01 \
       [--frames N | --length-m L] [--size 128x96] [--depth] [--seed S] [--conditions both]
 
-Bad input (an unknown map, a size that is not 4:3, an existing folder) prints jtopo's message,
-which names what is wrong, and exits with status 2.
+Bad input (an unknown map, a size that is not 4:3, a negative seed, an existing folder, a file
+where the folder should be) prints jtopo's message, which names what is wrong, and exits with
+status 2 before anything is rendered.
+
+Ctrl-C or SIGTERM stops the rendering: the command prints one line and exits with status 130
+or 143. A new folder is left marked incomplete (`route.json` has `"complete": false`, and
+opening it is refused); with `--overwrite`, the route being replaced is left as it was, since
+the new one is rendered beside it and swapped in only when complete.
 """
 
 from __future__ import annotations
 
 import argparse
+import pathlib
+import signal
 import sys
 
-from jtopo.errors import JtopoError
+_STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+
+class Stopped(KeyboardInterrupt):
+  """Raised in the main thread by SIGINT or SIGTERM (`signum` says which)."""
+
+  def __init__(self, signum: int):
+    super().__init__(signal.Signals(signum).name)
+    self.signum = signum
+
+
+def _stop_on_signals() -> dict:
+  """SIGINT and SIGTERM raise `Stopped` once; later ones are ignored while the engines close.
+
+  Returns the previous handlers, for `_restore`.
+  """
+  def handler(signum, _frame):
+    for s in _STOP_SIGNALS:
+      signal.signal(s, signal.SIG_IGN)
+    raise Stopped(signum)
+
+  return {s: signal.signal(s, handler) for s in _STOP_SIGNALS}
+
+
+def _restore(handlers: dict):
+  for s, h in handlers.items():
+    signal.signal(s, h)
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -28,7 +62,7 @@ def parse_args(argv=None) -> argparse.Namespace:
   n.add_argument("--length-m", type=float, help="route length in metres (default: one lap)")
   p.add_argument("--size", default="128x96", help="WIDTHxHEIGHT, 4:3")
   p.add_argument("--depth", action="store_true", help="also write depth/ (16-bit mm)")
-  p.add_argument("--seed", type=int, default=0)
+  p.add_argument("--seed", type=int, default=0, help="a non-negative integer")
   p.add_argument("--conditions", default="both",
                  help=f"query-run conditions: {', '.join(vizdoom.CONDITIONS)}")
   p.add_argument("--map-conditions", default="clean", help="mapping-run conditions")
@@ -39,20 +73,49 @@ def parse_args(argv=None) -> argparse.Namespace:
   return p.parse_args(argv)
 
 
-def main(argv=None) -> int:
-  args = parse_args(argv)
-  from jtopo.data import vizdoom
+def _left_behind(out: pathlib.Path, replacing: bool) -> str:
+  """What an interrupted run leaves at `out`, for the one-line message."""
+  if replacing:
+    return f"{out} is left as it was"
+  if (out / "route.json").exists():
+    return (f"{out} is incomplete (route.json: \"complete\": false) and is refused when opened; "
+            "render it again with --overwrite")
+  return "nothing was written"
 
+
+def main(argv=None) -> int:
+  handlers = _stop_on_signals()
+  replacing = False
+  out = None
   try:
-    route = vizdoom.make_route(
-        args.out, wad=args.wad, map_name=args.map_name, frames=args.frames,
-        length_m=args.length_m, size=args.size, depth=args.depth, seed=args.seed,
-        query_conditions=args.conditions, map_conditions=args.map_conditions,
-        open_doors=not args.closed_doors, overwrite=args.overwrite,
-        progress=not args.no_progress)
-  except JtopoError as e:
-    print(f"error: {e}", file=sys.stderr)
-    return 2
+    # jtopo is imported here, after the handlers are set: importing JAX takes seconds.
+    from jtopo.data import route as route_lib
+    from jtopo.data import vizdoom
+    from jtopo.errors import JtopoError, RouteError
+
+    args = parse_args(argv)
+    out = pathlib.Path(args.out)
+    try:
+      if out.is_dir() and any(out.iterdir()):
+        if not args.overwrite:
+          raise RouteError(out, "exists and is not empty (pass --overwrite to replace it)")
+        replacing = (out / route_lib.ROUTE_JSON).exists()
+      route = vizdoom.make_route(
+          args.out, wad=args.wad, map_name=args.map_name, frames=args.frames,
+          length_m=args.length_m, size=args.size, depth=args.depth, seed=args.seed,
+          query_conditions=args.conditions, map_conditions=args.map_conditions,
+          open_doors=not args.closed_doors, overwrite=args.overwrite,
+          progress=not args.no_progress)
+    except JtopoError as e:
+      print(f"error: {e}", file=sys.stderr)
+      return 2
+  except KeyboardInterrupt as e:
+    signum = getattr(e, "signum", signal.SIGINT)
+    left = _left_behind(out, replacing) if out is not None else "nothing was written"
+    print(f"error: interrupted by {signal.Signals(signum).name}; {left}", file=sys.stderr)
+    return 128 + int(signum)
+  finally:
+    _restore(handlers)
   stats = {n: route.meta["runs"][n]["stats"] for n in ("map_run", "query_run")}
   print(f"wrote {route.root}: map_run {len(route.map_run)} frames, query_run "
         f"{len(route.query_run)} frames ({stats['query_run']['refused_frames']} refused), "

@@ -232,3 +232,11 @@ def test_camera_se2_convention(tmp_path):
   assert make("c", "tum", {"camera_se2": "flu"}).camera_se2 == "flu"
   with pytest.raises(RouteError, match=r"route.json.*camera_se2.*unknown camera_se2 'up'"):
     make("d", "x", {"camera_se2": "up"}).camera_se2
+
+
+def test_writer_refuses_a_file_where_the_folder_goes(tmp_path):
+  a_file = tmp_path / "a_file"
+  a_file.write_text("keep me")
+  with pytest.raises(RouteError, match=r"a_file: is a file, not a route folder"):
+    RouteWriter(a_file, name="t", overwrite=True)
+  assert a_file.read_text() == "keep me"

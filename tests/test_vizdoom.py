@@ -7,6 +7,7 @@ import hashlib
 import math
 import os
 import pathlib
+import signal
 import subprocess
 import sys
 import time
@@ -232,3 +233,99 @@ def test_bright_and_dark_maps():
   dark = vizdoom.survey_map(*vizdoom.DARK_MAPS[-1], frames=8)
   assert bright["mean_brightness"] > 45 > 20 > dark["mean_brightness"]
   assert bright["refused_fraction"] == 0 and bright["loop_length_m"] > 100
+
+
+def test_interrupted_overwrite_keeps_the_old_route(tmp_path, monkeypatch):
+  kw = dict(frames=8, size=SIZE, query_conditions="clean", progress=False)
+  old = vizdoom.make_route(tmp_path / "r", seed=1, **kw)
+  before = _digest(old.root)
+  capture, calls = vizdoom.DoomCamera.capture, {"n": 0}
+
+  def dying_capture(self, *a, **k):
+    calls["n"] += 1
+    if calls["n"] > 5:
+      raise KeyboardInterrupt  # Ctrl-C halfway through the new route
+    return capture(self, *a, **k)
+
+  monkeypatch.setattr(vizdoom.DoomCamera, "capture", dying_capture)
+  with pytest.raises(KeyboardInterrupt):
+    vizdoom.make_route(tmp_path / "r", seed=2, overwrite=True, **kw)
+  monkeypatch.undo()
+  assert _digest(route_lib.Route.open(tmp_path / "r", validate_images=True).root) == before
+  assert [p.name for p in tmp_path.iterdir()] == ["r"]  # no half route beside it
+  new = vizdoom.make_route(tmp_path / "r", seed=2, overwrite=True, **kw)
+  assert new.meta["renderer"]["seed"] == 2 and _digest(new.root) != before
+  assert [p.name for p in tmp_path.iterdir()] == ["r"]
+
+
+def _make_routes(*args):
+  from experiments import make_routes
+  return make_routes.main(["--size", "64x48", "--frames", "4", "--no-progress", *args])
+
+
+def test_cli_bad_out_and_seed_are_one_line(tmp_path, capsys):
+  a_file = tmp_path / "a_file"
+  a_file.write_text("keep me")
+  (tmp_path / "stuff").mkdir()
+  (tmp_path / "stuff" / "notes.txt").write_text("")
+  cases = [
+      (["--out", str(a_file)], f"error: {a_file}: is a file, not a route folder"),
+      (["--out", str(a_file / "r")],
+       f"error: {a_file / 'r'}: cannot create the route folder: {a_file} is a file"),
+      (["--out", str(tmp_path / "r"), "--seed", "-1"],
+       "error: [seed]: seed=-1: must be a non-negative integer"),
+      (["--out", str(tmp_path / "stuff")],
+       f"error: {tmp_path / 'stuff'}: exists and is not empty (pass --overwrite to replace it)"),
+      (["--out", str(tmp_path / "stuff"), "--overwrite"],
+       f"error: {tmp_path / 'stuff'}: refusing to overwrite a folder that is not a route folder"),
+  ]
+  for args, message in cases:
+    assert _make_routes(*args) == 2, args
+    assert capsys.readouterr().err == message + "\n"
+  assert a_file.read_text() == "keep me" and not (tmp_path / "r").exists()
+  assert [p.name for p in (tmp_path / "stuff").iterdir()] == ["notes.txt"]
+
+
+def _group_members(pgid: int) -> list[int]:
+  members = []
+  for entry in os.listdir("/proc"):
+    try:
+      with open(f"/proc/{entry}/stat") as f:
+        fields = f.read().rsplit(")", 1)[1].split()
+    except (OSError, IndexError):
+      continue
+    if int(fields[2]) == pgid:
+      members.append(int(entry))
+  return members
+
+
+@pytest.mark.parametrize("signum,whom,status", [
+    (signal.SIGINT, "group", 130),  # Ctrl-C in a terminal signals the whole process group
+    (signal.SIGTERM, "process", 143),  # a job scheduler stopping the command
+])
+def test_cli_interrupted_says_so_and_leaves_an_incomplete_route(tmp_path, signum, whom, status):
+  out = tmp_path / "r"
+  proc = subprocess.Popen(
+      [sys.executable, "-m", "experiments.make_routes", "--out", str(out), "--frames", "5000",
+       "--size", "64x48", "--no-progress"], cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO)},
+      stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+  try:
+    deadline = time.monotonic() + 180
+    while len(list(out.glob("*_run/rgb/*.png"))) < 5:  # rendering is under way
+      assert proc.poll() is None and time.monotonic() < deadline, proc.stderr.read()
+      time.sleep(0.2)
+    if whom == "group":
+      os.killpg(proc.pid, signum)
+    else:
+      proc.send_signal(signum)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == status, err
+    assert err == (f"error: interrupted by {signal.Signals(signum).name}; {out} is incomplete "
+                   "(route.json: \"complete\": false) and is refused when opened; render it "
+                   "again with --overwrite\n")
+    with pytest.raises(RouteError, match="route is incomplete"):
+      route_lib.Route.open(out)
+    assert _group_members(proc.pid) == []  # no engine left running
+  finally:
+    if _group_members(proc.pid):
+      os.killpg(proc.pid, signal.SIGKILL)

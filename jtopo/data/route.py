@@ -398,6 +398,8 @@ class RouteWriter:
                intrinsics: dict | None = None, overwrite: bool = False,
                meta: dict | None = None):
     self.root = pathlib.Path(root).absolute()
+    if self.root.exists() and not self.root.is_dir():
+      raise RouteError(self.root, "is a file, not a route folder")
     if self.root.exists() and any(self.root.iterdir()):
       if not overwrite:
         raise RouteError(self.root, "exists and is not empty (pass overwrite=True to replace it)")

@@ -42,6 +42,7 @@ import math
 import os
 import pathlib
 import shutil
+import signal
 import struct
 import tempfile
 import threading
@@ -847,6 +848,7 @@ class Capture:
 
 
 _ENGINE_LOCK = threading.Lock()
+_STOP_SIGNALS = {signal.SIGINT, signal.SIGTERM}
 
 
 class DoomCamera:
@@ -903,8 +905,16 @@ class DoomCamera:
     # floor instead of landing on its head.
     g.add_game_args("+sv_cheats 1 +compat_nopassover 1" + ("" if monsters else " -nomonsters"))
     g.set_seed(int(seed) % (2 ** 31))
+    # The engine process inherits the signal mask of the thread that starts it: with SIGINT
+    # and SIGTERM blocked there, a Ctrl-C (sent to the whole process group) or a SIGTERM
+    # reaches only Python, which stops rendering and closes the engine, instead of killing
+    # the engine under a running render. A signal arriving meanwhile waits for the unblock.
     with _ENGINE_LOCK:  # two engines starting at once in one process deadlock
-      g.init()
+      mask = signal.pthread_sigmask(signal.SIG_BLOCK, _STOP_SIGNALS)
+      try:
+        g.init()
+      finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, mask)
     if monsters:
       g.send_game_command("god")  # monsters shoot at the camera; it must not die or flinch
     self.game = g
@@ -1107,6 +1117,10 @@ def _render_run(t: route_lib.TraversalWriter, *, wad: str, map_name: str,
       kills = cam.kills
     for f in pending:
       f.result()
+  except Exception:
+    if stop.is_set():  # interrupted or the other run failed: the caller reports why
+      return stats
+    raise
   finally:
     pool.shutdown(wait=True)
   if len(t) == 0:
@@ -1144,18 +1158,30 @@ def make_route(out_dir, *, wad: str = "freedoom2", map_name: str = "MAP01",
     map_run, query_run: how each run moves (`MAP_RUN`, `QUERY_RUN`).
     open_doors: render the map with its manual doors open for good (`open_doors_wad`), so
       the route can pass between rooms; False renders the map as shipped.
-    overwrite: replace an existing route folder.
+    overwrite: replace an existing route folder. The new route is rendered beside it and
+      swapped in when complete, so an interrupted or failed rendering keeps the old one.
     progress: show a tqdm progress bar.
 
   Returns:
     The opened `Route`.
+
+  Raises:
+    ConfigError, RouteError: before any rendering, for a bad setting or an `out_dir` that
+      cannot be written (a file, a folder that is not a route, an existing route without
+      `overwrite`).
+    KeyboardInterrupt: when interrupted. A fresh folder is left marked incomplete
+      (`Route.open` refuses it); with `overwrite`, the old route is left unchanged.
   """
   if frames is not None and length_m is not None:
     raise ConfigError(None, "give frames or length_m, not both", key="frames")
   if frames is not None and int(frames) < 2:
     raise ConfigError(None, f"frames={frames}: a route needs at least 2 frames", key="frames")
-  if length_m is not None and not (float(length_m) > 0):
-    raise ConfigError(None, f"length_m={length_m} must be positive", key="length_m")
+  if length_m is not None and not (math.isfinite(float(length_m)) and float(length_m) > 0):
+    raise ConfigError(None, f"length_m={length_m} must be positive and finite", key="length_m")
+  if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+    raise ConfigError(None, f"seed={seed!r}: must be a non-negative integer", key="seed")
+  out_dir = pathlib.Path(out_dir).absolute()
+  replacing = _check_out_dir(out_dir, overwrite)
   size = _parse_size(size)
   mc, qc = _resolve_conditions(map_conditions), _resolve_conditions(query_conditions)
   for spec in (map_run, query_run):
@@ -1197,9 +1223,14 @@ def make_route(out_dir, *, wad: str = "freedoom2", map_name: str = "MAP01",
 
     bar = tqdm(total=len(map_poses) + len(query_poses), unit="frame",
                desc=f"{wad}/{map_name}")
+  # An existing route is replaced only once the new one is complete: rendered into a hidden
+  # sibling folder (same file system, so the swap is two renames).
+  staging = (pathlib.Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.new-", dir=out_dir.parent))
+             if replacing else None)
+  target = staging if replacing else out_dir
   try:
     writer = route_lib.RouteWriter(
-        out_dir, name=f"vizdoom-{wad}-{map_name}-s{seed}", source=f"vizdoom:{wad}/{map_name}",
+        target, name=f"vizdoom-{wad}-{map_name}-s{seed}", source=f"vizdoom:{wad}/{map_name}",
         metres_per_unit=METRES_PER_UNIT, intrinsics=doom_intrinsics(*size),
         overwrite=overwrite, meta={**meta, "camera_se2": "flu"})
     runs = (("map_run", map_poses, map_run, mc), ("query_run", query_poses, query_run, qc))
@@ -1219,10 +1250,48 @@ def make_route(out_dir, *, wad: str = "freedoom2", map_name: str = "MAP01",
         stop.set()
         raise
     writer.finish()
+    if replacing:
+      _swap_in(staging, out_dir)
   finally:
     if bar is not None:
       bar.close()
+    if staging is not None:
+      shutil.rmtree(staging, ignore_errors=True)
   return route_lib.Route.open(out_dir)
+
+
+def _check_out_dir(out_dir: pathlib.Path, overwrite: bool) -> bool:
+  """Checks that a route folder can be written at `out_dir`; True if it replaces a route."""
+  if out_dir.exists() and not out_dir.is_dir():
+    raise RouteError(out_dir, "is a file, not a route folder")
+  parent = next(p for p in out_dir.parents if p.exists())
+  if not parent.is_dir():
+    raise RouteError(out_dir, f"cannot create the route folder: {parent} is a file")
+  if not os.access(parent if not out_dir.exists() else out_dir, os.W_OK | os.X_OK):
+    raise RouteError(out_dir, "cannot create the route folder: permission denied")
+  if not out_dir.exists() or not any(out_dir.iterdir()):
+    return False
+  if not overwrite:
+    raise RouteError(out_dir, "exists and is not empty (pass overwrite=True to replace it)")
+  if not (out_dir / route_lib.ROUTE_JSON).exists():
+    raise RouteError(out_dir, "refusing to overwrite a folder that is not a route folder")
+  if not os.access(out_dir.parent, os.W_OK | os.X_OK):
+    raise RouteError(out_dir, f"cannot replace the route: {out_dir.parent} is not writable")
+  return True
+
+
+def _swap_in(new: pathlib.Path, out_dir: pathlib.Path):
+  """Replaces the route folder `out_dir` by the complete route folder `new` (a sibling)."""
+  old = pathlib.Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.old-", dir=out_dir.parent))
+  try:
+    os.rename(out_dir, old / "route")
+    try:
+      os.rename(new, out_dir)
+    except BaseException:
+      os.rename(old / "route", out_dir)
+      raise
+  finally:
+    shutil.rmtree(old, ignore_errors=True)
 
 
 def routes_cache_dir() -> pathlib.Path:
