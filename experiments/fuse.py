@@ -128,7 +128,7 @@ def check_output(out, inputs: dict) -> None:
   if not os.path.exists(folder):
     raise FusionInputError(out, f"the folder {folder} does not exist", key="--out")
   if not os.path.isdir(folder):
-    raise FusionInputError(out, f"{folder} is not a folder", key="--out")
+    raise FusionInputError(out, f"{folder} is a file, not a folder", key="--out")
   if not os.access(folder, os.W_OK | os.X_OK):
     raise FusionInputError(out, f"cannot write into the folder {folder}", key="--out")
 

@@ -197,7 +197,8 @@ def test_bad_out_path_is_refused_before_fusing(tmp_path, capsys, no_fusion, case
       "missing_folder": (tmp_path / "nope" / "fused.csv",
                          f"the folder {tmp_path / 'nope'} does not exist"),
       "existing_folder": (tmp_path / "folder", "is a directory; give the path of the CSV file"),
-      "under_a_file": (tmp_path / "vo.csv" / "fused.csv", f"{tmp_path / 'vo.csv'} is not a folder"),
+      "under_a_file": (tmp_path / "vo.csv" / "fused.csv",
+                       f"{tmp_path / 'vo.csv'} is a file, not a folder"),
   }[case]
   assert fuse.main(["--odometry", str(tmp_path / "vo.csv"), "--nodes", str(tmp_path / "nodes.csv"),
                     "--detections", str(tmp_path / "det.csv"), "--out", str(out), *FLAGS]) == 2

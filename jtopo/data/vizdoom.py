@@ -1179,7 +1179,7 @@ def make_route(out_dir, *, wad: str = "freedoom2", map_name: str = "MAP01",
   if length_m is not None and not (math.isfinite(float(length_m)) and float(length_m) > 0):
     raise ConfigError(None, f"length_m={length_m} must be positive and finite", key="length_m")
   if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
-    raise ConfigError(None, f"seed={seed!r}: must be a non-negative integer", key="seed")
+    raise ConfigError(None, f"seed={seed}: must be a non-negative integer", key="seed")
   out_dir = pathlib.Path(out_dir).absolute()
   replacing = _check_out_dir(out_dir, overwrite)
   size = _parse_size(size)
