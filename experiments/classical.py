@@ -1,6 +1,7 @@
 r"""The classical (no learning) baselines on a route's query run, as rows of the paper's tables:
 
   python -m experiments.classical [--route DIR] [--run query_run] [--json OUT] [--no-vo]
+  python -m experiments.classical --route DIR --fuse-inputs OUT_DIR [--seed S] [--json OUT]
 
 Place recognition against the mapping run (HOG nearest neighbour, SeqSLAM): a query frame is
 placed at the pose of its matched mapping frame; accuracy within 1 m (Tables 3-4). Odometry:
@@ -8,6 +9,18 @@ monocular ORB + essential matrix with the step lengths of the ground truth (opti
 comes from the truth) and, on routes with depth, RGB-D ORB + PnP (metric); KITTI errors at
 lengths scaled to the route (Tables 1-2). Without `--route` the default ViZDoom route of the
 `quick` configs is used.
+
+`--fuse-inputs OUT_DIR` writes the same methods' outputs for the query run as the files
+`python -m experiments.fuse` reads (see `write_fusion_inputs`):
+  nodes.csv            the route's topological map, node ids 0..K-1
+  gt.csv               the query run's true poses (route CSV)
+  vo_orb_rgbd.csv      ORB RGB-D + PnP odometry (routes with depth), absolute from the true start
+  vo_orb_mono.csv      ORB mono odometry with the TRUE step lengths (optimistic)
+  vo_truth_scale1.5.csv  the true increments with translation x1.5 and N(0, 0.01 rad) yaw noise
+                       a frame (seeded by --seed): a VO whose steps are 50 % too long
+  places_hog.csv       HOG distances to the nodes' key-frames as probabilities, top 5 a frame
+  places_seqslam.csv   SeqSLAM scores of the nodes' places as probabilities, top 5 a frame
+  inputs.json          what was written, the route, its conditions and the inputs' quality
 """
 
 from __future__ import annotations
@@ -71,6 +84,179 @@ def run(route, run_name: str = "query_run", vo: bool = True, say=print) -> dict:
           "conditions": route.meta.get("query_conditions"), "rows": rows}
 
 
+# --- fusion inputs --------------------------------------------------------------------------
+
+TOP_K = 5
+TRUTH_SCALE = 1.5
+TRUTH_YAW_NOISE_RAD = 0.01
+INPUTS_JSON = "inputs.json"
+
+
+def scaled_truth_increments(gt, scale: float = TRUTH_SCALE,
+                            yaw_noise_rad: float = TRUTH_YAW_NOISE_RAD,
+                            seed: int = 0) -> np.ndarray:
+  """A synthetic failing VO: the true increments `[N-1, 3]` with the translation times `scale`
+  and N(0, `yaw_noise_rad`) added to every step's yaw (seeded), as a learned VO whose steps
+  are too long behaves."""
+  inc = np.array(geometry.increments(np.asarray(gt, np.float64)), np.float64)
+  inc[:, :2] *= scale
+  inc[:, 2] += np.random.default_rng(seed).normal(0.0, yaw_noise_rad, len(inc))
+  return inc
+
+
+def _absolute(gt: np.ndarray, inc: np.ndarray) -> np.ndarray:
+  """Increments chained from the true first pose `[N, 3]`."""
+  return np.array(geometry.compose(gt[0], geometry.accumulate(inc)), np.float64)
+
+
+def _write_text(path, text: str):
+  """Writes via a temporary file and a rename: a crash never leaves a half-written file."""
+  tmp = f"{path}.tmp-{os.getpid()}"
+  with open(tmp, "w", encoding="utf-8") as f:
+    f.write(text)
+  os.replace(tmp, path)
+
+
+def write_nodes_csv(path, node_poses):
+  """`node,x_m,y_m,yaw_rad` with ids 0..K-1 (the format of `topometric.read_nodes_csv`)."""
+  lines = ["node,x_m,y_m,yaw_rad"]
+  lines += [f"{k},{x:.6f},{y:.6f},{yaw:.9f}" for k, (x, y, yaw) in enumerate(node_poses)]
+  _write_text(path, "\n".join(lines) + "\n")
+
+
+def write_detections_csv(path, frames, nodes, probabilities):
+  """`frame,node,probability`, `nodes`/`probabilities` `[N, k]` for the N `frames`."""
+  lines = ["frame,node,probability"]
+  for f, ns, ps in zip(frames, nodes, probabilities):
+    lines += [f"{int(f)},{int(n)},{float(p):.6g}" for n, p in zip(ns, ps)]
+  _write_text(path, "\n".join(lines) + "\n")
+
+
+def _place_distances(name, map_frames, query_frames, topomap):
+  """`[Nq, K]` distances (lower is better) of every query frame to every node.
+
+  HOG: the Euclidean HOG distance to the node's key-frame. SeqSLAM runs against the whole
+  mapping run, whose dense frames are the sequence it is designed for (its slopes are in map
+  frames per query frame); a node's score is the best sequence score among the mapping frames
+  of its place (the frames labelled with the node).
+  """
+  from jtopo.models import classical
+
+  if name == "hog":
+    return classical.hog_distances([map_frames[i] for i in topomap.node_frames], query_frames)
+  scores = classical.seqslam_scores(map_frames, query_frames)
+  place = np.asarray(topomap.labels["map_run"])[None, :] == np.arange(topomap.num_nodes)[:, None]
+  place[np.arange(topomap.num_nodes), topomap.node_frames] = True  # the key-frame, always
+  return np.stack([scores[:, cols].min(1) for cols in place], 1)
+
+
+def write_fusion_inputs(route, out_dir, run_name: str = "query_run", vo: bool = True,
+                        seed: int = 0, say=print) -> dict:
+  """Writes the classical methods' outputs on `run_name` as `experiments.fuse` inputs.
+
+  Files in `out_dir` (created; files of the same names are replaced, each atomically):
+  `nodes.csv`, `gt.csv`, `vo_orb_rgbd.csv` (with depth), `vo_orb_mono.csv`,
+  `vo_truth_scale1.5.csv`, `places_hog.csv`, `places_seqslam.csv` and `inputs.json`
+  (module docstring). Odometry files are absolute route CSVs starting at the true first
+  pose, on the run's frames and timestamps. Place files hold the `TOP_K` most probable nodes
+  of every frame, probabilities by `jtopo.models.classical.place_probabilities`.
+
+  Returns:
+    The `inputs.json` summary: files, route, conditions, the place accuracy within 1 m of each
+    recogniser's best node and the KITTI errors of each odometry; `rows` as `run` gives them.
+  """
+  from jtopo import poses
+  from jtopo.data import keyframes
+  from jtopo.models import classical
+  from jtopo.train import evaluation
+
+  out = os.fspath(out_dir)
+  if os.path.exists(out) and not os.path.isdir(out):
+    raise JtopoError(f"{out}: exists and is not a folder (--fuse-inputs needs a folder)")
+  try:
+    os.makedirs(out, exist_ok=True)
+  except OSError as e:
+    raise JtopoError(f"{out}: cannot create the folder ({e.strerror})") from None
+  query = route[run_name]
+  gt = np.asarray(query.poses, np.float64)
+  if len(gt) < 2:
+    raise JtopoError(f"{query.root}: run {run_name!r} has {len(gt)} frame(s); fusion needs 2")
+  try:
+    topomap = keyframes.load_or_select(route)
+  except OSError as e:
+    raise JtopoError(f"{route.root}: cannot write the topological map ({e.strerror})") from None
+  frames, stamps = query.frames, query.trajectory.timestamps_s
+  files, places, odometry, rows = [], {}, {}, []
+
+  def put(name, write, *args):
+    write(os.path.join(out, name), *args)
+    files.append(name)
+
+  put("nodes.csv", write_nodes_csv, topomap.node_poses)
+  put("gt.csv", poses.write_route_csv, poses.RouteTrajectory(frames, stamps, gt))
+  say(f"{len(topomap.node_poses)} nodes, {len(gt)} {run_name} frames -> {out}")
+
+  map_frames = list(route.map_run.iter_rgb())
+  query_frames = list(query.iter_rgb())
+  for key, method in (("hog", "HOG"), ("seqslam", "SeqSLAM")):
+    t0 = time.time()
+    nodes, probs = classical.place_probabilities(
+        _place_distances(key, map_frames, query_frames, topomap), TOP_K)
+    put(f"places_{key}.csv", write_detections_csv, frames, nodes, probs)
+    acc = metrics.place_accuracy(topomap.node_poses[nodes[:, 0], :2], gt[:, :2])
+    places[key] = {"method": method, "file": f"places_{key}.csv",
+                   "accuracy_1m_percent": 100 * acc,
+                   "top1_probability_median": float(np.median(probs[:, 0])),
+                   "top5_probability_sum_median": float(np.median(probs.sum(1)))}
+    rows.append({"method": f"{method} (best node)", "task": "place",
+                 "accuracy_1m_percent": 100 * acc, "time_s": time.time() - t0})
+    say(f"{method}: best node within 1 m on {100 * acc:.1f} % of frames "
+        f"({time.time() - t0:.0f} s)")
+
+  if vo:
+    lengths = evaluation.segment_lengths(float(metrics.trajectory_distances(gt)[-1]))
+    K = _intrinsics(route)
+    runs = []
+    if query.has_depth:
+      runs.append(("orb_rgbd", "ORB RGB-D + PnP", lambda: classical.orb_rgbd_vo(
+          query_frames, [query.load_depth_m(i) for i in range(len(query))], K,
+          axes=route.camera_se2)))
+    runs.append(("orb_mono", "ORB mono (GT scale, optimistic)", lambda: classical.orb_mono_vo(
+        query_frames, K, classical.step_lengths(gt), axes=route.camera_se2)))
+    runs.append((f"truth_scale{TRUTH_SCALE:g}",
+                 f"truth x{TRUTH_SCALE:g}, yaw noise {TRUTH_YAW_NOISE_RAD:g} rad (synthetic)",
+                 lambda: scaled_truth_increments(gt, seed=seed)))
+    for key, method, fn in runs:
+      t0 = time.time()
+      est = _absolute(gt, np.asarray(fn(), np.float64))
+      put(f"vo_{key}.csv", poses.write_route_csv, poses.RouteTrajectory(frames, stamps, est))
+      r = metrics.kitti_errors(gt, est, lengths=lengths)
+      row = {"method": method, "task": "vo", "t_err_percent": r.t_err_percent,
+             "r_err_deg_per_m": r.r_err_deg_per_m, "ate_m": metrics.ate(gt, est),
+             "lengths_m": list(lengths)}
+      odometry[key] = {"file": f"vo_{key}.csv", **row}
+      rows.append({**row, "time_s": time.time() - t0})
+      say(f"{method}: t_err_percent {r.t_err_percent:.2f}, r_err_deg_per_m "
+          f"{r.r_err_deg_per_m:.4f}, ATE {row['ate_m']:.2f} m ({time.time() - t0:.0f} s)")
+
+  summary = {
+      "route": os.fspath(route.root), "route_name": route.name, "run": run_name,
+      "conditions": route.meta.get("runs", {}).get(run_name, {}).get("conditions"),
+      "map_conditions": route.meta.get("runs", {}).get("map_run", {}).get("conditions"),
+      "renderer": route.meta.get("renderer"),
+      "frames": len(gt), "nodes": int(topomap.num_nodes),
+      "path_length_m": float(metrics.trajectory_distances(gt)[-1]),
+      "files": [*files, INPUTS_JSON],
+      "places": places, "odometry": odometry, "top_k": TOP_K, "seed": int(seed),
+      "probabilities": "softmax over all nodes of -(d - d_min) / tau, tau = (median d - d_min)"
+                       " / ln K per frame (jtopo.models.classical.place_probabilities)",
+      "place_accuracy": "best node within 1 m of the true position",
+      "rows": rows,
+  }
+  _write_text(os.path.join(out, INPUTS_JSON), json.dumps(summary, indent=2) + "\n")
+  return summary
+
+
 def main(argv=None) -> int:
   p = argparse.ArgumentParser(prog="python -m experiments.classical", description=__doc__,
                               formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -78,6 +264,12 @@ def main(argv=None) -> int:
   p.add_argument("--run", default="query_run")
   p.add_argument("--no-vo", action="store_true", help="place recognition only")
   p.add_argument("--json", default="", help="write the rows to this JSON file")
+  p.add_argument("--fuse-inputs", default="", metavar="DIR",
+                 help="write the query run's odometry and place probabilities as "
+                      "experiments.fuse inputs into DIR (see above); vo_orb_mono.csv takes "
+                      "its step lengths from the ground truth, so it is optimistic")
+  p.add_argument("--seed", type=int, default=0,
+                 help="seed of the yaw noise of vo_truth_scale1.5.csv (--fuse-inputs)")
   args = p.parse_args(argv)
   try:
     from jtopo.data import route as route_lib
@@ -87,7 +279,11 @@ def main(argv=None) -> int:
       from experiments.configs import vonet
       from jtopo.data import vizdoom
       route = vizdoom.default_route(**dict(vonet.get_config("quick").route_kwargs))
-    out = run(route, args.run, vo=not args.no_vo)
+    if args.fuse_inputs:
+      out = write_fusion_inputs(route, args.fuse_inputs, args.run, vo=not args.no_vo,
+                                seed=args.seed)
+    else:
+      out = run(route, args.run, vo=not args.no_vo)
   except JtopoError as e:
     print(f"error: {e}", file=sys.stderr)
     return 2

@@ -289,6 +289,14 @@ def _pairwise_sq_dist(a: np.ndarray, b: np.ndarray) -> np.ndarray:
   return np.maximum(d, 0.0)
 
 
+def hog_distances(map_frames: Sequence[np.ndarray], query_frames: Sequence[np.ndarray],
+                  **hog_kwargs) -> np.ndarray:
+  """Euclidean HOG distances `[Nq, Nm]` of every query frame to every map frame (float64)."""
+  m = np.stack([hog_descriptor(f, **hog_kwargs) for f in map_frames]).astype(np.float64)
+  q = np.stack([hog_descriptor(f, **hog_kwargs) for f in query_frames]).astype(np.float64)
+  return np.sqrt(_pairwise_sq_dist(q, m))
+
+
 def hog_nearest_neighbour(map_frames: Sequence[np.ndarray], query_frames: Sequence[np.ndarray],
                           **hog_kwargs) -> np.ndarray:
   """Index of the nearest map frame (Euclidean HOG distance) for each query frame, `[Nq]`."""
@@ -309,10 +317,10 @@ def seqslam_thumbnail(img: np.ndarray, *, size: tuple[int, int] = (64, 32),
   return p.reshape(-1)
 
 
-def seqslam(map_frames: Sequence[np.ndarray], query_frames: Sequence[np.ndarray], *,
-            seq_len: int = 10, velocities: Sequence[float] | None = None,
-            enhance_window: int = 10, **thumb_kwargs) -> np.ndarray:
-  """SeqSLAM-style sequence matching: the predicted map index of every query frame, `[Nq]`.
+def seqslam_scores(map_frames: Sequence[np.ndarray], query_frames: Sequence[np.ndarray], *,
+                   seq_len: int = 10, velocities: Sequence[float] | None = None,
+                   enhance_window: int = 10, **thumb_kwargs) -> np.ndarray:
+  """SeqSLAM's sequence scores `[Nq, Nm]` (float64, lower is better).
 
   1. Difference matrix `D[q, m]`: mean absolute difference of patch-normalised thumbnails.
   2. Local contrast enhancement: each entry standardised against the map entries within
@@ -321,7 +329,7 @@ def seqslam(map_frames: Sequence[np.ndarray], query_frames: Sequence[np.ndarray]
   3. For query frame `i`, every straight line through the enhanced matrix ending at `(i, m)`
      with slope `v` map frames per query frame (`velocities`, default 0.5..2 in 16 steps, the
      speed ratio of the two runs) is scored by its mean over the last `seq_len` query frames
-     (fewer at the start of the run); the end `m` of the best line is the prediction.
+     (fewer at the start of the run); `scores[i, m]` is the best line's score over the slopes.
   """
   m = np.stack([seqslam_thumbnail(f, **thumb_kwargs) for f in map_frames])
   q = np.stack([seqslam_thumbnail(f, **thumb_kwargs) for f in query_frames])
@@ -336,20 +344,73 @@ def seqslam(map_frames: Sequence[np.ndarray], query_frames: Sequence[np.ndarray]
     local = D[:, lo:hi]
     E[:, j] = (D[:, j] - local.mean(1)) / (local.std(1) + 1e-6)
   vel = np.linspace(0.5, 2.0, 16) if velocities is None else np.asarray(velocities, float)
-  pred = np.zeros(nq, np.int64)
+  scores = np.empty((nq, nm), np.float64)
   ends = np.arange(nm)
   for i in range(nq):
     n = min(seq_len, i + 1)
     k = np.arange(n)  # steps back from query i
-    best, best_j = np.inf, 0
+    best = np.full(nm, np.inf)
     for v in vel:
       cols = np.round(ends[:, None] - v * k[None, :]).astype(np.int64)  # [Nm, n]
       valid = cols >= 0
       score = np.where(valid, E[i - k[None, :], np.clip(cols, 0, nm - 1)], 0.0).sum(1)
-      score = score / np.maximum(valid.sum(1), 1)
       # Lines leaving the map at its start are scored by their covered part only.
-      j = int(np.argmin(score))
-      if score[j] < best:
-        best, best_j = score[j], j
-    pred[i] = best_j
-  return pred
+      best = np.minimum(best, score / np.maximum(valid.sum(1), 1))
+    scores[i] = best
+  return scores
+
+
+def seqslam(map_frames: Sequence[np.ndarray], query_frames: Sequence[np.ndarray], *,
+            seq_len: int = 10, velocities: Sequence[float] | None = None,
+            enhance_window: int = 10, **thumb_kwargs) -> np.ndarray:
+  """SeqSLAM-style sequence matching: the predicted map index of every query frame, `[Nq]`:
+  the end of the best-scoring line of `seqslam_scores` (see there for the method)."""
+  return np.argmin(seqslam_scores(map_frames, query_frames, seq_len=seq_len,
+                                  velocities=velocities, enhance_window=enhance_window,
+                                  **thumb_kwargs), axis=1)
+
+
+# --- place probabilities ----------------------------------------------------------------------
+
+
+def place_probabilities(distances, top_k: int = 5) -> tuple[np.ndarray, np.ndarray]:
+  """Turns per-frame distances to the K nodes into the `top_k` most probable nodes a frame.
+
+  A softmax over all K nodes, `p_k = exp(-(d_k - d_min) / tau) / sum_j exp(-(d_j - d_min) /
+  tau)`, with a per-frame temperature taken from the frame's own distances:
+  `tau = (median_k d_k - d_min) / ln K`. A node at the median distance then weighs 1/K of the
+  best node, so the half of the map that looks no better than the median carries together at
+  most the best node's weight: a frame whose best node stands out from the bulk of the map is
+  confident, a frame where every node looks alike is not. The rule is scale-free (HOG
+  distances and SeqSLAM scores alike) and uses nothing but the distances. A frame whose
+  distances are all equal gets 1/K for every node. The `top_k` probabilities of a frame sum
+  to at most 1 (the rest of the mass is on the other nodes).
+
+  Args:
+    distances: `[N, K]` finite, lower is more similar.
+    top_k: nodes kept a frame (at most K).
+
+  Returns:
+    `(nodes [N, top_k] int64, probabilities [N, top_k] float64)`, each row by decreasing
+    probability.
+
+  >>> nodes, p = place_probabilities(np.array([[0.0, 4.0, 4.0, 4.0, 9.0]]), top_k=2)
+  >>> nodes.tolist(), bool(p[0, 0] > 0.5 > p[0, 1])
+  ([[0, 1]], True)
+  """
+  d = np.asarray(distances, np.float64)
+  if d.ndim != 2 or d.shape[1] < 1:
+    raise ValueError(f"distances must be [N, K] with K >= 1, got {d.shape}")
+  if not np.all(np.isfinite(d)):
+    raise ValueError("distances must be finite")
+  n, k = d.shape
+  top_k = min(int(top_k), k)
+  rel = d - d.min(1, keepdims=True)
+  spread = np.median(rel, axis=1, keepdims=True)
+  # ln K is 0 for a single node: its probability is 1 whatever the temperature.
+  tau = spread / max(np.log(k), 1.0)
+  logits = np.where(spread > 0, -rel / np.where(spread > 0, tau, 1.0), 0.0)
+  w = np.exp(logits - logits.max(1, keepdims=True))
+  p = w / w.sum(1, keepdims=True)
+  order = np.argsort(-p, axis=1, kind="stable")[:, :top_k]
+  return order.astype(np.int64), np.take_along_axis(p, order, axis=1)
