@@ -164,3 +164,64 @@ def test_rgbd_orb_pnp_vo_is_metric_on_a_rendered_room():
   # A route whose SE(2) frame has y to the left ("flu", e.g. ViZDoom) gets the mirror image.
   flu = C.orb_rgbd_vo(frames, depths, intrinsics, axes="flu")
   np.testing.assert_allclose(flu, est * [1.0, -1.0, -1.0], atol=1e-12)
+
+
+def _textured_frames(n, seed):
+  rng = np.random.default_rng(seed)
+  return [cv2.GaussianBlur(rng.integers(0, 255, (48, 64), dtype=np.uint8), (5, 5), 1.5)
+          for _ in range(n)]
+
+
+def test_hog_distances_agree_with_the_nearest_neighbour():
+  map_frames = _textured_frames(6, 0)
+  query = _query_run(map_frames[::-1], 1)
+  d = C.hog_distances(map_frames, query)
+  assert d.shape == (6, 6) and d.dtype == np.float64 and np.all(d >= 0)
+  np.testing.assert_array_equal(np.argmin(d, 1), C.hog_nearest_neighbour(map_frames, query))
+  np.testing.assert_array_equal(np.argmin(d, 1), np.arange(6)[::-1])
+  self_d = C.hog_distances(map_frames, map_frames)
+  np.testing.assert_allclose(np.diag(self_d), 0.0, atol=1e-3)
+  np.testing.assert_allclose(self_d, self_d.T, atol=1e-4)
+
+
+def test_seqslam_scores_are_lowest_on_the_matching_sequence():
+  map_frames = _textured_frames(20, 2)
+  query = _query_run(map_frames[5:15], 3)  # query frame i is map frame i + 5
+  s = C.seqslam_scores(map_frames, query, seq_len=4, velocities=[1.0])
+  assert s.shape == (10, 20)
+  np.testing.assert_array_equal(np.argmin(s, 1), np.arange(10) + 5)
+  np.testing.assert_array_equal(C.seqslam(map_frames, query, seq_len=4, velocities=[1.0]),
+                                np.arange(10) + 5)
+
+
+def test_place_probabilities_known_answer():
+  # One node at distance 0, the K - 1 others at the median distance: each of them weighs 1/K
+  # of the best, so p_best = 1 / (1 + (K - 1) / K).
+  K = 10
+  nodes, p = C.place_probabilities(np.array([[3.0] * 4 + [1.0] + [3.0] * 5]), top_k=5)
+  assert nodes[0, 0] == 4
+  np.testing.assert_allclose(p[0, 0], 1.0 / (1.0 + (K - 1) / K))
+  np.testing.assert_allclose(p[0, 1:], p[0, 0] / K)
+  np.testing.assert_allclose(p.sum(), 1.0 / (1.0 + (K - 1) / K) * (1 + 4 / K))
+
+
+def test_place_probabilities_rules():
+  rng = np.random.default_rng(0)
+  d = rng.uniform(0, 5, (50, 30))
+  nodes, p = C.place_probabilities(d)
+  assert nodes.shape == p.shape == (50, 5)
+  assert np.all((p >= 0) & (p <= 1)) and np.all(p.sum(1) <= 1.0)
+  assert np.all(np.diff(p, axis=1) <= 0)
+  np.testing.assert_array_equal(nodes, np.argsort(d, 1, kind="stable")[:, :5])
+  # Scale-free: the rule sees only the frame's own distances.
+  n2, p2 = C.place_probabilities(7.0 * d + 3.0)
+  np.testing.assert_array_equal(n2, nodes)
+  np.testing.assert_allclose(p2, p)
+  # Every node alike: uniform; one node: certain; fewer nodes than top_k: all of them.
+  np.testing.assert_allclose(C.place_probabilities(np.ones((2, 8)))[1], 1 / 8)
+  np.testing.assert_allclose(C.place_probabilities(np.array([[4.0]]))[1], [[1.0]])
+  n3, p3 = C.place_probabilities(np.array([[2.0, 1.0, 3.0]]))
+  assert n3.tolist() == [[1, 0, 2]]
+  np.testing.assert_allclose(p3.sum(), 1.0)
+  with pytest.raises(ValueError, match="finite"):
+    C.place_probabilities(np.array([[1.0, np.nan]]))

@@ -3,6 +3,7 @@
 import json
 import math
 
+import numpy as np
 import pytest
 
 from experiments import classical
@@ -36,3 +37,98 @@ def test_cli_writes_json_for_the_query_run(route, tmp_path):
 def test_missing_route_is_one_line_error(tmp_path, capsys):
   assert classical.main(["--route", str(tmp_path / "nope")]) == 2
   assert "route folder not found" in capsys.readouterr().err
+
+
+# --- --fuse-inputs ----------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def depth_route():
+  from jtopo.data import vizdoom
+  # The smoke route with depth (cached like the default route): a `both` query run.
+  return vizdoom.default_route(**dict(vonet.get_config("smoke").route_kwargs), depth=True,
+                               progress=False)
+
+
+@pytest.fixture(scope="module")
+def fuse_inputs(depth_route, tmp_path_factory):
+  out = tmp_path_factory.mktemp("inputs") / "inputs"
+  assert classical.main(["--route", str(depth_route.root), "--fuse-inputs", str(out),
+                         "--json", str(out.parent / "summary.json")]) == 0
+  return out
+
+
+def test_fuse_inputs_writes_every_file(fuse_inputs):
+  summary = json.loads((fuse_inputs / "inputs.json").read_text())
+  assert sorted(p.name for p in fuse_inputs.iterdir()) == sorted(summary["files"]) == sorted([
+      "nodes.csv", "gt.csv", "vo_orb_rgbd.csv", "vo_orb_mono.csv", "vo_truth_scale1.5.csv",
+      "places_hog.csv", "places_seqslam.csv", "inputs.json"])
+  # --json gets the same summary.
+  assert json.loads((fuse_inputs.parent / "summary.json").read_text()) == summary
+
+
+def test_fuse_inputs_nodes_and_gt_are_the_routes(depth_route, fuse_inputs):
+  from jtopo import poses, topometric
+  from jtopo.data import keyframes
+  tm = keyframes.TopologicalMap.load(depth_route)
+  nodes = topometric.read_nodes_csv(fuse_inputs / "nodes.csv")
+  assert nodes.ids.tolist() == list(range(tm.num_nodes))
+  np.testing.assert_allclose(nodes.poses, tm.node_poses, atol=1e-6)
+  gt = poses.read_route_csv(fuse_inputs / "gt.csv")
+  q = depth_route.query_run
+  assert gt.frames.tolist() == q.frames.tolist()
+  np.testing.assert_allclose(gt.timestamps_s, q.trajectory.timestamps_s, atol=1e-6)
+  np.testing.assert_allclose(gt.poses, q.poses, atol=1e-6)
+
+
+@pytest.mark.parametrize("name", ["places_hog.csv", "places_seqslam.csv"])
+def test_fuse_inputs_places_are_top5_probabilities_of_every_frame(depth_route, fuse_inputs,
+                                                                   name):
+  from jtopo import topometric
+  det = topometric.read_detections_csv(fuse_inputs / name)
+  frames = depth_route.query_run.frames
+  k = min(5, len(topometric.read_nodes_csv(fuse_inputs / "nodes.csv").ids))
+  assert det.frames.tolist() == np.repeat(frames, k).tolist()
+  p = det.probabilities.reshape(-1, k)
+  assert np.all((p >= 0) & (p <= 1)) and np.all(p.sum(1) <= 1 + 1e-5)
+  assert np.all(np.diff(p, axis=1) <= 0)  # by decreasing probability
+  assert all(len(set(row)) == k for row in det.nodes.reshape(-1, k).tolist())
+
+
+def test_fuse_inputs_odometry_starts_at_the_truth(depth_route, fuse_inputs):
+  from jtopo import geometry, poses
+  gt = depth_route.query_run.poses
+  for name in ("vo_orb_rgbd.csv", "vo_orb_mono.csv", "vo_truth_scale1.5.csv"):
+    vo = poses.read_route_csv(fuse_inputs / name)
+    assert vo.frames.tolist() == depth_route.query_run.frames.tolist(), name
+    np.testing.assert_allclose(vo.poses[0], gt[0], atol=1e-5, err_msg=name)
+  # The synthetic failure: translation x1.5, yaw noise of about 0.01 rad a step.
+  vo = poses.read_route_csv(fuse_inputs / "vo_truth_scale1.5.csv")
+  inc, true = (np.asarray(geometry.increments(p), np.float64) for p in (vo.poses, gt))
+  step = np.linalg.norm(true[:, :2], axis=1)
+  moving = step > 0.05
+  np.testing.assert_allclose(np.linalg.norm(inc[moving, :2], axis=1), 1.5 * step[moving],
+                             rtol=1e-3)
+  noise = np.asarray(geometry.angle_diff(inc[:, 2], true[:, 2]))
+  assert 0.003 < np.std(noise) < 0.03 and np.max(np.abs(noise)) < 0.05
+
+
+def test_fuse_inputs_summary_states_the_quality(depth_route, fuse_inputs):
+  summary = json.loads((fuse_inputs / "inputs.json").read_text())
+  assert summary["route"] == str(depth_route.root) and summary["run"] == "query_run"
+  assert summary["conditions"]["monsters"] is True  # the `both` query conditions
+  assert summary["frames"] == len(depth_route.query_run)
+  for key in ("hog", "seqslam"):
+    assert 0 <= summary["places"][key]["accuracy_1m_percent"] <= 100
+  assert sorted(summary["odometry"]) == ["orb_mono", "orb_rgbd", "truth_scale1.5"]
+  for row in summary["odometry"].values():
+    assert math.isfinite(row["ate_m"]) and row["ate_m"] >= 0
+
+
+def test_fuse_inputs_into_a_file_is_one_line_error(depth_route, tmp_path, capsys):
+  target = tmp_path / "taken"
+  target.write_text("keep me\n")
+  assert classical.main(["--route", str(depth_route.root), "--fuse-inputs", str(target)]) == 2
+  err = capsys.readouterr().err
+  assert err == f"error: {target}: exists and is not a folder (--fuse-inputs needs a folder)\n"
+  assert target.read_text() == "keep me\n"
