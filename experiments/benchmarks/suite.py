@@ -23,9 +23,12 @@ import time
 from experiments.benchmarks import common
 
 BENCHMARKS = ("train_throughput", "compile_time", "localizer_latency", "data_vs_train",
-              "fusion_speed")
+              "fusion_speed", "fusion_routes")
 # fusion_speed.py (the topometric code's) has its own flags: no --quick, a size limit instead.
 QUICK_ARGS = {"fusion_speed": ["--max-poses", "1e4", "--repeats", "1"]}
+# Arguments of the full suite. fusion_routes on its own renders three whole maps; the suite
+# fuses one stretch of one map (its accuracy on whole maps is a separate run, see its doc).
+FULL_ARGS = {"fusion_routes": ["--maps", "freedoom1:E1M6", "--frames", "400"]}
 
 
 def _get(results, model, key):
@@ -83,8 +86,8 @@ def main(argv=None) -> int:
       continue
     print(f"== {name}", flush=True)
     t0 = time.perf_counter()
-    quick = QUICK_ARGS.get(name, ["--quick"]) if args.quick else []
-    r = common.run_module(module, ["--json", str(path.resolve()), *quick])
+    extra = QUICK_ARGS.get(name, ["--quick"]) if args.quick else FULL_ARGS.get(name, [])
+    r = common.run_module(module, ["--json", str(path.resolve()), *extra])
     dt = time.perf_counter() - t0
     print(r.stdout, end="")
     ok = r.returncode == 0 and path.exists()

@@ -1,0 +1,229 @@
+"""Topometric fusion on rendered ViZDoom routes, with the classical methods' real outputs.
+
+    python -m experiments.benchmarks.fusion_routes [--maps freedoom1:E1M6 ...] \\
+        [--conditions clean both] [--workdir DIR] [--json OUT] [--frames N] [--quick]
+
+For every map and query condition it renders a route (128x96, depth, seed 0, one loop of the
+map; `--frames N` shortens the mapping run to N frames), writes its fusion inputs with
+`python -m experiments.classical --fuse-inputs` (`experiments.classical.write_fusion_inputs`),
+and fuses every odometry (ORB RGB-D, true steps x1.5 with yaw noise) with every place
+recogniser (HOG; SeqSLAM as an extra) by `experiments.fuse.fuse_files` in the default and the
+paper mode, with the default parameters (no per-route tuning). The table and the JSON give, per
+row: the odometry's KITTI errors, each mode's fused KITTI errors, the improvement (VO t % over
+fused t %), the share of frames within 1 m and 2 m of the truth, the ATE and the matches used.
+KITTI errors are at segment lengths scaled to the route (`jtopo.train.evaluation.segment_lengths`
+of its path length, as Table 5), the ATE is `jtopo.metrics.ate` without alignment.
+
+The work folder holds `routes/<wad>_<map>_<condition>` (the rendered routes),
+`fusion_workloads/<...>` (the inputs, complete when `READY` is there) and `fused/<...>` (the
+fused trajectories); both of the first two are reused when present, so `--workdir /work` fuses
+the workloads rendered there. Bad input (an unknown map, a malformed `--maps` entry, bad fusion
+inputs) is one line `error: ...` and exit status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import pathlib
+import shutil
+import sys
+import tempfile
+
+import numpy as np
+
+from experiments.benchmarks import common
+from jtopo.errors import ConfigError, JtopoError
+
+DEFAULT_MAPS = ("freedoom1:E1M6", "freedoom1:E1M9", "freedoom2:MAP29")
+CONDITIONS = ("clean", "both")
+ODOMETRY = {"orb_rgbd": "ORB RGB-D", "truth_scale1.5": "truth x1.5"}
+PLACES = {"hog": "HOG", "seqslam": "SeqSLAM"}
+MODES = ("default", "paper")
+SIZE = (128, 96)
+# --quick: one map, a short stretch of it, the clean query run, HOG only.
+QUICK = {"maps": ("freedoom1:E1M6",), "conditions": ("clean",), "frames": 120,
+         "places": ("hog",)}
+READY = "READY"
+
+
+def parse_map(text: str) -> tuple[str, str]:
+  """`"freedoom1:E1M6"` -> `("freedoom1", "E1M6")`."""
+  wad, sep, name = text.partition(":")
+  if not sep or not wad or not name:
+    raise ConfigError(None, f"{text!r} is not WAD:MAP (e.g. freedoom1:E1M6)", key="--maps")
+  return wad, name.upper()
+
+
+def workload_key(wad: str, map_name: str, condition: str, frames: int | None = None) -> str:
+  """The folder name of one route and its inputs: `<wad>_<map>_<condition>[_f<frames>]`."""
+  return f"{wad}_{map_name}_{condition}" + (f"_f{frames}" if frames else "")
+
+
+def ensure_route(path: pathlib.Path, wad: str, map_name: str, condition: str,
+                 frames: int | None = None):
+  """Opens the route at `path`, rendering it first (into a temporary folder renamed into
+  place, so a crash never leaves half a route) when it is not there."""
+  from jtopo.data import route as route_lib
+  from jtopo.data import vizdoom
+
+  if (path / route_lib.ROUTE_JSON).exists():
+    return route_lib.Route.open(path)
+  path.parent.mkdir(parents=True, exist_ok=True)
+  tmp = pathlib.Path(tempfile.mkdtemp(prefix=f".{path.name}-", dir=path.parent))
+  try:
+    vizdoom.make_route(tmp / "route", wad=wad, map_name=map_name, frames=frames, size=SIZE,
+                       depth=True, seed=0, query_conditions=condition, progress=False)
+    os.rename(tmp / "route", path)
+  finally:
+    shutil.rmtree(tmp, ignore_errors=True)
+  return route_lib.Route.open(path)
+
+
+def ensure_inputs(inputs_dir: pathlib.Path, route_dir: pathlib.Path, wad: str, map_name: str,
+                  condition: str, frames: int | None = None, say=print) -> dict:
+  """The `inputs.json` summary of a complete inputs folder, writing the inputs when `READY`
+  is missing (rendering the route when that is missing too)."""
+  from experiments import classical
+
+  if not (inputs_dir / READY).exists():
+    route = ensure_route(route_dir, wad, map_name, condition, frames)
+    classical.write_fusion_inputs(route, inputs_dir, say=say)
+    (inputs_dir / READY).touch()
+  return json.loads((inputs_dir / classical.INPUTS_JSON).read_text())
+
+
+def _within_percent(gt: np.ndarray, est: np.ndarray, radius_m: float) -> float:
+  return 100.0 * float(np.mean(np.linalg.norm(est[:, :2] - gt[:, :2], axis=1) <= radius_m))
+
+
+def trajectory_metrics(gt: np.ndarray, est: np.ndarray, lengths) -> dict:
+  """KITTI errors at `lengths`, ATE and the shares within 1 m and 2 m of one trajectory."""
+  from jtopo import metrics
+
+  r = metrics.kitti_errors(gt, est, lengths=lengths)
+  return {"t_err_percent": r.t_err_percent, "r_err_deg_per_m": r.r_err_deg_per_m,
+          "ate_m": metrics.ate(gt, est), "within_1m_percent": _within_percent(gt, est, 1.0),
+          "within_2m_percent": _within_percent(gt, est, 2.0)}
+
+
+def evaluate_workload(inputs_dir, fused_dir, odometry=tuple(ODOMETRY), places=tuple(PLACES),
+                      modes=MODES) -> list[dict]:
+  """Fuses every odometry x places of one inputs folder in every mode; one row each.
+
+  Row fields: `odometry`, `places`, `frames`, `path_length_m`, `lengths_m`, `vo_<metric>`,
+  and per mode `<mode>_<metric>`, `<mode>_improvement` (VO t % / fused t %) and
+  `<mode>_matches_used`; a metric is `t_err_percent`, `r_err_deg_per_m`, `ate_m`,
+  `within_1m_percent` or `within_2m_percent`.
+  """
+  from experiments import fuse
+  from jtopo import metrics, poses
+  from jtopo.train import evaluation
+
+  inputs_dir, fused_dir = pathlib.Path(inputs_dir), pathlib.Path(fused_dir)
+  fused_dir.mkdir(parents=True, exist_ok=True)
+  gt = poses.read_route_csv(inputs_dir / "gt.csv").poses
+  path_length_m = float(metrics.trajectory_distances(gt)[-1])
+  lengths = evaluation.segment_lengths(path_length_m)
+  rows = []
+  for odo in odometry:
+    vo_path = inputs_dir / f"vo_{odo}.csv"
+    if not vo_path.exists():
+      continue  # no ORB RGB-D on a route without depth
+    vo = trajectory_metrics(gt, poses.read_route_csv(vo_path).poses, lengths)
+    for place in places:
+      row = {"odometry": odo, "places": place, "frames": len(gt),
+             "path_length_m": path_length_m, "lengths_m": list(lengths)}
+      row.update({f"vo_{k}": v for k, v in vo.items()})
+      for mode in modes:
+        out = fused_dir / f"{odo}_{place}_{mode}.csv"
+        result = fuse.fuse_files(vo_path, inputs_dir / "nodes.csv",
+                                 inputs_dir / f"places_{place}.csv", out, mode=mode)
+        fused = trajectory_metrics(gt, poses.read_route_csv(out).poses, lengths)
+        row.update({f"{mode}_{k}": v for k, v in fused.items()})
+        row[f"{mode}_improvement"] = vo["t_err_percent"] / fused["t_err_percent"] \
+            if fused["t_err_percent"] > 0 else float("inf")
+        row[f"{mode}_matches_used"] = int(np.asarray(result.accepted).sum())
+      rows.append(row)
+  return rows
+
+
+def run(maps, conditions, workdir, frames=None, odometry=tuple(ODOMETRY),
+        places=tuple(PLACES), say=print) -> dict:
+  """Every row of the benchmark, and each workload's `inputs.json` summary."""
+  workdir = pathlib.Path(workdir)
+  rows, inputs = [], {}
+  for wad, map_name in maps:
+    for cond in conditions:
+      key = workload_key(wad, map_name, cond, frames)
+      say(f"== {key}")
+      summary = ensure_inputs(workdir / "fusion_workloads" / key, workdir / "routes" / key,
+                              wad, map_name, cond, frames, say=say)
+      inputs[key] = summary
+      for row in evaluate_workload(workdir / "fusion_workloads" / key, workdir / "fused" / key,
+                                   odometry, places):
+        place_acc = summary["places"][row["places"]]["accuracy_1m_percent"]
+        rows.append({"map": f"{wad}:{map_name}", "condition": cond,
+                     "place_accuracy_1m_percent": place_acc, **row})
+  return {"rows": rows, "inputs": inputs}
+
+
+COLUMNS = [("map", "map", "s"), ("condition", "query", "s"), ("odometry", "odometry", "s"),
+           ("places", "places", "s"), ("place_accuracy_1m_percent", "places 1m %", ".1f"),
+           ("vo_t_err_percent", "VO t %", ".2f"), ("vo_r_err_deg_per_m", "VO r deg/m", ".4f"),
+           ("vo_ate_m", "VO ATE m", ".2f")]
+for _mode in MODES:
+  COLUMNS += [(f"{_mode}_t_err_percent", f"{_mode} t %", ".2f"),
+              (f"{_mode}_r_err_deg_per_m", f"{_mode} r deg/m", ".4f"),
+              (f"{_mode}_improvement", f"{_mode} x", ".2f"),
+              (f"{_mode}_within_1m_percent", f"{_mode} 1m %", ".1f"),
+              (f"{_mode}_within_2m_percent", f"{_mode} 2m %", ".1f"),
+              (f"{_mode}_ate_m", f"{_mode} ATE m", ".2f"),
+              (f"{_mode}_matches_used", f"{_mode} used", "d")]
+
+
+def main(argv=None) -> int:
+  p = argparse.ArgumentParser(prog="python -m experiments.benchmarks.fusion_routes",
+                              description=__doc__.split("\n\n")[0])
+  p.add_argument("--maps", nargs="+", default=list(DEFAULT_MAPS), metavar="WAD:MAP",
+                 help=f"maps to render (default: {' '.join(DEFAULT_MAPS)})")
+  p.add_argument("--conditions", nargs="+", default=list(CONDITIONS),
+                 help="query-run conditions (default: clean both)")
+  p.add_argument("--odometry", nargs="+", default=list(ODOMETRY), choices=list(ODOMETRY))
+  p.add_argument("--places", nargs="+", default=list(PLACES), choices=list(PLACES))
+  p.add_argument("--frames", type=int, default=None,
+                 help="frames of the mapping run (default: one loop of the map)")
+  p.add_argument("--workdir", default=str(common.DEFAULT_DIR / "fusion_routes"),
+                 help="routes, inputs and fused trajectories (default: %(default)s)")
+  p.add_argument("--json", default=str(common.DEFAULT_DIR / "fusion_routes.json"),
+                 help="where to write the results (default: %(default)s)")
+  p.add_argument("--quick", action="store_true",
+                 help=f"{QUICK['maps'][0]}, {QUICK['frames']} frames, clean, HOG only")
+  args = p.parse_args(argv)
+  if args.quick:
+    args.maps, args.conditions = list(QUICK["maps"]), list(QUICK["conditions"])
+    args.frames, args.places = QUICK["frames"], list(QUICK["places"])
+  try:
+    maps = [parse_map(m) for m in args.maps]
+    from jtopo.data import vizdoom
+    for cond in args.conditions:
+      if cond not in vizdoom.CONDITIONS:
+        raise ConfigError(None, f"unknown condition {cond!r}; known: "
+                          f"{', '.join(vizdoom.CONDITIONS)}", key="--conditions")
+    out = run(maps, args.conditions, args.workdir, args.frames, args.odometry, args.places)
+  except JtopoError as e:
+    print(f"error: {e}", file=sys.stderr)
+    return 2
+  print()
+  common.print_table(out["rows"], COLUMNS, title="topometric fusion on rendered routes "
+                     "(default parameters; KITTI errors at lengths scaled to each route)")
+  path = common.write_json(args.json, {
+      "benchmark": "fusion_routes", "maps": args.maps, "conditions": args.conditions,
+      "frames": args.frames, "workdir": os.path.abspath(args.workdir), **out})
+  print(f"wrote {path}")
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())

@@ -1,0 +1,85 @@
+"""`experiments.benchmarks.fusion_routes` on the fusion inputs of a tiny rendered route."""
+
+import json
+import math
+import shutil
+
+import numpy as np
+import pytest
+
+from experiments import classical
+from experiments.benchmarks import fusion_routes
+from experiments.configs import vonet
+from jtopo import metrics, poses
+from jtopo.train import evaluation
+
+
+@pytest.fixture(scope="module")
+def inputs(tmp_path_factory):
+  from jtopo.data import vizdoom
+  route = vizdoom.default_route(**dict(vonet.get_config("smoke").route_kwargs), depth=True,
+                                progress=False)
+  out = tmp_path_factory.mktemp("inputs") / "inputs"
+  classical.write_fusion_inputs(route, out, say=lambda *a: None)
+  return out
+
+
+def test_rows_hold_the_metrics_of_the_files(inputs, tmp_path):
+  rows = fusion_routes.evaluate_workload(inputs, tmp_path / "fused", places=("hog",))
+  assert [(r["odometry"], r["places"]) for r in rows] == [("orb_rgbd", "hog"),
+                                                           ("truth_scale1.5", "hog")]
+  gt = poses.read_route_csv(inputs / "gt.csv").poses
+  lengths = evaluation.segment_lengths(float(metrics.trajectory_distances(gt)[-1]))
+  for row in rows:
+    assert row["frames"] == len(gt) and row["lengths_m"] == list(lengths)
+    vo = poses.read_route_csv(inputs / f"vo_{row['odometry']}.csv").poses
+    direct = metrics.kitti_errors(gt, vo, lengths=lengths)
+    assert row["vo_t_err_percent"] == pytest.approx(direct.t_err_percent)
+    assert row["vo_r_err_deg_per_m"] == pytest.approx(direct.r_err_deg_per_m)
+    assert row["vo_ate_m"] == pytest.approx(metrics.ate(gt, vo))
+    for mode in fusion_routes.MODES:
+      fused = poses.read_route_csv(tmp_path / "fused" / f"{row['odometry']}_hog_{mode}.csv")
+      assert len(fused) == len(gt)
+      err = np.linalg.norm(fused.poses[:, :2] - gt[:, :2], axis=1)
+      assert row[f"{mode}_t_err_percent"] == pytest.approx(
+          metrics.kitti_errors(gt, fused.poses, lengths=lengths).t_err_percent)
+      assert row[f"{mode}_ate_m"] == pytest.approx(metrics.ate(gt, fused.poses))
+      assert row[f"{mode}_within_1m_percent"] == pytest.approx(100 * np.mean(err <= 1.0))
+      assert row[f"{mode}_within_2m_percent"] == pytest.approx(100 * np.mean(err <= 2.0))
+      assert row[f"{mode}_improvement"] == pytest.approx(
+          row["vo_t_err_percent"] / row[f"{mode}_t_err_percent"])
+      assert 0 <= row[f"{mode}_matches_used"] <= len(gt)
+      assert math.isfinite(row[f"{mode}_r_err_deg_per_m"])
+
+
+def test_cli_reuses_the_inputs_of_its_workdir(inputs, tmp_path, capsys):
+  key = fusion_routes.workload_key("freedoom1", "E1M6", "both", 24)
+  shutil.copytree(inputs, tmp_path / "wd" / "fusion_workloads" / key)
+  (tmp_path / "wd" / "fusion_workloads" / key / "READY").touch()
+  out = tmp_path / "r.json"
+  # No route in the workdir: with READY inputs nothing is rendered.
+  assert fusion_routes.main(["--maps", "freedoom1:E1M6", "--conditions", "both", "--frames",
+                             "24", "--places", "seqslam", "--odometry", "truth_scale1.5",
+                             "--workdir", str(tmp_path / "wd"), "--json", str(out)]) == 0
+  assert not (tmp_path / "wd" / "routes").exists()
+  res = json.loads(out.read_text())
+  assert res["benchmark"] == "fusion_routes" and len(res["rows"]) == 1
+  row = res["rows"][0]
+  assert (row["map"], row["condition"], row["odometry"], row["places"]) == (
+      "freedoom1:E1M6", "both", "truth_scale1.5", "seqslam")
+  assert row["place_accuracy_1m_percent"] == res["inputs"][key]["places"]["seqslam"][
+      "accuracy_1m_percent"]
+  table = capsys.readouterr().out
+  assert "VO t %" in table and "paper x" in table and "default used" in table
+
+
+@pytest.mark.parametrize("argv,message", [
+    (["--maps", "freedoom1E1M6"], "error: [--maps]: 'freedoom1E1M6' is not WAD:MAP"),
+    (["--conditions", "night"], "error: [--conditions]: unknown condition 'night'"),
+])
+def test_bad_arguments_are_one_line_errors(argv, message, tmp_path, capsys):
+  assert fusion_routes.main([*argv, "--workdir", str(tmp_path), "--json",
+                             str(tmp_path / "r.json")]) == 2
+  err = capsys.readouterr().err
+  assert err.startswith(message) and err.count("\n") == 1
+  assert not (tmp_path / "r.json").exists()
