@@ -195,14 +195,18 @@ def test_seqslam_scores_are_lowest_on_the_matching_sequence():
 
 
 def test_place_probabilities_known_answer():
-  # One node at distance 0, the K - 1 others at the median distance: each of them weighs 1/K
-  # of the best, so p_best = 1 / (1 + (K - 1) / K).
+  # One node 2 below the K - 1 others, which lie at the median: each of them weighs 1/K^2
+  # of the best, so p_best = 1 / (1 + (K - 1) / K^2).
   K = 10
   nodes, p = C.place_probabilities(np.array([[3.0] * 4 + [1.0] + [3.0] * 5]), top_k=5)
   assert nodes[0, 0] == 4
-  np.testing.assert_allclose(p[0, 0], 1.0 / (1.0 + (K - 1) / K))
-  np.testing.assert_allclose(p[0, 1:], p[0, 0] / K)
-  np.testing.assert_allclose(p.sum(), 1.0 / (1.0 + (K - 1) / K) * (1 + 4 / K))
+  np.testing.assert_allclose(p[0, 0], 1.0 / (1.0 + (K - 1) / K**2))
+  np.testing.assert_allclose(p[0, 1:], p[0, 0] / K**2)
+  np.testing.assert_allclose(p.sum(), 1.0 / (1.0 + (K - 1) / K**2) * (1 + 4 / K**2))
+  # A node halfway between the best and the median weighs 1/K of the best.
+  _, p = C.place_probabilities(np.array([[0.0, 1.0] + [2.0] * 8]), top_k=3)
+  np.testing.assert_allclose(p[0, 1] / p[0, 0], 1 / K)
+  np.testing.assert_allclose(p[0, 2] / p[0, 0], 1 / K**2)
 
 
 def test_place_probabilities_rules():

@@ -378,13 +378,16 @@ def place_probabilities(distances, top_k: int = 5) -> tuple[np.ndarray, np.ndarr
 
   A softmax over all K nodes, `p_k = exp(-(d_k - d_min) / tau) / sum_j exp(-(d_j - d_min) /
   tau)`, with a per-frame temperature taken from the frame's own distances:
-  `tau = (median_k d_k - d_min) / ln K`. A node at the median distance then weighs 1/K of the
-  best node, so the half of the map that looks no better than the median carries together at
-  most the best node's weight: a frame whose best node stands out from the bulk of the map is
-  confident, a frame where every node looks alike is not. The rule is scale-free (HOG
-  distances and SeqSLAM scores alike) and uses nothing but the distances. A frame whose
-  distances are all equal gets 1/K for every node. The `top_k` probabilities of a frame sum
-  to at most 1 (the rest of the mass is on the other nodes).
+  `tau = (median_k d_k - d_min) / (2 ln K)`. A node at the median distance then weighs 1/K^2
+  of the best node, so the half of the map that looks no better than the median carries
+  together at most 1/(2K) of the best node's weight: the mass goes to the nodes that stand out
+  from the bulk of the map. A frame whose best node stands out alone is confident (up to
+  1 - O(1/K)), one whose best nodes look alike shares the mass among them, one where every
+  node looks alike is not confident. (With `tau = (median - d_min) / ln K` the sub-median half
+  alone would weigh at least half the best node, capping every probability at 2/3.) The rule
+  is scale-free (HOG distances and SeqSLAM scores alike) and uses nothing but the distances. A
+  frame whose distances are all equal gets 1/K for every node. The `top_k` probabilities of a
+  frame sum to at most 1 (the rest of the mass is on the other nodes).
 
   Args:
     distances: `[N, K]` finite, lower is more similar.
@@ -395,8 +398,8 @@ def place_probabilities(distances, top_k: int = 5) -> tuple[np.ndarray, np.ndarr
     probability.
 
   >>> nodes, p = place_probabilities(np.array([[0.0, 4.0, 4.0, 4.0, 9.0]]), top_k=2)
-  >>> nodes.tolist(), bool(p[0, 0] > 0.5 > p[0, 1])
-  ([[0, 1]], True)
+  >>> nodes.tolist(), p.round(3).tolist()
+  ([[0, 1]], [[0.892, 0.036]])
   """
   d = np.asarray(distances, np.float64)
   if d.ndim != 2 or d.shape[1] < 1:
@@ -407,9 +410,9 @@ def place_probabilities(distances, top_k: int = 5) -> tuple[np.ndarray, np.ndarr
   top_k = min(int(top_k), k)
   rel = d - d.min(1, keepdims=True)
   spread = np.median(rel, axis=1, keepdims=True)
-  # ln K is 0 for a single node: its probability is 1 whatever the temperature.
-  tau = spread / max(np.log(k), 1.0)
-  logits = np.where(spread > 0, -rel / np.where(spread > 0, tau, 1.0), 0.0)
+  # One node (ln K = 0) or all nodes alike (spread 0): uniform, 1/K each.
+  tau = np.where(spread > 0, spread, 1.0) / (2.0 * np.log(k)) if k > 1 else np.ones_like(spread)
+  logits = np.where(spread > 0, -rel / tau, 0.0)
   w = np.exp(logits - logits.max(1, keepdims=True))
   p = w / w.sum(1, keepdims=True)
   order = np.argsort(-p, axis=1, kind="stable")[:, :top_k]
