@@ -249,7 +249,7 @@ def write_fusion_inputs(route, out_dir, run_name: str = "query_run", vo: bool = 
       "files": [*files, INPUTS_JSON],
       "places": places, "odometry": odometry, "top_k": TOP_K, "seed": int(seed),
       "probabilities": "softmax over all nodes of -(d - d_min) / tau, tau = (median d - d_min)"
-                       " / ln K per frame (jtopo.models.classical.place_probabilities)",
+                       " / (2 ln K) per frame (jtopo.models.classical.place_probabilities)",
       "place_accuracy": "best node within 1 m of the true position",
       "rows": rows,
   }
