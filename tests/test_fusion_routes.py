@@ -10,7 +10,7 @@ import pytest
 from experiments import classical
 from experiments.benchmarks import fusion_routes
 from experiments.configs import vonet
-from jtopo import metrics, poses
+from jtopo import metrics, poses, topometric
 from jtopo.train import evaluation
 
 
@@ -32,6 +32,9 @@ def test_rows_hold_the_metrics_of_the_files(inputs, tmp_path):
   lengths = evaluation.segment_lengths(float(metrics.trajectory_distances(gt)[-1]))
   for row in rows:
     assert row["frames"] == len(gt) and row["lengths_m"] == list(lengths)
+    nodes = topometric.read_nodes_csv(inputs / "nodes.csv").poses
+    nearest = np.linalg.norm(gt[:, None, :2] - nodes[None, :, :2], axis=2).min(1)
+    assert row["nodes_within_1m_percent"] == pytest.approx(100 * np.mean(nearest <= 1.0))
     vo = poses.read_route_csv(inputs / f"vo_{row['odometry']}.csv").poses
     direct = metrics.kitti_errors(gt, vo, lengths=lengths)
     assert row["vo_t_err_percent"] == pytest.approx(direct.t_err_percent)

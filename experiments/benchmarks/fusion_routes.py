@@ -112,20 +112,27 @@ def evaluate_workload(inputs_dir, fused_dir, odometry=tuple(ODOMETRY), places=tu
                       modes=MODES) -> list[dict]:
   """Fuses every odometry x places of one inputs folder in every mode; one row each.
 
-  Row fields: `odometry`, `places`, `frames`, `path_length_m`, `lengths_m`, `vo_<metric>`,
-  and per mode `<mode>_<metric>`, `<mode>_improvement` (VO t % / fused t %) and
-  `<mode>_matches_used`; a metric is `t_err_percent`, `r_err_deg_per_m`, `ate_m`,
+  Row fields: `odometry`, `places`, `frames`, `nodes`, `nodes_within_1m_percent` (frames
+  with a node within 1 m: a perfect recogniser's accuracy), `path_length_m`, `lengths_m`,
+  `vo_<metric>`, and per mode `<mode>_<metric>`, `<mode>_improvement` (VO t % / fused t %)
+  and `<mode>_matches_used`; a metric is `t_err_percent`, `r_err_deg_per_m`, `ate_m`,
   `within_1m_percent` or `within_2m_percent`.
   """
+  from scipy import spatial
+
   from experiments import fuse
-  from jtopo import metrics, poses
+  from jtopo import metrics, poses, topometric
   from jtopo.train import evaluation
 
   inputs_dir, fused_dir = pathlib.Path(inputs_dir), pathlib.Path(fused_dir)
   fused_dir.mkdir(parents=True, exist_ok=True)
   gt = poses.read_route_csv(inputs_dir / "gt.csv").poses
+  nodes = topometric.read_nodes_csv(inputs_dir / "nodes.csv").poses
   path_length_m = float(metrics.trajectory_distances(gt)[-1])
   lengths = evaluation.segment_lengths(path_length_m)
+  # What a perfect place recogniser reaches: the share of frames with a node within 1 m.
+  nearest_m = spatial.cKDTree(nodes[:, :2]).query(gt[:, :2])[0]
+  coverage = 100.0 * float(np.mean(nearest_m <= 1.0))
   rows = []
   for odo in odometry:
     vo_path = inputs_dir / f"vo_{odo}.csv"
@@ -133,8 +140,9 @@ def evaluate_workload(inputs_dir, fused_dir, odometry=tuple(ODOMETRY), places=tu
       continue  # no ORB RGB-D on a route without depth
     vo = trajectory_metrics(gt, poses.read_route_csv(vo_path).poses, lengths)
     for place in places:
-      row = {"odometry": odo, "places": place, "frames": len(gt),
-             "path_length_m": path_length_m, "lengths_m": list(lengths)}
+      row = {"odometry": odo, "places": place, "frames": len(gt), "nodes": len(nodes),
+             "nodes_within_1m_percent": coverage, "path_length_m": path_length_m,
+             "lengths_m": list(lengths)}
       row.update({f"vo_{k}": v for k, v in vo.items()})
       for mode in modes:
         out = fused_dir / f"{odo}_{place}_{mode}.csv"
