@@ -189,7 +189,11 @@ def write_fusion_inputs(route, out_dir, run_name: str = "query_run", vo: bool = 
   files, places, odometry, rows = [], {}, {}, []
 
   def put(name, write, *args):
-    write(os.path.join(out, name), *args)
+    path = os.path.join(out, name)
+    try:
+      write(path, *args)
+    except OSError as e:
+      raise JtopoError(f"{path}: cannot write ({e.strerror})") from None
     files.append(name)
 
   put("nodes.csv", write_nodes_csv, topomap.node_poses)
@@ -253,7 +257,7 @@ def write_fusion_inputs(route, out_dir, run_name: str = "query_run", vo: bool = 
       "place_accuracy": "best node within 1 m of the true position",
       "rows": rows,
   }
-  _write_text(os.path.join(out, INPUTS_JSON), json.dumps(summary, indent=2) + "\n")
+  put(INPUTS_JSON, _write_text, json.dumps(summary, indent=2) + "\n")
   return summary
 
 
@@ -265,9 +269,10 @@ def main(argv=None) -> int:
   p.add_argument("--no-vo", action="store_true", help="place recognition only")
   p.add_argument("--json", default="", help="write the rows to this JSON file")
   p.add_argument("--fuse-inputs", default="", metavar="DIR",
-                 help="write the query run's odometry and place probabilities as "
-                      "experiments.fuse inputs into DIR (see above); vo_orb_mono.csv takes "
-                      "its step lengths from the ground truth, so it is optimistic")
+                 help="write the run's odometry and place probabilities as experiments.fuse "
+                      "inputs into DIR (see above; --json also gets their summary); "
+                      "vo_orb_mono.csv takes its step lengths from the ground truth, so it "
+                      "is optimistic")
   p.add_argument("--seed", type=int, default=0,
                  help="seed of the yaw noise of vo_truth_scale1.5.csv (--fuse-inputs)")
   args = p.parse_args(argv)
