@@ -20,6 +20,8 @@ lengths scaled to the route (Tables 1-2). Without `--route` the default ViZDoom 
                        a frame (seeded by --seed): a VO whose steps are 50 % too long
   places_hog.csv       HOG distances to the nodes' key-frames as probabilities, top 5 a frame
   places_seqslam.csv   SeqSLAM scores of the nodes' places as probabilities, top 5 a frame
+  places_hog_frames.csv  as places_hog.csv, a node's distance the smallest to the mapping
+                       frames of its place (LocNet's class) instead of its key-frame's
   inputs.json          what was written, the route, its conditions and the inputs' quality
 """
 
@@ -90,6 +92,8 @@ TOP_K = 5
 TRUTH_SCALE = 1.5
 TRUTH_YAW_NOISE_RAD = 0.01
 INPUTS_JSON = "inputs.json"
+# Place recognisers of `places_<key>.csv` (see `_place_distances`).
+PLACES = {"hog": "HOG", "seqslam": "SeqSLAM", "hog_frames": "HOG (all frames of a place)"}
 
 
 def scaled_truth_increments(gt, scale: float = TRUTH_SCALE,
@@ -135,19 +139,23 @@ def write_detections_csv(path, frames, nodes, probabilities):
 def _place_distances(name, map_frames, query_frames, topomap):
   """`[Nq, K]` distances (lower is better) of every query frame to every node.
 
-  HOG: the Euclidean HOG distance to the node's key-frame. SeqSLAM runs against the whole
+  `hog`: the Euclidean HOG distance to the node's key-frame. `hog_frames`: the HOG distance to
+  every mapping frame, a node's the smallest among the frames of its place (the mapping frames
+  labelled with the node, as LocNet's class holds them). `seqslam`: SeqSLAM against the whole
   mapping run, whose dense frames are the sequence it is designed for (its slopes are in map
-  frames per query frame); a node's score is the best sequence score among the mapping frames
-  of its place (the frames labelled with the node).
+  frames per query frame), a node's score the best among the frames of its place.
   """
   from jtopo.models import classical
 
   if name == "hog":
     return classical.hog_distances([map_frames[i] for i in topomap.node_frames], query_frames)
-  scores = classical.seqslam_scores(map_frames, query_frames)
+  if name == "hog_frames":
+    d = classical.hog_distances(map_frames, query_frames)
+  else:
+    d = classical.seqslam_scores(map_frames, query_frames)
   place = np.asarray(topomap.labels["map_run"])[None, :] == np.arange(topomap.num_nodes)[:, None]
   place[np.arange(topomap.num_nodes), topomap.node_frames] = True  # the key-frame, always
-  return np.stack([scores[:, cols].min(1) for cols in place], 1)
+  return np.stack([d[:, cols].min(1) for cols in place], 1)
 
 
 def write_fusion_inputs(route, out_dir, run_name: str = "query_run", vo: bool = True,
@@ -156,8 +164,8 @@ def write_fusion_inputs(route, out_dir, run_name: str = "query_run", vo: bool = 
 
   Files in `out_dir` (created; files of the same names are replaced, each atomically):
   `nodes.csv`, `gt.csv`, `vo_orb_rgbd.csv` (with depth), `vo_orb_mono.csv`,
-  `vo_truth_scale1.5.csv`, `places_hog.csv`, `places_seqslam.csv` and `inputs.json`
-  (module docstring). Odometry files are absolute route CSVs starting at the true first
+  `vo_truth_scale1.5.csv`, `places_hog.csv`, `places_seqslam.csv`, `places_hog_frames.csv`
+  and `inputs.json` (module docstring). Odometry files are absolute route CSVs starting at the true first
   pose, on the run's frames and timestamps. Place files hold the `TOP_K` most probable nodes
   of every frame, probabilities by `jtopo.models.classical.place_probabilities`.
 
@@ -202,7 +210,7 @@ def write_fusion_inputs(route, out_dir, run_name: str = "query_run", vo: bool = 
 
   map_frames = list(route.map_run.iter_rgb())
   query_frames = list(query.iter_rgb())
-  for key, method in (("hog", "HOG"), ("seqslam", "SeqSLAM")):
+  for key, method in PLACES.items():
     t0 = time.time()
     nodes, probs = classical.place_probabilities(
         _place_distances(key, map_frames, query_frames, topomap), TOP_K)

@@ -62,7 +62,7 @@ def test_fuse_inputs_writes_every_file(fuse_inputs):
   summary = json.loads((fuse_inputs / "inputs.json").read_text())
   assert sorted(p.name for p in fuse_inputs.iterdir()) == sorted(summary["files"]) == sorted([
       "nodes.csv", "gt.csv", "vo_orb_rgbd.csv", "vo_orb_mono.csv", "vo_truth_scale1.5.csv",
-      "places_hog.csv", "places_seqslam.csv", "inputs.json"])
+      "places_hog.csv", "places_seqslam.csv", "places_hog_frames.csv", "inputs.json"])
   # --json gets the same summary.
   assert json.loads((fuse_inputs.parent / "summary.json").read_text()) == summary
 
@@ -81,7 +81,8 @@ def test_fuse_inputs_nodes_and_gt_are_the_routes(depth_route, fuse_inputs):
   np.testing.assert_allclose(gt.poses, q.poses, atol=1e-6)
 
 
-@pytest.mark.parametrize("name", ["places_hog.csv", "places_seqslam.csv"])
+@pytest.mark.parametrize("name", ["places_hog.csv", "places_seqslam.csv",
+                                  "places_hog_frames.csv"])
 def test_fuse_inputs_places_are_top5_probabilities_of_every_frame(depth_route, fuse_inputs,
                                                                    name):
   from jtopo import topometric
@@ -118,8 +119,9 @@ def test_fuse_inputs_summary_states_the_quality(depth_route, fuse_inputs):
   assert summary["route"] == str(depth_route.root) and summary["run"] == "query_run"
   assert summary["conditions"]["monsters"] is True  # the `both` query conditions
   assert summary["frames"] == len(depth_route.query_run)
-  for key in ("hog", "seqslam"):
-    assert 0 <= summary["places"][key]["accuracy_1m_percent"] <= 100
+  assert sorted(summary["places"]) == ["hog", "hog_frames", "seqslam"]
+  for row in summary["places"].values():
+    assert 0 <= row["accuracy_1m_percent"] <= 100
   assert sorted(summary["odometry"]) == ["orb_mono", "orb_rgbd", "truth_scale1.5"]
   for row in summary["odometry"].values():
     assert math.isfinite(row["ate_m"]) and row["ate_m"] >= 0

@@ -7,7 +7,8 @@ For every map and query condition it renders a route (128x96, depth, seed 0, one
 map; `--frames N` shortens the mapping run to N frames), writes its fusion inputs with
 `python -m experiments.classical --fuse-inputs` (`experiments.classical.write_fusion_inputs`),
 and fuses every odometry (ORB RGB-D, true steps x1.5 with yaw noise) with every place
-recogniser (HOG; SeqSLAM as an extra) by `experiments.fuse.fuse_files` in the default and the
+recogniser (HOG against the nodes' key-frames; as extras SeqSLAM and HOG against all mapping
+frames of a node's place) by `experiments.fuse.fuse_files` in the default and the
 paper mode, with the default parameters (no per-route tuning). The table and the JSON give, per
 row: the odometry's KITTI errors, each mode's fused KITTI errors, the improvement (VO t % over
 fused t %), the share of frames within 1 m and 2 m of the truth, the ATE and the matches used.
@@ -39,7 +40,8 @@ from jtopo.errors import ConfigError, JtopoError
 DEFAULT_MAPS = ("freedoom1:E1M6", "freedoom1:E1M9", "freedoom2:MAP29")
 CONDITIONS = ("clean", "both")
 ODOMETRY = {"orb_rgbd": "ORB RGB-D", "truth_scale1.5": "truth x1.5"}
-PLACES = {"hog": "HOG", "seqslam": "SeqSLAM"}
+PLACES = {"hog": "HOG against the key-frames", "seqslam": "SeqSLAM",
+          "hog_frames": "HOG against all frames of a place"}
 MODES = ("default", "paper")
 SIZE = (128, 96)
 # --quick: one map, a short stretch of it, the clean query run, HOG only.
@@ -140,6 +142,8 @@ def evaluate_workload(inputs_dir, fused_dir, odometry=tuple(ODOMETRY), places=tu
       continue  # no ORB RGB-D on a route without depth
     vo = trajectory_metrics(gt, poses.read_route_csv(vo_path).poses, lengths)
     for place in places:
+      if not (inputs_dir / f"places_{place}.csv").exists():
+        continue  # an inputs folder without this recogniser's file
       row = {"odometry": odo, "places": place, "frames": len(gt), "nodes": len(nodes),
              "nodes_within_1m_percent": coverage, "path_length_m": path_length_m,
              "lengths_m": list(lengths)}
