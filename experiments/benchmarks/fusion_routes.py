@@ -18,8 +18,10 @@ of its path length, as Table 5), the ATE is `jtopo.metrics.ate` without alignmen
 The work folder holds `routes/<wad>_<map>_<condition>` (the rendered routes),
 `fusion_workloads/<...>` (the inputs, complete when `READY` is there) and `fused/<...>` (the
 fused trajectories); both of the first two are reused when present, so `--workdir /work` fuses
-the workloads rendered there. Bad input (an unknown map, a malformed `--maps` entry, bad fusion
-inputs) is one line `error: ...` and exit status 2.
+the workloads rendered there. The default maps are the ones to tune on; `--maps
+freedoom2:MAP02 freedoom1:E1M5` (`HELD_OUT_MAPS`) check the result. Bad input (an unknown
+map, a malformed `--maps` entry, bad fusion inputs) is one line `error: ...` and exit
+status 2.
 """
 
 from __future__ import annotations
@@ -38,6 +40,8 @@ from experiments.benchmarks import common
 from jtopo.errors import ConfigError, JtopoError
 
 DEFAULT_MAPS = ("freedoom1:E1M6", "freedoom1:E1M9", "freedoom2:MAP29")
+# Maps to check the default parameters on, never to tune them on.
+HELD_OUT_MAPS = ("freedoom2:MAP02", "freedoom1:E1M5")
 CONDITIONS = ("clean", "both")
 ODOMETRY = {"orb_rgbd": "ORB RGB-D", "truth_scale1.5": "truth x1.5"}
 PLACES = {"hog": "HOG against the key-frames", "seqslam": "SeqSLAM",
@@ -94,6 +98,13 @@ def ensure_inputs(inputs_dir: pathlib.Path, route_dir: pathlib.Path, wad: str, m
     classical.write_fusion_inputs(route, inputs_dir, say=say)
     (inputs_dir / READY).touch()
   return json.loads((inputs_dir / classical.INPUTS_JSON).read_text())
+
+
+def _ratio(vo_t: float, fused_t: float) -> float:
+  """VO t % over fused t %: inf for a perfect fusion, NaN where a route has no segment."""
+  if fused_t == 0:
+    return float("inf") if vo_t > 0 else float("nan")
+  return vo_t / fused_t
 
 
 def _within_percent(gt: np.ndarray, est: np.ndarray, radius_m: float) -> float:
@@ -154,8 +165,7 @@ def evaluate_workload(inputs_dir, fused_dir, odometry=tuple(ODOMETRY), places=tu
                                  inputs_dir / f"places_{place}.csv", out, mode=mode)
         fused = trajectory_metrics(gt, poses.read_route_csv(out).poses, lengths)
         row.update({f"{mode}_{k}": v for k, v in fused.items()})
-        row[f"{mode}_improvement"] = vo["t_err_percent"] / fused["t_err_percent"] \
-            if fused["t_err_percent"] > 0 else float("inf")
+        row[f"{mode}_improvement"] = _ratio(vo["t_err_percent"], fused["t_err_percent"])
         row[f"{mode}_matches_used"] = int(np.asarray(result.accepted).sum())
       rows.append(row)
   return rows
