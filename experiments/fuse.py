@@ -146,7 +146,7 @@ def fuse_files(odometry, nodes, detections, out, mode: str = "default",
   node_map = topometric.read_nodes_csv(nodes)
   det = topometric.read_detections_csv(detections)
   frame_index, node_index, probs = topometric.inputs.resolve_detections(det, vo.frames, node_map)
-  increments = np.asarray(geometry.increments(vo.poses), np.float64)
+  increments = geometry.increments_np(vo.poses)
   result = topometric.fuse_offline(increments, node_map.poses,
                                    detections=(frame_index, node_index, probs),
                                    origin=vo.poses[0], params=params, mode=mode)
