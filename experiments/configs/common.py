@@ -90,7 +90,8 @@ def base(model: str, method: str, variant: str) -> ml_collections.ConfigDict:
     c.batch_size = 8
     c.eval_batch_size = 16
     c.image_hw = (96, 128)
-    c.route_kwargs = ml_collections.ConfigDict({"size": (128, 96)})
+    # Depth too: the classical ORB RGB-D odometry of Table 5 needs it (the RGB is the same).
+    c.route_kwargs = ml_collections.ConfigDict({"size": (128, 96), "depth": True})
     c.log_every_steps = 10
     c.checkpoint_every_steps = 200
   elif variant != "paper":
