@@ -9,9 +9,12 @@
    never retrains a network;
 3. each VO method's query-run predictions (relative poses) fused with LocNet's place
    probabilities by `jtopo.topometric.fuse_offline` in the default mode and in the paper's
-   literal procedure;
+   literal procedure, and beside them the classical inputs: VONet with HOG places, and ORB
+   RGB-D odometry with HOG places (on routes with depth); every input is also written to
+   `fuse_inputs_<run>/` in `experiments.fuse`'s formats, so the CLI can re-fuse it;
 4. the KITTI error of the metric (VO only) and topometric trajectories at segment lengths
-   scaled to the route, the improvement factor, `results.json` and the figures.
+   scaled to the route, the improvement factor, the shares of frames within 1 m and 2 m of the
+   truth, ATE, the matches used, `results.json` and the figures.
 
 The query run starts at its ground-truth first pose in the map's frame (the paper's setting:
 localization starts from a known place); after that only VO and place matches are used.
@@ -113,25 +116,109 @@ def fusion_params(config):
 
 def _row(name: str, gt, est, lengths) -> dict:
   r = metrics.kitti_errors(gt, est, lengths=lengths)
+  err = np.linalg.norm(est[:, :2] - gt[:, :2], axis=1)
   return {"method": name, "t_err_percent": r.t_err_percent,
           "r_err_deg_per_m": r.r_err_deg_per_m, "ate_m": metrics.ate(gt, est),
-          "max_error_m": float(np.max(np.linalg.norm(est[:, :2] - gt[:, :2], axis=1))),
+          "max_error_m": float(np.max(err)),
+          "within_1m_percent": float(100 * np.mean(err <= 1.0)),
+          "within_2m_percent": float(100 * np.mean(err <= 2.0)),
           "num_segments": r.num_segments}
 
 
 def format_table5(rows: list[dict]) -> str:
-  """The paper's Table 5: metric (VO) vs topometric, translation % and rotation deg/m."""
-  head = (f"{'method':<14} {'metric t_err_percent':>21} {'metric r_err_deg_per_m':>23} "
-          f"{'topometric t_err_percent':>25} {'topometric r_err_deg_per_m':>27} "
-          f"{'improvement_x':>14} {'paper-mode t_err_percent':>25}")
+  """The paper's Table 5: metric (VO) vs topometric, with the localization shares and ATE."""
+  head = (f"{'inputs':<22} {'metric t %':>10} {'r deg/m':>8} {'topo t %':>9} {'r deg/m':>8} "
+          f"{'improv. x':>9} {'<=1 m %':>8} {'<=2 m %':>8} {'ATE m':>7} {'matches':>8} "
+          f"{'paper t %':>9}")
   lines = [head, "-" * len(head)]
   for r in rows:
-    lines.append(f"{r['method']:<14} {r['metric']['t_err_percent']:>21.3f} "
-                 f"{r['metric']['r_err_deg_per_m']:>23.5f} "
-                 f"{r['topometric']['t_err_percent']:>25.3f} "
-                 f"{r['topometric']['r_err_deg_per_m']:>27.5f} "
-                 f"{r['improvement_t']:>14.2f} {r['paper_mode']['t_err_percent']:>25.3f}")
+    m, t = r["metric"], r["topometric"]
+    lines.append(f"{r['method']:<22} {m['t_err_percent']:>10.2f} {m['r_err_deg_per_m']:>8.3f} "
+                 f"{t['t_err_percent']:>9.2f} {t['r_err_deg_per_m']:>8.3f} "
+                 f"{r['improvement_t']:>9.2f} {t['within_1m_percent']:>8.1f} "
+                 f"{t['within_2m_percent']:>8.1f} {t['ate_m']:>7.2f} "
+                 f"{r['accepted_matches']:>8d} {r['paper_mode']['t_err_percent']:>9.2f}")
   return "\n".join(lines)
+
+
+def _fuse_row(label, gt, origin, inc, nodes, params, lengths, *, place_probs=None,
+              detections=None) -> tuple[dict, dict]:
+  """One Table 5 row: the VO `inc` fused with places in both modes; (row, trajectories)."""
+  from jtopo import topometric
+  vo = geometry.accumulate_np(inc, origin)
+  kw = dict(place_probs=place_probs, detections=detections, origin=origin)
+  fused = topometric.fuse_offline(inc, nodes, params=params, mode="default", **kw)
+  paper = topometric.fuse_offline(inc, nodes, params=params, mode="paper", **kw)
+  row = {"method": label, "metric": _row("metric", gt, vo, lengths),
+         "topometric": _row("topometric", gt, fused.poses, lengths),
+         "paper_mode": _row("paper mode", gt, paper.poses, lengths),
+         "accepted_matches": int(np.sum(fused.accepted)),
+         "accepted_matches_paper_mode": int(np.sum(paper.accepted)),
+         "num_frames": int(len(gt))}
+  row["improvement_t"] = row["metric"]["t_err_percent"] / max(
+      row["topometric"]["t_err_percent"], 1e-12)
+  row["improvement_r"] = row["metric"]["r_err_deg_per_m"] / max(
+      row["topometric"]["r_err_deg_per_m"], 1e-12)
+  accepted = np.nonzero(fused.accepted)[0]
+  return row, {"metric": vo, "topometric": fused.poses, "paper": paper.poses,
+               "accepted": accepted}
+
+
+def write_fuse_inputs(folder, run, vo_poses: dict, node_poses, place_probs: dict,
+                      top_k: int = 8) -> list[str]:
+  """Writes a run's fusion inputs in `experiments.fuse`'s formats, so the CLI can re-fuse them.
+
+  `vo_<name>.csv` (absolute route CSVs), `places_<name>.csv` (the `top_k` most probable nodes
+  of every frame), `nodes.csv` and `gt.csv`. Returns the file names.
+  """
+  from jtopo import poses as poses_lib
+  folder = pathlib.Path(folder)
+  folder.mkdir(parents=True, exist_ok=True)
+  frames, stamps = np.asarray(run.frames), np.asarray(run.trajectory.timestamps_s)
+  names = []
+
+  def put(name, text):
+    tmp = folder / f".tmp-{name}"
+    tmp.write_text(text)
+    os.replace(tmp, folder / name)
+    names.append(name)
+
+  put("nodes.csv", "node,x_m,y_m,yaw_rad\n" + "".join(
+      f"{k},{x:.6f},{y:.6f},{t:.9f}\n" for k, (x, y, t) in enumerate(node_poses)))
+  for name, p in {"gt": np.asarray(run.poses, np.float64), **vo_poses}.items():
+    fname = "gt.csv" if name == "gt" else f"vo_{name}.csv"
+    poses_lib.write_route_csv(folder / fname, poses_lib.RouteTrajectory(frames, stamps, p))
+    names.append(fname)
+  for name, probs in place_probs.items():
+    k = min(top_k, probs.shape[1])
+    idx = np.argsort(-probs, axis=1, kind="stable")[:, :k]
+    rows = [f"{frames[i]},{j},{probs[i, j]:.6g}\n" for i in range(len(frames)) for j in idx[i]
+            if probs[i, j] > 0]
+    put(f"places_{name}.csv", "frame,node,probability\n" + "".join(rows))
+  return names
+
+
+def _classical_inputs(route, run, topomap, say):
+  """HOG place probabilities `[N, K]` (top 5 a frame) and ORB RGB-D increments (None without
+  depth) of `run`, from `jtopo.models.classical`."""
+  from jtopo.models import classical
+  map_frames = list(route.map_run.iter_rgb())
+  query_frames = list(run.iter_rgb())
+  t0 = time.time()
+  d = classical.hog_distances([map_frames[i] for i in topomap.node_frames], query_frames)
+  nodes, p = classical.place_probabilities(d, 5)
+  probs = np.zeros((len(run), topomap.num_nodes))
+  np.put_along_axis(probs, nodes, p, axis=1)
+  say(f"HOG place probabilities ({time.time() - t0:.0f} s)")
+  inc = None
+  if run.has_depth and route.intrinsics:
+    t0 = time.time()
+    k = route.intrinsics
+    inc = np.asarray(classical.orb_rgbd_vo(
+        query_frames, [run.load_depth_m(i) for i in range(len(run))],
+        (k["fx"], k["fy"], k["cx"], k["cy"]), axes=route.camera_se2), np.float64)
+    say(f"ORB RGB-D odometry ({time.time() - t0:.0f} s)")
+  return probs, inc
 
 
 def run_topometric(config: ml_collections.ConfigDict, workdir, say=print) -> dict:
@@ -175,39 +262,39 @@ def run_topometric(config: ml_collections.ConfigDict, workdir, say=print) -> dic
   probs = _read_place_probs(net_dirs["locnet"], run.name, n, topomap.num_nodes)
   lengths = tuple(config.eval_lengths_m) or _lengths(gt)
 
-  rows, trajectories, accepted = [], {}, None
+  origin = gt[0]
+  hog_probs, orb_inc = _classical_inputs(route, run, topomap, say)
+  rows, trajectories = [], {}
+  vo_inc = {}
   for name in vo_names:
     pred = _read_vo_predictions(net_dirs[name], run.name, n)
-    inc = np.asarray(geometry.euler6_decode(pred.astype(np.float32)), np.float64)
-    local = np.asarray(geometry.accumulate(inc.astype(np.float32)), np.float64)
-    vo = np.array(geometry.compose(gt[0], local), np.float64)
-    vo[0] = gt[0]
-    fused = topometric.fuse_offline(inc, topomap.node_poses, place_probs=probs, origin=gt[0],
-                                    params=params, mode="default")
-    paper = topometric.fuse_offline(inc, topomap.node_poses, place_probs=probs, origin=gt[0],
-                                    params=params, mode="paper")
-    method = nets[name].method
-    row = {"method": method, "metric": _row("metric", gt, vo, lengths),
-           "topometric": _row("topometric", gt, fused.poses, lengths),
-           "paper_mode": _row("paper mode", gt, paper.poses, lengths),
-           "accepted_matches": int(np.sum(fused.accepted)),
-           "accepted_matches_paper_mode": int(np.sum(paper.accepted))}
-    row["improvement_t"] = row["metric"]["t_err_percent"] / max(
-        row["topometric"]["t_err_percent"], 1e-12)
-    row["improvement_r"] = row["metric"]["r_err_deg_per_m"] / max(
-        row["topometric"]["r_err_deg_per_m"], 1e-12)
+    vo_inc[name] = np.asarray(geometry.euler6_decode(pred.astype(np.float32)), np.float64)
+  # The paper's pairing first: each learned VO with LocNet; then the classical inputs.
+  pairs = [(f"{nets[name].method} + LocNet", name, vo_inc[name], probs) for name in vo_names]
+  pairs.append((f"{nets['vonet'].method} + HOG", "vonet+hog", vo_inc["vonet"], hog_probs))
+  if orb_inc is not None:
+    pairs.append(("ORB RGB-D + HOG", "orb_rgbd+hog", orb_inc, hog_probs))
+  for label, key, inc, places in pairs:
+    row, traj = _fuse_row(label, gt, origin, inc, topomap.node_poses, params, lengths,
+                          place_probs=places)
     rows.append(row)
-    trajectories[name] = {"metric": vo, "topometric": fused.poses, "paper": paper.poses}
-    if name == "vonet":
-      accepted = np.nonzero(fused.accepted)[0]
-      _save_csv(workdir / f"topometric_{run.name}.csv", run.frames, run.trajectory.timestamps_s,
-                fused.poses)
+    trajectories[key] = traj
+  vo_abs = {name: geometry.accumulate_np(inc, origin) for name, inc in vo_inc.items()}
+  if orb_inc is not None:
+    vo_abs["orb_rgbd"] = geometry.accumulate_np(orb_inc, origin)
+  fuse_dir = workdir / f"fuse_inputs_{run.name}"
+  write_fuse_inputs(fuse_dir, run, vo_abs, topomap.node_poses,
+                    {"locnet": probs, "hog": hog_probs})
+  v = trajectories["vonet"]
+  accepted = v["accepted"]
+  _save_csv(workdir / f"topometric_{run.name}.csv", run.frames, run.trajectory.timestamps_s,
+            v["topometric"])
 
   figs = {}
-  v = trajectories["vonet"]
   figs["trajectories"] = plots.plot_trajectories(
       workdir / "trajectories.png", gt, {"VO": v["metric"], "topometric": v["topometric"]},
-      keyframes=topomap.node_poses, title=f"{route.name}: {run.name} (VONet + LocNet)")
+      keyframes=topomap.node_poses, matches=v["topometric"][accepted],
+      title=f"{route.name}: {run.name} (VONet + LocNet)")
   figs["error_vs_distance"] = plots.plot_error_vs_distance(
       workdir / "error_vs_distance.png", gt,
       {"VO": v["metric"], "topometric": v["topometric"], "paper mode": v["paper"]},
@@ -221,6 +308,7 @@ def run_topometric(config: ml_collections.ConfigDict, workdir, say=print) -> dic
       "fusion": dict(config.fusion), "table5": rows,
       "locnet_accuracy_1m_percent": place.get("accuracy_1m_percent"),
       "networks": {k: os.fspath(d) for k, d in net_dirs.items()},
+      "fuse_inputs": os.fspath(fuse_dir),
       "figures": figs, "wall_time_s": time.time() - t0,
   }
   # Headline numbers (VONet + LocNet) at the top level, for sweep tables.

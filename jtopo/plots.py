@@ -45,7 +45,7 @@ def _save(fig, path) -> str:
 
 
 def plot_trajectories(path, gt, estimates: Mapping[str, np.ndarray], *, keyframes=None,
-                      title: str = "") -> str:
+                      matches=None, title: str = "") -> str:
   """Top view of the ground truth, each estimate and the key-frames (SE(2) `[N, 3]` poses).
 
   Args:
@@ -53,6 +53,7 @@ def plot_trajectories(path, gt, estimates: Mapping[str, np.ndarray], *, keyframe
     gt: `[N, 3]` ground-truth poses.
     estimates: name -> `[N, 3]` poses, e.g. `{"VO": ..., "topometric": ...}`.
     keyframes: optional `[K, 3]` node poses of the topological map.
+    matches: optional `[M, 3]` poses of the frames whose place match the fusion used.
   """
   fig, ax = plt.subplots(figsize=(6.4, 5.6))
   g = _xy(gt)
@@ -65,6 +66,10 @@ def plot_trajectories(path, gt, estimates: Mapping[str, np.ndarray], *, keyframe
     k = _xy(keyframes)
     ax.scatter(k[:, 0], k[:, 1], s=9, marker="o", color="tab:green", label="key-frames",
                zorder=3)
+  if matches is not None and len(matches):
+    m = _xy(matches)
+    ax.scatter(m[:, 0], m[:, 1], s=6, marker="x", color="tab:red", lw=0.6,
+               label="accepted matches", zorder=4)
   ax.plot(*g[0], marker="*", ms=12, color="gold", mec="black", ls="", label="start")
   ax.set_xlabel("x_m")
   ax.set_ylabel("y_m")

@@ -1,8 +1,8 @@
 """End to end (paper Section 3.3, Table 5): `python -m experiments.topometric
 --config experiments/configs/topometric.py:quick [--config.fusion.lambda_smooth=0.5 ...]`.
 
-VONet, LocNet and the VO baselines are the configs of `vonet.py`, `locnet.py` and
-`baselines.py` for the same variant (override them as `--config.vonet.beta=1`); `fusion`
+VONet, LocNet and the VO baselines (none by default; `--config.vo_baselines=deepvo,cnnbspp`)
+are the configs of `vonet.py`, `locnet.py` and `baselines.py` for the same variant (override them as `--config.vonet.beta=1`); `fusion`
 holds `jtopo.topometric.FusionParams` fields (the defaults are the tuned default-mode values).
 Networks train in `networks_dir/<name>-<config digest>` (default `<workdir>/../networks`), or
 in `workdirs.<name>` when given (e.g. `--config.workdirs.vonet=runs/vonet_quick`), and are
@@ -17,7 +17,7 @@ from jtopo import topometric
 
 from experiments.configs import baselines, common, locnet, vonet
 
-VO_BASELINES = ("deepvo", "cnnbspp")
+VO_BASELINES = ("deepvo", "cnnbspp")  # configs made for these; none is trained by default
 
 
 def get_config(arg: str = "quick"):
@@ -29,7 +29,8 @@ def get_config(arg: str = "quick"):
   c.entry = "jtopo.evaluate:run_topometric"  # what experiments.sweep calls for each grid point
   c.vonet = vonet.get_config(variant)
   c.locnet = locnet.get_config(variant)
-  c.vo_baselines = VO_BASELINES
+  # Learned VO baselines trained and fused beside VONet, e.g. `--config.vo_baselines=deepvo,cnnbspp`.
+  c.vo_baselines = ()
   c.baseline_configs = ml_collections.ConfigDict(
       {name: baselines.get_config(f"{name},{variant}") for name in VO_BASELINES})
   c.networks_dir = ""
