@@ -1,6 +1,9 @@
 """Figures: trajectories (the paper's Figures 3, 4, 6, 7) and error against distance travelled.
 
-Every function writes a PNG and returns its path; matplotlib runs headless (Agg).
+Every function writes a PNG and returns its path. The figures are drawn on a
+`matplotlib.figure.Figure` with its own Agg canvas, so importing this module or drawing with it
+leaves the user's matplotlib backend (a notebook's inline backend, a GUI) untouched, and pyplot's
+global figure list never holds them.
 
 >>> import numpy as np, tempfile, os
 >>> gt = np.stack([np.arange(50.0), np.zeros(50), np.zeros(50)], -1)
@@ -14,13 +17,11 @@ from __future__ import annotations
 import os
 from typing import Mapping
 
-import matplotlib
+import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-
-from jtopo import metrics  # noqa: E402
+from jtopo import metrics
 
 _STYLES = {
     "ground truth": dict(color="black", lw=2.0, ls="-"),
@@ -35,12 +36,18 @@ def _xy(p) -> np.ndarray:
   return p[:, :2] if p.ndim == 2 else p[:, :3, 3][:, [2, 0]]
 
 
+def _subplots(figsize):
+  """A figure on a headless Agg canvas of its own, and its one axes."""
+  fig = Figure(figsize=figsize)
+  FigureCanvasAgg(fig)
+  return fig, fig.add_subplot()
+
+
 def _save(fig, path) -> str:
   path = os.fspath(path)
   os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
   fig.tight_layout()
   fig.savefig(path, dpi=120)
-  plt.close(fig)
   return path
 
 
@@ -54,7 +61,7 @@ def plot_trajectories(path, gt, estimates: Mapping[str, np.ndarray], *, keyframe
     estimates: name -> `[N, 3]` poses, e.g. `{"VO": ..., "topometric": ...}`.
     keyframes: optional `[K, 3]` node poses of the topological map.
   """
-  fig, ax = plt.subplots(figsize=(6.4, 5.6))
+  fig, ax = _subplots((6.4, 5.6))
   g = _xy(gt)
   ax.plot(g[:, 0], g[:, 1], label="ground truth", **_STYLES["ground truth"])
   for i, (name, est) in enumerate(estimates.items()):
@@ -84,7 +91,7 @@ def plot_error_vs_distance(path, gt, estimates: Mapping[str, np.ndarray], *,
   """
   g = _xy(gt)
   dist = metrics.trajectory_distances(np.asarray(gt, np.float64))
-  fig, ax = plt.subplots(figsize=(7.0, 3.6))
+  fig, ax = _subplots((7.0, 3.6))
   for i, (name, est) in enumerate(estimates.items()):
     err = np.linalg.norm(_xy(est) - g, axis=1)
     style = _STYLES.get(name, dict(lw=1.2, color=f"C{i + 2}"))
@@ -103,7 +110,7 @@ def plot_error_vs_distance(path, gt, estimates: Mapping[str, np.ndarray], *,
 def plot_sweep(path, values, series: Mapping[str, np.ndarray], *, xlabel: str,
                ylabel: str, title: str = "", logx: bool = False) -> str:
   """One line per series over a swept parameter (ablations on β, λ, δ, t_w)."""
-  fig, ax = plt.subplots(figsize=(5.6, 3.6))
+  fig, ax = _subplots((5.6, 3.6))
   for name, ys in series.items():
     ax.plot(values, ys, marker="o", label=name)
   if logx:
