@@ -5,33 +5,72 @@
 >>> pred = jax.jit(net.predict_vo)(net.state, img_prev, img_cur)   # [B, 4]  # doctest: +SKIP
 >>> places = load("runs/locnet")                               # doctest: +SKIP
 >>> probs = jax.jit(places.predict_places)(places.state, img)  # [B, K]  # doctest: +SKIP
+>>> xy_yaw = places.node_poses[probs.argmax(-1)]               # [B, 3]  # doctest: +SKIP
 
 `state` is a plain pytree `{"params": ..., "model_state": ...}` of arrays; the functions close
 over the static network definition only, so a user's function can take `state` as an argument
-(e.g. to `vmap` over ensembles or to differentiate with respect to the images). Loading reads the
-checkpoint (`jtopo.checkpoints.load`) and never imports the training code.
+(e.g. to `vmap` over ensembles or to differentiate with respect to the images). A `Network`
+returns the same function object on every access, so `jax.jit(net.predict_vo)` traces and
+compiles once per input shape. Loading reads the checkpoint (`jtopo.checkpoints.load`) and never
+imports the training code.
+
+Images are `[B, H, W, C]`, uint8 (0..255) or float in [0, 1]; an unbatched image is refused
+with a ValueError naming the argument, and float images outside [0, 1] give a `UserWarning` at
+run time, also inside `jit`.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
+import json
+import pathlib
 from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from jtopo import checkpoints, geometry, pure
+from jtopo.errors import CheckpointError
+from jtopo.models import layers
+
+# Written by training beside the checkpoints: the route trained on and, for place networks,
+# the poses of the classes (`jtopo.train.loop`).
+TRAIN_ROUTE_JSON = "train_route.json"
+
+
+def _check_inputs(fn_name: str, input_keys, arrays) -> None:
+  """Shape checks with the argument's name, and a run-time range warning for float images.
+
+  Depth inputs (`[B, H, W]` or `[B, H, W, 1]` metres) have no range to check.
+  """
+  if len(arrays) != len(input_keys):
+    raise TypeError(f"{fn_name} takes {len(input_keys)} image argument(s) "
+                    f"({', '.join(input_keys)}), got {len(arrays)}")
+  for key, x in zip(input_keys, arrays):
+    if key.startswith("depth"):
+      if getattr(x, "ndim", None) not in (3, 4):
+        raise ValueError(f"{fn_name}: {key} must be a batch [B, H, W] or [B, H, W, 1], got "
+                         f"shape {tuple(getattr(x, 'shape', ()))}")
+      continue
+    layers.check_image_batch(x, f"{fn_name}: {key}")
+    if jnp.issubdtype(x.dtype, jnp.floating) and isinstance(x, jax.core.Tracer):
+      # Traced values are unknown here: check them when the compiled function runs. Concrete
+      # ones are checked by `layers.normalize_image` itself.
+      jax.debug.callback(layers.warn_image_range, jnp.min(x), jnp.max(x))
 
 
 def make_predict_vo(model_def: pure.ModelDef) -> Callable:
   """`predict_vo(state, img_prev, img_cur) -> [B, 4]` `[dx, dy, sin dθ, cos dθ]` (eval mode).
 
-  Images are float32 `[B, H, W, C]` in [0, 1] (depth networks: `[B, H, W, 1]` metres).
+  Images are `[B, H, W, C]`, uint8 or float in [0, 1] (depth networks: `[B, H, W, 1]` metres).
   """
   if model_def.task != "vo":
     raise ValueError(f"this network is a {model_def.task!r} network, not visual odometry")
 
   def predict_vo(state, img_prev, img_cur):
+    _check_inputs("predict_vo", model_def.input_keys, (img_prev, img_cur))
     out, _ = pure.apply_model(model_def, state["params"], state["model_state"],
                               (img_prev, img_cur), train=False)
     return out
@@ -45,6 +84,7 @@ def make_predict_places(model_def: pure.ModelDef) -> Callable:
     raise ValueError(f"this network is a {model_def.task!r} network, not a place classifier")
 
   def predict_places(state, img):
+    _check_inputs("predict_places", model_def.input_keys, (img,))
     logits, _ = pure.apply_model(model_def, state["params"], state["model_state"], (img,),
                                  train=False)
     return jax.nn.softmax(logits, axis=-1)
@@ -66,11 +106,15 @@ class Network:
     meta: the checkpoint metadata (model name, kwargs, task, image_hw, method, ...).
     step: the training step of the checkpoint.
     model_def: the static network definition (`jtopo.pure.ModelDef`).
+    node_poses: for a place network, `[K, 3]` float64 poses `(x_m, y_m, yaw_rad)` of its K
+      classes (the key-frames of the route it learned), so class `k` is at `node_poses[k]`;
+      None for VO networks and for checkpoints without a training record.
   """
   state: Any
   meta: dict
   step: int
   model_def: pure.ModelDef
+  node_poses: np.ndarray | None = None
 
   @property
   def task(self) -> str:
@@ -81,12 +125,14 @@ class Network:
     hw = self.meta.get("image_hw")
     return tuple(hw) if hw else None
 
-  @property
+  @functools.cached_property
   def predict_vo(self) -> Callable:
+    """`predict_vo(state, img_prev, img_cur) -> [B, 4]`: one function object per network."""
     return make_predict_vo(self.model_def)
 
-  @property
+  @functools.cached_property
   def predict_places(self) -> Callable:
+    """`predict_places(state, img) -> [B, K]`: one function object per network."""
     return make_predict_places(self.model_def)
 
 
@@ -97,8 +143,39 @@ def load(workdir, *, step: int | None = None) -> Network:
     CheckpointError: no checkpoint, a newer format, or parameters that do not fit the model.
   """
   loaded = checkpoints.load(workdir, step=step)
+  node_poses = None
+  if loaded.model_def.task == "place":
+    node_poses = _node_poses(pathlib.Path(workdir).absolute(), loaded.meta)
   return Network(state=loaded.state, meta=loaded.meta, step=loaded.step,
-                 model_def=loaded.model_def)
+                 model_def=loaded.model_def, node_poses=node_poses)
+
+
+def _node_poses(root: pathlib.Path, meta: dict) -> np.ndarray | None:
+  """The class poses from the workdir's `train_route.json` (None when it has none).
+
+  Raises:
+    CheckpointError: an unreadable record, or one whose node count is not the class count.
+  """
+  candidates = [root / TRAIN_ROUTE_JSON]
+  if root.name == checkpoints.CHECKPOINT_DIR:  # the checkpoints folder itself was given
+    candidates.append(root.parent / TRAIN_ROUTE_JSON)
+  path = next((c for c in candidates if c.is_file()), None)
+  if path is None:
+    return None
+  try:
+    rec = json.loads(path.read_text())
+    poses = rec.get("node_poses") if isinstance(rec, dict) else None
+    if poses is None:
+      return None
+    poses = np.asarray(poses, np.float64).reshape(-1, 3)
+  except (OSError, ValueError) as e:
+    raise CheckpointError(path, f"cannot read the node poses: {e}", key="node_poses") from None
+  kwargs = meta.get("model_kwargs") or {}
+  classes = kwargs.get("num_places", kwargs.get("num_classes"))
+  if classes is not None and int(classes) != len(poses):
+    raise CheckpointError(path, f"holds {len(poses)} node poses, but the network has "
+                          f"{int(classes)} classes", key="node_poses")
+  return poses
 
 
 def load_vo(workdir, *, step: int | None = None):
@@ -108,6 +185,6 @@ def load_vo(workdir, *, step: int | None = None):
 
 
 def load_places(workdir, *, step: int | None = None):
-  """`(predict_places, state)` of a place-classifier workdir."""
+  """`(predict_places, state)` of a place-classifier workdir (`load(...).node_poses`: poses)."""
   net = load(workdir, step=step)
   return net.predict_places, net.state

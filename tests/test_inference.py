@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import json
+import shutil
+import warnings
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -118,3 +122,73 @@ def test_wrong_task_and_missing_workdir(vo_workdir, tmp_path):
   from jtopo.errors import CheckpointError
   with pytest.raises(CheckpointError, match="not a trained workdir"):
     inference.load(tmp_path / "nothing")
+
+
+def test_predict_vo_is_one_function_that_jit_compiles_once(vo_workdir, monkeypatch):
+  net = inference.load(vo_workdir[0])
+  assert net.predict_vo is net.predict_vo
+  traces = []
+  apply_model = pure.apply_model
+  monkeypatch.setattr(pure, "apply_model", lambda *a, **k: traces.append(1) or apply_model(*a, **k))
+  prev, cur = _images(1, seed=2)[0], _images(1, seed=3)[0]
+  first = jax.jit(net.predict_vo)(net.state, prev, cur)
+  second = jax.jit(net.predict_vo)(net.state, prev, cur)  # a user's second jit of the network
+  assert len(traces) == 1
+  np.testing.assert_array_equal(first, second)
+
+
+def test_uint8_images_predict_what_their_float_images_predict(vo_workdir, place_workdir):
+  rng = np.random.default_rng(4)
+  prev, cur = (rng.integers(0, 256, (3, 24, 32, 3), dtype=np.uint8) for _ in range(2))
+  predict_vo, state = inference.load_vo(vo_workdir[0])
+  out = jax.jit(predict_vo)(state, prev, cur)
+  assert np.all(np.isfinite(out))
+  np.testing.assert_allclose(out, predict_vo(state, (prev / 255).astype(np.float32),
+                                             (cur / 255).astype(np.float32)), rtol=1e-5, atol=1e-6)
+  predict_places, state = inference.load_places(place_workdir[0])
+  img = rng.integers(0, 256, (2, 32, 32, 3), dtype=np.uint8)
+  np.testing.assert_allclose(jax.jit(predict_places)(state, img),
+                             predict_places(state, (img / 255).astype(np.float32)), rtol=1e-5,
+                             atol=1e-6)
+
+
+def test_float_images_outside_the_unit_range_warn_inside_jit(vo_workdir):
+  predict_vo, state = inference.load_vo(vo_workdir[0])
+  prev, cur = _images(1, seed=2)[0], _images(1, seed=3)[0]
+  jitted = jax.jit(predict_vo)
+  with pytest.warns(UserWarning, match=r"expected in \[0, 1\].*pass uint8 images"):
+    jax.block_until_ready(jitted(state, prev * 255, cur * 255))
+  with warnings.catch_warnings():
+    warnings.simplefilter("error")
+    jax.block_until_ready(jitted(state, prev, cur))
+
+
+def test_an_unbatched_image_is_refused_naming_the_argument(vo_workdir, place_workdir):
+  predict_vo, state = inference.load_vo(vo_workdir[0])
+  img = _images(1, b=1)[0, 0]
+  with pytest.raises(ValueError, match=r"predict_vo: img_prev must be a batch \[B, H, W, C\], "
+                     r"got shape \(24, 32, 3\) \(one image: add a batch axis"):
+    jax.jit(predict_vo)(state, img, img)
+  predict_places, state = inference.load_places(place_workdir[0])
+  with pytest.raises(ValueError, match=r"predict_places: image must be a batch"):
+    predict_places(state, np.zeros((32, 32, 3), np.float32))
+
+
+def test_a_loaded_place_network_carries_its_node_poses(place_workdir, vo_workdir, tmp_path):
+  workdir = tmp_path / "locnet"
+  shutil.copytree(place_workdir[0], workdir)
+  assert inference.load(workdir).node_poses is None  # a checkpoint without a training record
+  node_poses = np.random.default_rng(5).normal(size=(5, 3))
+  (workdir / "train_route.json").write_text(json.dumps(
+      {"route": "r", "route_name": "r", "node_poses": node_poses.tolist()}))
+  net = inference.load(workdir)
+  np.testing.assert_array_equal(net.node_poses, node_poses)
+  probs = net.predict_places(net.state, _images(1, b=2, hw=(32, 32))[0])
+  assert net.node_poses[np.argmax(probs, -1)].shape == (2, 3)  # class -> (x_m, y_m, yaw_rad)
+  np.testing.assert_array_equal(inference.load(workdir / "checkpoints").node_poses, node_poses)
+  assert inference.load(vo_workdir[0]).node_poses is None
+  (workdir / "train_route.json").write_text(json.dumps({"node_poses": node_poses[:3].tolist()}))
+  from jtopo.errors import CheckpointError
+  with pytest.raises(CheckpointError, match=r"train_route.json \[node_poses\]: holds 3 node "
+                     r"poses, but the network has 5 classes"):
+    inference.load(workdir)

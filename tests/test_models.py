@@ -6,6 +6,8 @@ the 2-core CI machine; the full-size ones are only instantiated abstractly (`nnx
 
 from __future__ import annotations
 
+import warnings
+
 import chex
 import jax
 import jax.numpy as jnp
@@ -219,6 +221,49 @@ def test_vonet_rejects_mismatched_pair():
   net = models.VONet(rngs=nnx.Rngs(0), **TINY["vonet"])
   with pytest.raises(ValueError, match="one shape"):
     net(jnp.zeros((1, 32, 32, 3)), jnp.zeros((1, 32, 48, 3)))
+
+
+
+def test_normalize_image_takes_uint8_as_its_float_image():
+  rng = np.random.default_rng(0)
+  u8 = rng.integers(0, 256, (2, 4, 6, 3), dtype=np.uint8)
+  out = L.normalize_image(jnp.asarray(u8))
+  assert out.dtype == jnp.float32 and np.all(np.isfinite(out))
+  np.testing.assert_allclose(out, L.normalize_image(jnp.asarray(u8, jnp.float32) / 255.0),
+                             rtol=1e-6, atol=1e-6)
+  with pytest.raises(TypeError, match="uint8 .* or floating point .* got int32"):
+    L.normalize_image(jnp.zeros((1, 4, 4, 3), jnp.int32))
+
+
+def test_a_network_gives_the_same_output_for_uint8_and_float_images():
+  net = models.VONet(rngs=nnx.Rngs(0), **TINY["vonet"])
+  net.eval()
+  rng = np.random.default_rng(1)
+  a, b = (rng.integers(0, 256, (2, 32, 32, 3), dtype=np.uint8) for _ in range(2))
+  out = net(jnp.asarray(a), jnp.asarray(b))
+  assert np.all(np.isfinite(out))
+  np.testing.assert_allclose(out, net(jnp.asarray(a / 255.0, jnp.float32),
+                                      jnp.asarray(b / 255.0, jnp.float32)), rtol=1e-5, atol=1e-6)
+
+
+def test_float_images_outside_the_unit_range_warn():
+  x = jnp.full((1, 4, 4, 3), 0.5)
+  with pytest.warns(UserWarning, match=r"expected in \[0, 1\], got values in \[0.5, 255\].*uint8"):
+    L.normalize_image(x.at[0, 0, 0, 0].set(255.0))
+  with warnings.catch_warnings():
+    warnings.simplefilter("error")
+    L.normalize_image(x)
+    L.normalize_image(jnp.clip(x + 1e-4, 0, 1 + 1e-4))  # rounding beyond 1 is fine
+
+
+@pytest.mark.parametrize("name", ["vonet", "deepvo", "locnet121"])
+def test_an_unbatched_image_is_refused_by_name(name):
+  net = models.build_model(name, rngs=nnx.Rngs(0), **TINY[name])
+  img = jnp.zeros((64, 64, 3))
+  args = (img,) if models.MODEL_KINDS[name] == "place" else (img, img)
+  with pytest.raises(ValueError, match=r"must be a batch \[B, H, W, C\], got shape "
+                     r"\(64, 64, 3\) \(one image: add a batch axis"):
+    net(*args)
 
 
 # Full-size parameter counts, abstractly (no compile, no memory).

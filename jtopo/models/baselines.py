@@ -63,7 +63,10 @@ class AlexNetStream(nnx.Module):
     return x
 
 
-def _check_pair(a, b, name):
+def _check_pair(a, b, name, images: bool = True):
+  if images:
+    L.check_image_batch(a, f"{name}'s img_prev")
+    L.check_image_batch(b, f"{name}'s img_cur")
   if a.shape != b.shape:
     raise ValueError(f"{name} needs two inputs of one shape, got {a.shape} and {b.shape}")
 
@@ -146,7 +149,7 @@ class DepthVONet(nnx.Module):
     self.fc = L.MLP(d, (hidden, 4), act="relu", dropout=dropout, rngs=rngs)
 
   def __call__(self, depth_prev: jax.Array, depth_cur: jax.Array) -> jax.Array:
-    _check_pair(depth_prev, depth_cur, "DepthVONet")
+    _check_pair(depth_prev, depth_cur, "DepthVONet", images=False)
     if depth_prev.ndim == 3:
       depth_prev, depth_cur = depth_prev[..., None], depth_cur[..., None]
     x = jnp.concatenate([depth_prev, depth_cur], axis=-1)

@@ -7,6 +7,7 @@ convolution the same way.
 
 from __future__ import annotations
 
+import warnings
 from typing import Callable, Sequence
 
 import jax
@@ -19,6 +20,8 @@ IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 GRAY_MEAN = (0.449,)
 GRAY_STD = (0.226,)
+# Float images may overshoot [0, 1] by rounding (resizing, colour jitter) without a warning.
+IMAGE_RANGE_TOL = 1e-3
 
 # BatchNorm as in PyTorch (running = 0.9 running + 0.1 batch, eps 1e-5), so imported ImageNet
 # statistics and freshly trained ones mean the same thing.
@@ -40,11 +43,61 @@ def activation(name: str) -> Callable[[jax.Array], jax.Array]:
   return ACTIVATIONS[name]
 
 
-def normalize_image(x: jax.Array) -> jax.Array:
-  """Standardises images `[B, H, W, C]` in [0, 1] with ImageNet (C=3) or grey (C=1) statistics.
+def check_image_batch(x, name: str = "images") -> None:
+  """Raises a ValueError naming `name` unless `x` is a batch of images `[B, H, W, C]`."""
+  if getattr(x, "ndim", None) != 4:
+    shape = tuple(getattr(x, "shape", ()))
+    hint = " (one image: add a batch axis, e.g. img[None])" if len(shape) == 3 else ""
+    raise ValueError(f"{name} must be a batch [B, H, W, C], got shape {shape}{hint}")
 
-  Other channel counts are centred at 0.5 with unit scale 0.25 (a generic, documented choice).
+
+def image_range_warning(lo, hi) -> str | None:
+  """The warning for float images whose values span `[lo, hi]`, or None inside [0, 1]."""
+  lo, hi = float(lo), float(hi)
+  if lo >= -IMAGE_RANGE_TOL and hi <= 1.0 + IMAGE_RANGE_TOL:
+    return None
+  hint = "; 0..255 values: pass uint8 images or divide by 255" if hi > 1.5 else ""
+  return (f"float images are expected in [0, 1], got values in [{lo:.3g}, {hi:.3g}]{hint}")
+
+
+def warn_image_range(lo, hi) -> None:
+  """Warns (`UserWarning`) when float images lie outside [0, 1]; usable as a host callback."""
+  message = image_range_warning(lo, hi)
+  if message:
+    warnings.warn(message, UserWarning, stacklevel=3)
+
+
+def to_float_image(x: jax.Array) -> jax.Array:
+  """uint8 images (0..255) -> float32 in [0, 1]; floating images unchanged.
+
+  Raises:
+    TypeError: another dtype (e.g. uint16 or int32 images), which has no agreed scale.
   """
+  dtype = jnp.dtype(x.dtype)
+  if dtype == jnp.uint8:
+    return jnp.asarray(x, jnp.float32) / 255.0
+  if not jnp.issubdtype(dtype, jnp.floating):
+    raise TypeError(f"images must be uint8 (0..255) or floating point in [0, 1], got {dtype}")
+  return x
+
+
+def normalize_image(x: jax.Array) -> jax.Array:
+  """Standardises images `[B, H, W, C]` with ImageNet (C=3) or grey (C=1) statistics.
+
+  Images are uint8 (0..255, converted to float32 in [0, 1]) or floating point in [0, 1].
+  Other channel counts are centred at 0.5 with unit scale 0.25 (a generic, documented choice).
+  Called outside a trace (an eager `model(x)`), float values outside [0, 1] give a
+  `UserWarning`; inside `jit` the values are unknown here, and `jtopo.inference`'s prediction
+  functions check them at run time instead.
+
+  Raises:
+    ValueError: `x` is not `[B, H, W, C]` (e.g. one unbatched image).
+    TypeError: a dtype other than uint8 or floating point.
+  """
+  check_image_batch(x)
+  x = to_float_image(x)
+  if not isinstance(x, jax.core.Tracer) and x.size:
+    warn_image_range(jnp.min(x), jnp.max(x))
   c = x.shape[-1]
   if c == 3:
     mean, std = IMAGENET_MEAN, IMAGENET_STD

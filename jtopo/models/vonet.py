@@ -128,6 +128,8 @@ class VONet(nnx.Module):
     return self.spp(f)
 
   def __call__(self, img_prev: jax.Array, img_cur: jax.Array) -> jax.Array:
+    L.check_image_batch(img_prev, "VONet's img_prev")
+    L.check_image_batch(img_cur, "VONet's img_cur")
     if img_prev.shape != img_cur.shape:
       raise ValueError(f"VONet needs two images of one shape, got {img_prev.shape} and "
                        f"{img_cur.shape}")
