@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import json
+import os
 import shutil
+import subprocess
+import sys
 import warnings
 
 import jax
@@ -15,6 +18,7 @@ from flax import nnx
 
 from jtopo import checkpoints, inference, models, pure
 from jtopo.train import steps
+from tests.conftest import REPO
 
 TINY_VONET = dict(stem_features=(4, 8), block_layers=(1, 1, 1), fusion_layers=1, growth_rate=4,
                   spp_levels=(1, 2), hidden=16, head_hidden=8)
@@ -192,3 +196,16 @@ def test_a_loaded_place_network_carries_its_node_poses(place_workdir, vo_workdir
   with pytest.raises(CheckpointError, match=r"train_route.json \[node_poses\]: holds 3 node "
                      r"poses, but the network has 5 classes"):
     inference.load(workdir)
+
+
+def test_import_jtopo_gives_inference_and_topometric_on_first_use():
+  code = """
+import sys, jtopo
+assert "jtopo.inference" not in sys.modules and "jtopo.topometric" not in sys.modules
+assert {"inference", "topometric"} <= set(dir(jtopo))
+print(jtopo.inference.load.__module__, jtopo.topometric.fuse_offline.__module__)
+"""
+  env = {**os.environ, "PYTHONPATH": str(REPO)}
+  out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
+                       cwd=REPO, check=True).stdout.split()
+  assert out[0] == "jtopo.inference" and out[1].startswith("jtopo.topometric")
