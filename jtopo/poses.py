@@ -268,6 +268,45 @@ def write_route_csv(path, traj: RouteTrajectory):
   _atomic_write(path, "\n".join(lines) + "\n")
 
 
+# The SE(3) embedding of SE(2) poses that each export format gets by default: KITTI's camera
+# frame (z forward, x right, y down), TUM's z-up world.
+EXPORT_AXES = {"kitti": "kitti", "tum": "z_up", "route": None}
+
+
+def write_trajectory(path, traj: RouteTrajectory, fmt: str, *, axes: str | None = None):
+  """Writes a route trajectory as `fmt`: `"route"` (the route CSV), `"kitti"` or `"tum"`.
+
+  KITTI files get 12 columns (no timestamps, one line a frame, as evo and the devkit read them),
+  TUM files `timestamp tx ty tz qx qy qz qw`. The SE(2) poses are embedded in SE(3) by
+  `geometry.se2_to_se3(poses, axes)`; `axes` defaults to `EXPORT_AXES[fmt]`: `"kitti"` puts
+  `(x_m, y_m, yaw_rad)` at `(t_z, t_x)` and a rotation about y, `"z_up"` at `(t_x, t_y)` and a
+  rotation about z. `read_trajectory` and `geometry.se3_to_se2(T, axes)` give the poses back.
+
+  >>> import tempfile, os, numpy as np
+  >>> traj = RouteTrajectory(np.arange(2), np.array([0.0, 0.1]),
+  ...                        np.array([[0.0, 0.0, 0.0], [1.0, 2.0, 0.5]]))
+  >>> path = os.path.join(tempfile.mkdtemp(), "est.txt")
+  >>> write_trajectory(path, traj, "tum")
+  >>> T, stamps = read_trajectory(path, "tum")
+  >>> np.round(geometry.se3_to_se2(T, "z_up")[1], 6).tolist(), stamps.tolist()
+  ([1.0, 2.0, 0.5], [0.0, 0.1])
+  """
+  if fmt not in FORMATS:
+    raise ValueError(f"unknown pose format {fmt!r}; known: {FORMATS}")
+  if fmt == "route":
+    write_route_csv(path, traj)
+    return
+  poses = np.asarray(traj.poses, np.float64)
+  if not np.all(np.isfinite(poses)):
+    bad = int(np.nonzero(~np.all(np.isfinite(poses), axis=1))[0][0])
+    raise PoseFileError(path, f"refusing to write a non-finite pose at row {bad}: {poses[bad]}")
+  T = geometry.se2_to_se3(poses, axes or EXPORT_AXES[fmt])
+  if fmt == "kitti":
+    write_kitti(path, T)
+  else:
+    write_tum(path, traj.timestamps_s, T)
+
+
 def guess_format(path) -> str:
   """Guesses `kitti`, `tum` or `route` from the first data line of a pose file."""
   for lineno, fields in _lines(path):

@@ -53,6 +53,13 @@ def test_vonet_smoke_then_rerun_resumes_and_continues_the_step_count(route, tmp_
   assert res["t_err_percent"] >= 0 and res["r_err_deg_per_m"] >= 0 and res["num_segments"] > 0
   assert json.loads((wd / "config.json").read_text())["model"] == "vonet"
   assert (wd / "vo_predictions_query_run.csv").exists()
+  # The VO trajectory is a route CSV with the query run's frames and timestamps (fuse, evaluate
+  # and export_trajectory read it).
+  from jtopo import poses
+  traj, truth = (poses.read_route_csv(p) for p in (wd / "vo_trajectory_query_run.csv",
+                                                   route / "query_run" / "poses.csv"))
+  np.testing.assert_array_equal(traj.frames, truth.frames)
+  np.testing.assert_array_equal(traj.timestamps_s, truth.timestamps_s)
   assert _steps(wd) == [1, 2, 3, 4]
   # The same command with more steps resumes from the last checkpoint (step 4).
   r = _run(_cmd("vonet", cfg, wd, f"--config.route={route}", "--config.num_steps=6"))

@@ -44,6 +44,7 @@ from jax.experimental import multihost_utils
 
 from jtopo import checkpoints as ckpt_lib
 from jtopo import configs, pure
+from jtopo import poses as poses_lib
 from jtopo.errors import ConfigError, JtopoError, NumericalError
 from jtopo.train import evaluation, steps
 
@@ -590,8 +591,10 @@ def _evaluate(config, trainer, state, eval_source, ds, route, workdir, task, dep
     if is_main_process():
       _write_csv(workdir / f"vo_predictions_{tag}.csv",
                  "frame,dx_m,dy_m,sin_dyaw,cos_dyaw", np.column_stack([fr, pred]))
-      _write_csv(workdir / f"vo_trajectory_{tag}.csv", "frame,x_m,y_m,yaw_rad",
-                 np.column_stack([frames, est]))
+      # A route CSV (frame, timestamp_s, x_m, y_m, yaw_rad): what `experiments.fuse`,
+      # `experiments.evaluate` and `experiments.export_trajectory` read.
+      poses_lib.write_route_csv(workdir / f"vo_trajectory_{tag}.csv", poses_lib.RouteTrajectory(
+          frames, run.trajectory.timestamps_s, est))
     return out
   eval_ds = pipeline.place_eval_dataset(eval_source, batch_size=config.eval_batch_size,
                                         image_hw=hw, shard_index=jax.process_index(),
