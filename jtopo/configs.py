@@ -30,11 +30,33 @@ import ml_collections
 from jtopo.errors import ConfigError
 
 
+def _installed_experiments_file(path: str) -> pathlib.Path | None:
+  """`experiments/configs/x.py` inside the installed `experiments` package, if it is there.
+
+  The experiments ship with jtopo, so `--config experiments/configs/vonet.py:quick` works from
+  any working directory, not only from a checkout's root.
+  """
+  p = pathlib.Path(path)
+  if p.is_absolute() or not p.parts or p.parts[0] != "experiments":
+    return None
+  spec = importlib.util.find_spec("experiments")
+  if spec is None or not spec.submodule_search_locations:
+    return None
+  candidate = pathlib.Path(list(spec.submodule_search_locations)[0]).parent / p
+  return candidate if candidate.is_file() else None
+
+
 def load_config_file(spec: str) -> ml_collections.ConfigDict:
-  """`"path/to/file.py[:arg]"` -> `get_config(arg)` of that file (`arg` defaults to "")."""
+  """`"path/to/file.py[:arg]"` -> `get_config(arg)` of that file (`arg` defaults to "").
+
+  A relative `experiments/...` path that is not under the working directory is read from the
+  installed `experiments` package.
+  """
   path, _, arg = str(spec).partition(":")
   p = pathlib.Path(path)
   if not p.is_file():
+    p = _installed_experiments_file(path)
+  if p is None:
     raise ConfigError(path, "config file not found")
   name = "jtopo_config_" + "".join(c if c.isalnum() else "_" for c in str(p.absolute()))
   mod_spec = importlib.util.spec_from_file_location(name, p)
