@@ -1,6 +1,6 @@
 """Grids of config overrides run into sub-workdirs, with one comparison table.
 
-An ablation is a list of overrides, not a copy of a config (STYLE.md, point 2):
+An ablation is a list of overrides, not a copy of a config:
 
   python -m experiments.sweep --config experiments/configs/vonet.py:quick \
       --sweep beta=1,10,100 [--sweep learning_rate=1e-3,3e-4] [--config.field=value] \

@@ -1,6 +1,6 @@
-"""Bad inputs not covered elsewhere (issue 7, item 1), and the command lines' answer to them.
+"""Bad inputs not covered elsewhere, and the command lines' answer to them.
 
-Every place a user hands jtopo data has a row in the README's bad-input table; the rows other
+Every place a user hands jtopo data has a row in the bad-input table of docs/reliability.md; the rows other
 test files already cover are referenced there (e.g. `test_route.py::test_truncated_png`). This
 file holds the rest:
 

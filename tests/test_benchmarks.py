@@ -1,6 +1,6 @@
-"""Smoke runs of issue 6's benchmarks: each `main(["--quick", ...])` runs and writes valid JSON.
+"""Smoke runs of the speed benchmarks: each `main(["--quick", ...])` runs and writes valid JSON.
 
-Speed is never asserted here (STYLE.md point 12): a shared CI machine cannot promise a number.
+Speed is never asserted here: a shared CI machine cannot promise a number.
 These only check that the scripts a user runs still work end to end on tiny sizes.
 """
 

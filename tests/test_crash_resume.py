@@ -1,4 +1,4 @@
-"""Crash-safe training (issue 7, item 2): the real `experiments.vonet` CLI, killed and rerun.
+"""Crash-safe training: the real `experiments.vonet` CLI, killed and rerun.
 
 One uninterrupted run of the smoke config is the reference. A second workdir is trained by
 the same command four times over:

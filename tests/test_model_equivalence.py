@@ -1,4 +1,4 @@
-"""The CPU-optimised model code computes what the plain textbook code computes (issue 6).
+"""The CPU-optimised model code computes what the plain textbook code computes.
 
 Speed work may change how a network is computed (a preallocated dense-block buffer instead of
 repeated concatenation, 1x1 convolutions as matrix products), never what: on tiny networks in

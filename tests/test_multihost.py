@@ -1,4 +1,4 @@
-"""Multi-host training (issue 7, item 6): two processes on localhost train one model together.
+"""Multi-host training: two processes on localhost train one model together.
 
 Both run the real command (`python -m experiments.vonet --config ...:smoke`) into one workdir
 with the standard JAX cluster variables (`JAX_COORDINATOR_ADDRESS` on 127.0.0.1 and a free port,

@@ -1,4 +1,4 @@
-"""The route folder: round trip, and every bad input a route can bring (issue 3)."""
+"""The route folder: round trip, and every bad input a route can bring."""
 
 from __future__ import annotations
 

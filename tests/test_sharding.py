@@ -1,4 +1,4 @@
-"""Data-parallel training (issue 7, item 5): 4 devices compute what 1 device computes.
+"""Data-parallel training: 4 devices compute what 1 device computes.
 
 A child process sees 4 CPU devices (`--xla_force_host_platform_device_count=4`, which must be
 set before JAX starts, hence the subprocess). It trains the smoke VONet (BatchNorm and dropout

@@ -465,7 +465,7 @@ def test_detection_indices_are_checked(frames, node_ids, p):
 
 
 # ----------------------------------------------------------------------------------------------
-# The KITTI 00 workload of issue 5
+# The KITTI 00 workload (experiments.benchmarks.fusion_kitti)
 
 
 def test_kitti00_fusion_reaches_target():

@@ -1,7 +1,7 @@
-"""Shared pieces of the speed benchmarks (issue 6): timing, RSS, the matmul peak, tables, JSON.
+"""Shared pieces of the speed benchmarks: timing, RSS, the matmul peak, tables, JSON.
 
-The machine the suite was written on is a shared 2-core CPU whose load changes from second to
-second, so the benchmarks never compare absolute times taken at different moments: the jtopo
+The benchmarks expect a shared machine whose load changes from second to second (a 2-core CPU
+beside other jobs), so they never compare absolute times taken at different moments: the jtopo
 side and the reference side run interleaved in one process (`interleaved`), each timing is the
 median of several repeats, and the figure reported is their ratio.
 """

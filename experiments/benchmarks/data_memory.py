@@ -7,8 +7,7 @@ writing 100,000 frames takes a minute, not an engine's hour), then runs each sta
 process and reports that process's peak RSS: `keyframes` (select + save the topological map),
 `build_vo`, `build_places` (the TFDS ArrayRecord builds) and `stream` (`--stream-batches`
 training batches plus a whole in-order eval pass over the places of the query run). Memory
-that stays flat as the route grows 50x is memory that does not hold the route (issue 7,
-item 7).
+that stays flat as the route grows 50x is memory that does not hold the route.
 
 With `--render` the route is rendered by the ViZDoom engine instead (`jtopo.data.vizdoom.
 make_route` at `--render-size`, a `render` stage in its own process), so the whole path a

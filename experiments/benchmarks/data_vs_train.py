@@ -7,7 +7,7 @@ For VONet `quick` and LocNet-121 `quick` (their configs' batch and input size) i
 training pipeline exactly as `train_and_evaluate` builds it (decode + resize + photometric
 jitter + batching, `experiments/benchmarks/pipeline.py`'s timing) and the jtopo train step on
 the same batch shape, alternately in one process, and reports `data_over_train`: how many
-times faster the data comes than training eats it (issue 6's target: >= 3). The route is a
+times faster the data comes than training eats it (the target: >= 3). The route is a
 synthetic textured one unless `--route` names a real one (decode cost depends on the images
 only through their size and JPEG/PNG content).
 """

@@ -1,6 +1,6 @@
 """Topometric fusion on KITTI 00's real ground truth with simulated VO and place matches.
 
-The workload of issue 5: the ground truth of KITTI odometry sequence 00 (4541 poses, 3.7 km),
+The workload: the ground truth of KITTI odometry sequence 00 (4541 poses, 3.7 km),
 projected to SE(2); odometry made by adding per-step drift noise (a scale bias, a yaw bias and
 white noise; about 3 % translation error over 100-800 m); a map of key-frame nodes every 10
 frames, each within 1 m of the truth; detections at one frame in ten, 90 % of them the right

@@ -8,7 +8,7 @@ LocNet on the current image, and `StreamingLocalizer.step` with the decoded VO i
 place probabilities. Networks run in eval mode through the pure boundary (`jax.jit` of
 `pure.apply_model`), batch 1, as deployed. The fusion step solves its window every `stride`
 frames and only propagates in between, so its median and its worst frame are both reported.
-Issue 6's target: under 50 ms per frame (20 Hz).
+The target: under 50 ms per frame (20 Hz).
 """
 
 from __future__ import annotations

@@ -7,7 +7,7 @@ Without `--route` it renders a ViZDoom route of `--frames` frames at 128x96 (or,
 `--synthetic`, writes pose-dependent textures), builds the TFDS datasets into a temporary
 data_dir and times the training pipelines (decode + resize + augmentation + batching) and the
 eval pipeline. The first batch (worker start-up, compilation-free) is timed apart from the
-steady state. Issue 6 compares these rates with the training step's consumption.
+steady state. `data_vs_train` compares these rates with the training step's consumption.
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""All of issue 6's benchmarks in a row, then one summary against the issue's targets.
+"""All speed benchmarks in a row, then one summary against the speed targets.
 
     python -m experiments.benchmarks.suite              # the full suite (an hour on 2 cores)
     python -m experiments.benchmarks.suite --quick      # tiny sizes, a few minutes
@@ -8,7 +8,7 @@ Each benchmark runs as its own `python -m experiments.benchmarks.<name>` process
 a memory peak of one cannot touch the next) and writes `<out>/<name>.json`; the suite writes
 `<out>/suite.json` with every result and the targets met. The fusion benchmark belongs to the
 topometric code (`experiments/benchmarks/fusion_speed.py`); the suite calls it, and records it
-as missing where that module is not there yet.
+as missing where that module is absent.
 """
 
 from __future__ import annotations
@@ -36,7 +36,7 @@ def _get(results, model, key):
 
 
 def targets(res: dict) -> list[dict]:
-  """Issue 6's targets, with the measured value where the suite has it."""
+  """The speed targets, with the measured value where the suite has it."""
   tt = (res.get("train_throughput") or {}).get("results")
   ct = (res.get("compile_time") or {}).get("results")
   ll = (res.get("localizer_latency") or {}).get("results") or [{}]
@@ -98,9 +98,9 @@ def main(argv=None) -> int:
   print()
   common.print_table([dict(r, measured=r["measured"] if r["measured"] is not None else None,
                            met={True: "yes", False: "no", None: "-"}[r["met"]]) for r in rows],
-                     [("target", "issue 6 target", "s"), ("goal", "goal", "s"),
+                     [("target", "target", "s"), ("goal", "goal", "s"),
                       ("measured", "measured", ".2f"), ("met", "met", "s")],
-                     title="issue 6 targets" + (" (--quick: tiny sizes, not the targets' "
+                     title="speed targets" + (" (--quick: tiny sizes, not the targets' "
                                                 "models)" if args.quick else ""))
   path = common.write_json(args.json or out / "suite.json",
                            {"benchmark": "suite", "quick": args.quick, "runs": runs,

@@ -1,4 +1,4 @@
-"""VONet and LocNet written in PyTorch: the reference side of the speed benchmarks (issue 6).
+"""VONet and LocNet written in PyTorch: the reference side of the speed benchmarks.
 
 The same architecture as `jtopo.models.VONet` / `jtopo.models.LocNet` (layer for layer, same
 widths, ELU, dropout positions, BatchNorm momentum and epsilon), so the FLOPs per step are the

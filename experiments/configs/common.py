@@ -103,11 +103,12 @@ def vo_quick(c: ml_collections.ConfigDict) -> None:
   (about 15 minutes for VONet), Adam from 3e-4 with a cosine decay, no dropout, and pairs at
   frame gaps 0, 1 and 2, each also mirrored left to right (`jtopo.data.pipeline.VOPairs`).
 
-  Why (README, VO diagnosis): with the paper's consecutive pairs, dropout and 2,880 steps every
-  network ended at one constant prediction. Without dropout the training losses fell lower in
-  every comparison; gaps 0-2 show standing still and a double step beside the mapping run's one
-  speed; and VONet's training loss went below the best constant prediction's only after about
-  3,500 steps.
+  Why: at batch 8 and a CPU's step budget, the paper's recipe (consecutive pairs, dropout, Adam
+  at 1e-3) ends every VO network at one constant prediction, the ELU units of its first FC layer
+  at -1 for every input. Without dropout the training losses fall further; gaps 0-2 show
+  standing still and a double step beside the mapping run's one speed; mirroring gives as many
+  turns each way; and VONet's training loss falls below the best constant prediction's after
+  about 3,500 steps, so 8,000 steps leave it room to learn (docs/results.md, Tables 1-2).
   """
   c.num_epochs = 0
   c.num_steps = 8000

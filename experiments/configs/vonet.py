@@ -23,9 +23,9 @@ def get_config(arg: str = "quick"):
   k.hidden = 256
   k.head_hidden = 128
   k.dropout = 0.2
-  # A jtopo option (jtopo.models.VONet, `fc_norm`): BatchNorm on the SPP vector. It keeps
-  # the first FC layer's ELU units alive (0 % saturated against 62 % without), but at batch 8
-  # it did not make VONet learn motion (README, VO diagnosis), so it is off.
+  # A jtopo option (jtopo.models.VONet, `fc_norm`): BatchNorm on the SPP vector, which keeps
+  # the first FC layer's ELU units out of saturation. The paper has no such layer and its batch
+  # statistics are noisy at batch 8, so it is off.
   k.fc_norm = False
   if variant == "smoke":
     k.stem_features = (4, 8)
@@ -42,8 +42,6 @@ def get_config(arg: str = "quick"):
     k.growth_rate = 12
     k.hidden = 128
     k.head_hidden = 64
-    # At the paper's 1e-3 (batch 8, 20 epochs) VONet, DeepVO and cnnBspp all collapsed here to
-    # one constant prediction (the ELU units of the first FC layer saturated at -1 for every
-    # input); the quick recipe starts from 3e-4, without dropout, on pairs at gaps 0-2.
+    # The CPU demo's recipe of every VO network (common.vo_quick says why).
     common.vo_quick(c)
   return c

@@ -8,7 +8,7 @@ by a `valid` mask.
 
 `make_iterator(ds, worker_count)` turns a dataset into an iterator (optionally fed by worker
 processes) whose `get_state()` / `set_state()` checkpoint the position: a resumed run continues
-with the very batches an uninterrupted run would have seen (STYLE.md points 5, 6, 8).
+with the very batches an uninterrupted run would have seen.
 
 Batches (numpy; `B` = batch_size, `(H, W)` = image_hw):
   * VO: `img_prev`, `img_cur` float32 `[B, H, W, 3]` in [0, 1], `target` float32 `[B, 4]`

@@ -185,7 +185,7 @@ class Conv1x1(nnx.Module):
   """A 1x1 convolution computed as a matrix product: `[B, H, W, C_in] -> [B, H, W, C_out]`.
 
   The same math as `nnx.Conv(kernel_size=(1, 1))` (kernel stored as `[1, 1, C_in, C_out]`), but
-  XLA's CPU backend runs it as one GEMM, about 3x faster than `conv_general_dilated` (issue 6).
+  XLA's CPU backend runs it as one GEMM, which is faster there than `conv_general_dilated`.
   """
 
   def __init__(self, in_features: int, out_features: int, *, use_bias: bool = False,

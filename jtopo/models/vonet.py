@@ -89,9 +89,9 @@ class VONet(nnx.Module):
       option, off by default). The SPP vector is max-pooled ELU output, so all its ~2,600
       features have a positive mean; Adam then moves every weight of a hidden unit the same
       way, shifting its pre-activation by about `lr * fan_in * mean` per step (1.7 at 1e-3),
-      and many units end in the ELU's flat negative range for every input (62 % in a quick
-      run). The BatchNorm centres the features and keeps the units alive, at the price of
-      batch-statistics noise at small batches.
+      and many units end in the ELU's flat negative range for every input. The BatchNorm
+      centres the features and keeps the units alive, at the price of batch-statistics noise
+      at small batches.
   """
 
   def __init__(self, in_channels: int = 3, *, stem_features: Sequence[int] = (32, 64),

@@ -5,7 +5,7 @@
 `config.learning_rate`) and reports, every few passes, the training-mode loss, the eval-mode
 loss (BatchNorm's running statistics, no dropout) and the loss of the best constant
 prediction (the per-component median motion). A recipe whose eval-mode loss stays above the
-constant's cannot learn motion at all; the VO quick runs' collapse was found this way.
+constant's cannot learn motion at all: its networks collapse to one constant prediction.
 """
 
 from __future__ import annotations

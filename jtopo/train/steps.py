@@ -172,7 +172,8 @@ class Trainer:
     new_params = optax.apply_updates(state.params, updates)
     new = TrainState(step=state.step + 1, params=new_params, model_state=new_model_state,
                      opt_state=new_opt_state)
-    # A NaN/inf anywhere keeps the last good state: the host stops the run (issue 7, item 3).
+    # A NaN/inf anywhere keeps the last good state: the host then stops the run, naming the
+    # step, with the last good checkpoint intact.
     finite = jnp.isfinite(loss) & jnp.isfinite(grad_norm)
     new = jax.tree.map(lambda n, o: jnp.where(finite, n, o), new, state)
     metrics = {"loss": loss, **terms, "grad_norm": grad_norm,
