@@ -3,8 +3,8 @@
 Conventions every model keeps:
   * constructed as `Model(..., rngs=nnx.Rngs(seed))`; dropout and BatchNorm follow
     `model.train()` / `model.eval()`;
-  * images enter as float32 `[B, H, W, C]` in [0, 1] and are normalised inside (ImageNet
-    statistics for RGB); depth images (DepthVONet) in metres;
+  * images enter as `[B, H, W, C]`, uint8 (0..255) or float in [0, 1], and are normalised
+    inside (ImageNet statistics for RGB); depth images (DepthVONet) in metres;
   * "vo" models map two images to `[B, 4] = [dx, dy, sin dθ, cos dθ]`, "place" models one
     image to logits `[B, num_places]`;
   * no Python-side state: `graphdef, state = nnx.split(model)` and a pure `jax.jit` function of
