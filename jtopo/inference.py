@@ -45,9 +45,6 @@ def _check_inputs(fn_name: str, input_keys, arrays) -> None:
 
   Depth inputs (`[B, H, W]` or `[B, H, W, 1]` metres) have no range to check.
   """
-  if len(arrays) != len(input_keys):
-    raise TypeError(f"{fn_name} takes {len(input_keys)} image argument(s) "
-                    f"({', '.join(input_keys)}), got {len(arrays)}")
   for key, x in zip(input_keys, arrays):
     if key.startswith("depth"):
       if getattr(x, "ndim", None) not in (3, 4):
