@@ -2,20 +2,26 @@
 
 from __future__ import annotations
 
+import fnmatch
 import os
 import subprocess
 import sys
 import tomllib
 
-import setuptools
-
 from jtopo import configs
 from tests.conftest import REPO
 
 
+def _packages(include) -> set[str]:
+  """The packages setuptools' `find` with these `include` patterns collects from the checkout."""
+  tops = [d for d in REPO.iterdir() if (d / "__init__.py").is_file()]
+  names = {".".join(p.parent.relative_to(REPO).parts) for d in tops for p in d.rglob("__init__.py")}
+  return {n for n in names if any(fnmatch.fnmatchcase(n, pattern) for pattern in include)}
+
+
 def test_the_package_ships_the_experiments_and_their_configs():
   find = tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"]
-  found = set(setuptools.find_packages(where=REPO, include=find["find"]["include"]))
+  found = _packages(find["find"]["include"])
   assert {"jtopo", "jtopo.topometric", "experiments", "experiments.configs",
           "experiments.benchmarks"} <= found
   assert not any(p.startswith("tests") for p in found)
