@@ -89,9 +89,9 @@ class VONet(nnx.Module):
       option, off by default). The SPP vector is max-pooled ELU output, so all its ~2,600
       features have a positive mean; Adam then moves every weight of a hidden unit the same
       way, shifting its pre-activation by about `lr * fan_in * mean` per step (1.7 at 1e-3),
-      and many units end in the ELU's flat negative range for every input (62 % in a quick
-      run). The BatchNorm centres the features and keeps the units alive, at the price of
-      batch-statistics noise at small batches.
+      and many units end in the ELU's flat negative range for every input. The BatchNorm
+      centres the features and keeps the units alive, at the price of batch-statistics noise
+      at small batches.
   """
 
   def __init__(self, in_channels: int = 3, *, stem_features: Sequence[int] = (32, 64),
@@ -128,6 +128,8 @@ class VONet(nnx.Module):
     return self.spp(f)
 
   def __call__(self, img_prev: jax.Array, img_cur: jax.Array) -> jax.Array:
+    L.check_image_batch(img_prev, "VONet's img_prev")
+    L.check_image_batch(img_cur, "VONet's img_cur")
     if img_prev.shape != img_cur.shape:
       raise ValueError(f"VONet needs two images of one shape, got {img_prev.shape} and "
                        f"{img_cur.shape}")
