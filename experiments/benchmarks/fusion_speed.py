@@ -4,8 +4,10 @@
 
 The workload is synthetic (a 0.8 m-a-frame trajectory winding through a bounded area, a match
 every 10th frame). Offline times are the best of `--repeats` runs after one compiling run, so
-they measure the solver, not XLA. Rows: the default parameters (t_w = 64, a solve every 16
-frames, 3 iterations), `stride32` (a solve every 32 frames) and the paper mode.
+they measure the solver, not XLA. Rows: the window solver from given matches with the default
+parameters (t_w = 64, a solve every 16 frames), `stride32` (a solve every 32 frames), the
+paper mode, and `filter+solver`, the whole default mode from detections (the place filter over
+a 1,000-node loop, a detection every frame, then the solver: `topometric.fuse_places`).
 """
 
 from __future__ import annotations
@@ -62,6 +64,42 @@ def time_offline(n: int, mode: str, params, repeats: int) -> dict:
           "first_call_seconds": first}
 
 
+def loop_places(n: int, num_nodes: int = 1000, seed: int = 0):
+  """A robot circling a loop of `num_nodes` nodes 1 m apart for `n` frames (0.25 m a frame),
+  with a detection every frame (the right node at 0.6, a random one at 0.3)."""
+  rng = np.random.default_rng(seed)
+  radius = num_nodes / (2 * np.pi)
+  t = np.arange(num_nodes) / radius
+  nodes = np.stack([radius * np.cos(t), radius * np.sin(t), t + np.pi / 2], -1)
+  inc = np.tile([0.25, 0.0, 0.25 / radius], (n - 1, 1))
+  inc = inc + rng.normal(0, [0.01, 0.002, 0.001], inc.shape)
+  true_node = (np.arange(n) // 4) % num_nodes
+  obs_nodes = np.stack([true_node, rng.integers(0, num_nodes, n)], -1).astype(np.int32)
+  obs_probs = np.tile(np.array([0.6, 0.3], np.float32), (n, 1))
+  return inc, nodes, obs_nodes, obs_probs
+
+
+def time_places(n: int, params, repeats: int, num_nodes: int = 1000) -> dict:
+  """The whole default mode (place filter over `num_nodes` nodes + solver), jitted."""
+  inc, nodes, on, op = loop_places(n, num_nodes)
+  graph = topometric.build_graph(nodes, params.filter_neighbours)
+  args = (jnp.asarray(inc, jnp.float32), jnp.asarray(on), jnp.asarray(op), graph,
+          jnp.asarray(nodes[0], jnp.float32), params)
+  t0 = time.perf_counter()
+  out, _ = topometric.fuse_places(*args)
+  out.poses.block_until_ready()
+  first = time.perf_counter() - t0
+  times = []
+  for _ in range(repeats):
+    t0 = time.perf_counter()
+    out, _ = topometric.fuse_places(*args)
+    out.poses.block_until_ready()
+    times.append(time.perf_counter() - t0)
+  best = min(times)
+  return {"poses": n, "nodes": num_nodes, "seconds": best, "poses_per_s": n / best,
+          "us_per_pose": best / n * 1e6, "first_call_seconds": first}
+
+
 def time_streaming(mode: str, params, steps: int = 2000) -> dict:
   """Latency of one step: the pure jitted step, and the class (with input checks)."""
   k = 50
@@ -78,10 +116,9 @@ def time_streaming(mode: str, params, steps: int = 2000) -> dict:
   state = loc.state
   inc = jnp.array([0.8, 0.0, 0.001], jnp.float32)
   pj = jnp.asarray(probs, jnp.float32)
-  nj = jnp.asarray(nodes, jnp.float32)
   for i in range(steps):
     t0 = time.perf_counter()
-    state, pose, _ = loc._step(state, inc, pj, i % 10 == 0, nj)
+    state, pose, _ = loc._step(state, inc, pj, i % 10 == 0, loc.graph)
     pose.block_until_ready()
     raw.append(time.perf_counter() - t0)
   raw, cls = np.asarray(raw[100:]) * 1e3, np.asarray(cls[100:]) * 1e3
@@ -109,6 +146,12 @@ def main(argv=None):
       rows.append(r)
       print(f"{name:<10} {n:>9d} {r['seconds']:>9.3f} {r['poses_per_s']:>12.0f} "
             f"{r['us_per_pose']:>12.2f}", flush=True)
+  for n in sizes:
+    r = time_places(n, topometric.FusionParams(), args.repeats)
+    r["config"] = "filter+solver"
+    rows.append(r)
+    print(f"{'filter+solver':<10} {n:>9d} {r['seconds']:>9.3f} {r['poses_per_s']:>12.0f} "
+          f"{r['us_per_pose']:>12.2f}   ({r['nodes']} nodes)", flush=True)
   stream = [time_streaming("default", topometric.FusionParams()),
             time_streaming("paper", topometric.FusionParams())]
   print(f"{'streaming':<10} {'median_ms':>10} {'p99_ms':>8} {'max_ms':>8} {'class_median_ms':>16}")
