@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-import math
 import os
 import pathlib
 import subprocess
@@ -70,7 +69,10 @@ def test_round_trip(tmp_path, capsys, mode):
   np.testing.assert_allclose(fused.poses[0], vo[0], atol=1e-6)
   err_vo = np.linalg.norm(vo[:, :2] - truth[:, :2], axis=1).max()
   err = np.linalg.norm(fused.poses[:, :2] - truth[:, :2], axis=1).max()
-  assert err < err_vo / 3, (err, err_vo)
+  # The paper mode snaps onto each node. The default mode weighs a match (sigma 1 m) against
+  # the odometry's 10 cm a step and removes the scale error gradually through its calibration:
+  # on 66 m it takes off part of the drift.
+  assert err < (err_vo / 3 if mode == "paper" else 0.8 * err_vo), (err, err_vo)
   # The file holds what the library computes from the same inputs.
   params = topometric.FusionParams(window=16, stride=4)
   node_map = topometric.read_nodes_csv(tmp_path / "nodes.csv")
@@ -125,8 +127,8 @@ def test_missing_file_and_bad_flags(tmp_path, capsys):
   os.remove(tmp_path / "nodes.csv")
   _expect_error(tmp_path, capsys, "nodes.csv: file not found")
   _write_inputs(tmp_path)
-  _expect_error(tmp_path, capsys, "error: --stride: must be >= 1 and divide window", "--stride",
-                "5")
+  err = _expect_error(tmp_path, capsys, "", "--stride", "5")
+  assert err == "error: --stride: must divide window 16, got 5\n"
 
 
 def test_cli_exits_nonzero_without_traceback(tmp_path):
@@ -227,21 +229,55 @@ def test_every_fusion_param_is_a_flag():
     assert type(getattr(args, f.name)) is type(default), flag
 
 
-def test_a_bad_parameter_is_one_line_naming_its_flag(tmp_path, capsys, no_fusion, monkeypatch):
+@pytest.mark.parametrize("flags,message", [
+    (["--delta", "nan"], "error: --delta: must be a finite number, got nan\n"),
+    (["--reset-m", "-5"], "error: --reset-m: must be in (0, inf), got -5\n"),
+    (["--delta", "1.5"], "error: --delta: must be in [0, 1], got 1.5\n"),
+    (["--odo-weight-tr", "0"], "error: --odo-weight-tr: must be in (0, inf), got 0\n"),
+    (["--filter-init-sigma-m=-inf"], "error: --filter-init-sigma-m: must be in (0, inf), got "
+     "-inf\n"),
+    (["--window", "1"], "error: --window: must be in [2, inf), got 1\n"),
+])
+def test_a_bad_parameter_is_one_line_naming_its_flag(tmp_path, capsys, no_fusion, flags,
+                                                     message):
   _write_inputs(tmp_path)
-  assert _run(tmp_path, "--window", "1") == 2
-  err = capsys.readouterr().err
-  assert err.startswith("error: --window: ") and err.count("\n") == 1, err
-  # The message of any field `FusionParams.validate` refuses is spelled with the field's flag.
-  def refuse(self):
-    if math.isnan(self.ambiguity_radius_m):
-      raise ValueError(f"ambiguity_radius_m: must be >= 0, got {self.ambiguity_radius_m}")
-    return self
-
-  monkeypatch.setattr(topometric.FusionParams, "validate", refuse)
-  assert _run(tmp_path, "--ambiguity-radius-m", "nan") == 2
-  assert capsys.readouterr().err == "error: --ambiguity-radius-m: must be >= 0, got nan\n"
+  assert _run(tmp_path, *flags) == 2
+  assert capsys.readouterr().err == message
   assert not (tmp_path / "fused.csv").exists()
+
+
+def test_every_number_flag_refuses_nan(tmp_path, capsys, no_fusion):
+  """The message of any field `FusionParams.validate` refuses is spelled with the field's flag."""
+  _write_inputs(tmp_path)
+  floats = [f for f in dataclasses.fields(topometric.FusionParams) if type(f.default) is float]
+  assert len(floats) > 20
+  for f in floats:
+    flag = "--" + f.name.replace("_", "-")
+    assert _run(tmp_path, flag, "nan") == 2, flag
+    assert capsys.readouterr().err == f"error: {flag}: must be a finite number, got nan\n"
+
+
+def test_a_bad_parameter_exits_with_status_2(tmp_path):
+  _write_inputs(tmp_path)
+  proc = subprocess.run(
+      [sys.executable, "-m", "experiments.fuse", "--odometry", str(tmp_path / "vo.csv"),
+       "--nodes", str(tmp_path / "nodes.csv"), "--detections", str(tmp_path / "det.csv"),
+       "--out", str(tmp_path / "fused.csv"), "--reset-m", "-5"],
+      cwd=REPO, capture_output=True, text=True, timeout=120)
+  assert proc.returncode == 2
+  assert proc.stderr == "error: --reset-m: must be in (0, inf), got -5\n"
+  assert not (tmp_path / "fused.csv").exists()
+
+
+def test_without_detections_the_output_is_the_odometry(tmp_path, capsys):
+  _write_inputs(tmp_path)
+  (tmp_path / "det.csv").write_text("frame,node,probability\n")
+  assert _run(tmp_path) == 0
+  assert "(default mode, 0 matches used)" in capsys.readouterr().out
+  fused = poses.read_route_csv(tmp_path / "fused.csv")
+  vo_file = poses.read_route_csv(tmp_path / "vo.csv")
+  np.testing.assert_array_equal(fused.frames, vo_file.frames)
+  np.testing.assert_allclose(fused.poses, vo_file.poses, rtol=0, atol=1.5e-6)  # 6 decimals
 
 
 def test_csv_files_with_a_byte_order_mark_and_int64_ids(tmp_path, capsys):

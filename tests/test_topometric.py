@@ -1,6 +1,9 @@
-"""Tests of jtopo.topometric: LOESS, the cost terms, the solver, streaming, input validation."""
+"""Tests of jtopo.topometric: LOESS, the cost terms, the solver, streaming, parameters, inputs."""
 
 from __future__ import annotations
+
+import dataclasses
+import math
 
 import chex
 import hypothesis
@@ -12,15 +15,16 @@ import numpy as np
 import pytest
 from jax import enable_x64
 
-from jtopo import geometry, metrics
+from jtopo import geometry
 from jtopo.errors import FusionInputError
-from jtopo.topometric import cost, inputs, loess, matching, solver, streaming
+from jtopo.topometric import cost, inputs, loess, matching, placefilter, solver, streaming
 from jtopo.topometric.cost import FusionParams, Window
 from tests.conftest import require_shared
 
 # One small configuration shared by the solver tests, so each graph compiles once.
 P = FusionParams(window=16, stride=4, iterations=3)
 N = 203  # 202 increments: not a multiple of the stride, so every run ends with a flush
+UTM = np.array([5e5, 5.4e6, 0.0])  # a georeferenced origin (UTM easting, northing)
 
 
 def _truth(n=N, seed=0):
@@ -52,6 +56,24 @@ def _fuse(inc, targets, has, origin, params=P, mode="default"):
   out = solver.fuse_matches(jnp.asarray(inc, jnp.float32), jnp.asarray(targets, jnp.float32),
                             jnp.asarray(has), jnp.asarray(origin, jnp.float32), params, mode)
   return jax.tree.map(np.asarray, out)
+
+
+def _err(a, b):
+  """Translation errors `[N]` between two trajectories."""
+  return np.linalg.norm(np.asarray(a)[..., :2] - np.asarray(b)[..., :2], axis=-1)
+
+
+def _place_workload():
+  """Drifted VO of `_truth()`, nodes every 5th true pose (0.3 m off), dense place probabilities:
+  the right node at 0.9 and every other at 0.02 on every 5th frame, none elsewhere."""
+  truth = _truth()
+  inc = _drifted_vo(truth)
+  nodes = truth[::5].copy()
+  nodes[:, :2] += 0.3
+  probs = np.zeros((N, len(nodes)))
+  probs[::5, :] = 0.02
+  probs[np.arange(0, N, 5), np.arange(len(nodes))] = 0.9
+  return truth, inc, nodes, probs
 
 
 # ----------------------------------------------------------------------------------------------
@@ -137,24 +159,97 @@ def test_odometry_term_by_hand():
   assert float(cost.odometry_term(anchor, poses, incs, 20.0, 100.0)) == pytest.approx(5.0, 1e-5)
 
 
-def test_cost_is_the_sum_of_its_terms():
-  rng = np.random.default_rng(1)
-  w = _random_window(rng, P.window)
-  poses = solver.window_poses(w, jnp.asarray(rng.standard_normal((P.window, 3)), jnp.float32), P)
-  t = cost.cost_terms(poses, w, P)
-  assert float(t["total"]) == pytest.approx(
-      float(t["F"] + t["B"] + P.lambda_smooth * t["S"] + t["O"]), rel=1e-6)
-  assert all(float(t[k]) > 0 for k in ("F", "B", "S", "O"))
+def test_cauchy_kernel():
+  rho = lambda sq, s=3.0: float(cost.cauchy(jnp.float32(sq), s))
+  assert rho(9.0) == pytest.approx(9.0 * np.log(2.0), rel=1e-6)  # a residual at the scale
+  assert rho(36.0, 6.0) == pytest.approx(36.0 * np.log(2.0), rel=1e-6)
+  assert rho(0.0) == 0.0
+  for sq in (1e-4, 1e-2):  # small residuals count as the quadratic
+    assert rho(sq) == pytest.approx(sq, rel=sq / 9.0)
+  assert rho(100.0) < 100.0 / 3
+  # The influence d rho(r^2) / d r = 2 r / (1 + r^2 / s^2) peaks at r = s and falls as 1 / r.
+  influence = jax.vmap(jax.grad(lambda r: cost.cauchy(r**2, 3.0)))
+  r = jnp.array([0.5, 1.0, 2.0, 3.0, 4.0, 6.0, 10.0, 30.0])
+  g = np.asarray(influence(r))
+  np.testing.assert_allclose(g, 2 * r / (1 + r**2 / 9.0), rtol=1e-5)
+  assert np.argmax(g) == 3 and g[3] == pytest.approx(3.0, rel=1e-6)
+  assert g[-1] < g[3] / 5
+
+
+def test_place_terms_by_hand():
+  params = FusionParams(place_sigma_m=1.0, place_sigma_yaw_rad=0.1, robust_scale=3.0)
+  poses = jnp.array([[0.0, 0.0, 0.0], [3.0, 4.0, 0.3]])
+  targets = jnp.array([[0.0, 0.0, 0.1], [0.0, 0.0, 0.0]])
+  got = cost.place_terms(poses, targets, jnp.array([2.0, 1.0]), jnp.array([1.0, 0.5]), params)
+  # Pose 0: a 1-sigma yaw residual; pose 1: a 5-sigma translation and a 3-sigma yaw residual.
+  want = 9 * np.log(1 + 1 / 9) + 9 * np.log(1 + 25 / 9) + 0.5 * 9 * np.log(2.0)
+  assert float(got) == pytest.approx(want, rel=1e-5)
+  # The whitening: twice the sigma is a quarter of the squared residual.
+  wide = cost.place_terms(poses, targets, jnp.array([0.0, 1.0]), jnp.array([0.0, 0.0]),
+                          params.replace(place_sigma_m=2.0))
+  assert float(wide) == pytest.approx(9 * np.log(1 + 25 / 36), rel=1e-5)
+
+
+def test_cost_terms_by_hand_on_a_tiny_window():
+  """F, B, S, O of a 4-pose window against values worked out from their definitions."""
+  params = FusionParams(window=4, stride=2, span=1.0, place_sigma_m=2.0, place_sigma_yaw_rad=0.1,
+                        robust_scale=3.0, lambda_tr=np.log(2.0) / 2, lambda_theta=np.log(2.0),
+                        lambda_smooth=0.5, odo_weight_tr=100.0, odo_weight_theta=400.0)
+  anchor = np.array([1.0, 2.0, 0.3])
+  inc = np.array([[1.0, 0.0, 0.5], [1.0, 0.1, -1.0], [1.0, 0.0, 1.0], [0.8, 0.0, -1.0]])
+  vo = solver_np_accumulate(inc, anchor)[1:]  # a zigzag: far from any local quadratic
+  poses = vo.copy()
+  poses[3] += [0.6, 0.0, 0.05]  # the newest pose, off the VO
+  targets = vo.copy()
+  targets[0] += [40.0, 0.0, 0.0]  # weight 0: ignored
+  targets[1] += [3.0, 4.0, 0.2]
+  weights = np.array([0.0, 0.8, 0.0, 1.0])
+  w = Window(*(jnp.asarray(a, jnp.float32) for a in (anchor, inc, targets, weights, np.ones(4))))
+  t = {k: float(v) for k, v in cost.cost_terms(jnp.asarray(poses, jnp.float32), w, params).items()}
+  # F: the newest pose, 0.6 m (0.3 sigma) and 0.05 rad (0.5 sigma) off its target, weight 1.
+  f = 9 * np.log(1 + 0.09 / 9) + 9 * np.log(1 + 0.25 / 9)
+  # B: pose 1, age t - tau = 2: 5 m (2.5 sigma) and 0.2 rad (2 sigma) off; the decays are 1/2
+  # (translation) and 1/4 (yaw) of its weight 0.8.
+  b = 0.4 * 9 * np.log(1 + 6.25 / 9) + 0.2 * 9 * np.log(1 + 4 / 9)
+  # O: the last increment is 0.6 m and 0.05 rad longer than the VO's.
+  o = 100.0 * 0.36 + 400.0 * 0.05**2
+  # S: the correction w.r.t. the VO chain (anchor row first) is 0.6 m at the last row only, so
+  # S = 0.36 ||(I - H) e_4||^2, H the LOESS matrix of the 5 window points.
+  H = loess.smoother_matrix(np.arange(5.0), 1.0)
+  s = 0.36 * np.sum((np.eye(5) - H)[:, 4] ** 2)
+  assert s > 1e-3
+  assert t["F"] == pytest.approx(f, rel=1e-4)
+  assert t["B"] == pytest.approx(b, rel=1e-4)
+  assert t["O"] == pytest.approx(o, rel=1e-4)
+  assert t["S"] == pytest.approx(s, rel=1e-3)
+  assert t["total"] == pytest.approx(f + b + 0.5 * s + o, rel=1e-4)
+  # S smooths the correction, not the trajectory: at the VO (no correction) it is 0, though
+  # the zigzag's own LOESS residual is large.
+  at_vo = cost.cost_terms(jnp.asarray(vo, jnp.float32), w, params)
+  assert float(at_vo["S"]) == pytest.approx(0.0, abs=1e-9)
+  assert float(at_vo["O"]) == pytest.approx(0.0, abs=1e-6)
+  pts = np.concatenate([anchor[None, :2], vo[:, :2]])
+  assert float(cost.smoothness_term(jnp.asarray(pts), jnp.asarray(H))) > 0.05
+  # A virtual slot (valid 0) has no O and no S row.
+  virtual = w.replace(valid=jnp.array([0.0, 1.0, 1.0, 1.0]))
+  poses0 = poses.copy()
+  poses0[0] += [0.0, 0.5, 0.0]
+  t0 = cost.cost_terms(jnp.asarray(poses0, jnp.float32), virtual, params)
+  t1 = cost.cost_terms(jnp.asarray(poses0, jnp.float32), w, params)
+  assert float(t1["O"] - t0["O"]) == pytest.approx(100.0 * 0.5**2, rel=1e-3)  # pose 0's step
 
 
 def _random_window(rng, window, dtype=np.float32):
+  """A window with matches at about 40 % of the poses, every third target far beyond the
+  Cauchy kernel's scale (the kernel's tail is differentiated too)."""
   inc = np.stack([rng.uniform(0.5, 1.0, window), 0.05 * rng.standard_normal(window),
                   0.05 * rng.standard_normal(window)], -1)
   targets = np.asarray(solver_np_accumulate(inc, np.zeros(3)))[1:]
   targets[:, :2] += rng.standard_normal((window, 2))
+  targets[::3, :2] += 6.0
   targets[:, 2] += 0.1 * rng.standard_normal(window)
   weights = (rng.uniform(size=window) < 0.4).astype(dtype)
-  weights[-1] = 1.0
+  weights[0] = weights[-1] = 1.0
   return Window(jnp.asarray([0.3, -0.2, 0.4], dtype), jnp.asarray(inc, dtype),
                 jnp.asarray(targets, dtype), jnp.asarray(weights), jnp.ones(window, dtype))
 
@@ -221,6 +316,28 @@ def test_curvature_bound_bounds_the_hessian():
       assert eig.min() > 1.0  # O's 2 I dominates: the window problem is well conditioned
 
 
+def test_without_matches_the_objective_is_least_at_zero():
+  """With no match the cost is 0 at the VO (z = 0), where its gradient vanishes: the fusion
+  leaves an unmatched window's odometry as it is, however the odometry bends."""
+  with enable_x64():
+    rng = np.random.default_rng(7)
+    params = FusionParams(window=8, stride=2)
+    w = jax.tree.map(lambda a: jnp.asarray(a, jnp.float64), _random_window(rng, 8, np.float64))
+    zigzag = w.increments.at[:, 2].set(jnp.asarray([0.6, -0.9] * 4))
+    w = w.replace(increments=zigzag, weights=jnp.zeros(8))
+    H = cost.window_smoother(params, jnp.float64)
+    obj = jax.jit(lambda z: solver.objective(z, w, params, H))
+    zero = jnp.zeros((8, 3))
+    assert abs(float(obj(zero))) < 1e-20
+    np.testing.assert_allclose(np.asarray(jax.jit(jax.grad(obj))(zero)), 0.0, atol=1e-12)
+    for _ in range(3):
+      assert float(obj(jnp.asarray(0.1 * rng.standard_normal((8, 3))))) > 0.0
+    # The solver goes there from anywhere.
+    z0 = jnp.asarray(rng.standard_normal((8, 3)))
+    z = jax.jit(lambda z0: solver.solve_window(w, z0, params.replace(iterations=20), H))(z0)
+    assert float(jnp.abs(z).max()) < 0.05 * float(jnp.abs(z0).max())
+
+
 # ----------------------------------------------------------------------------------------------
 # The solver
 
@@ -231,17 +348,18 @@ def test_solver_removes_injected_drift():
   vo = solver_np_accumulate(inc, truth[0])
   has = (np.arange(N) % 10) == 0
   out = _fuse(inc, truth, has, truth[0])
-  err_vo = np.linalg.norm(vo[:, :2] - truth[:, :2], axis=1)
-  err = np.linalg.norm(out.poses[:, :2] - truth[:, :2], axis=1)
-  assert err_vo.max() > 10.0
-  # A constant bias is not white noise: the fixed-lag smoother keeps a lag of about 1 m with
-  # this short test window (0.55 m with the default t_w = 64), 1/15 of the drift.
-  assert err.max() < err_vo.max() / 15, (err.max(), err_vo.max())
-  assert err.mean() < 1.0
-  assert out.accepted[has][1:].all()
+  err_vo, err = _err(vo, truth), _err(out.poses, truth)
+  assert err_vo.max() > 30.0
+  # A match (sigma 1 m) pulls against the odometry's 10 cm a step, so a constant bias leaves a
+  # lag of a few metres with this short window (the calibration absorbs the rest over time); the
+  # drift no longer grows.
+  assert err.max() < err_vo.max() / 7, (err.max(), err_vo.max())
+  assert err.mean() < err_vo.mean() / 5, (err.mean(), err_vo.mean())
+  assert err[-50:].max() < err[-100:-50].max() + 0.5
+  assert out.accepted[has][1:].all() and not out.accepted[~has].any()
   # The paper mode also removes it (it snaps onto the nodes).
   paper = _fuse(inc, truth, has, truth[0], mode="paper")
-  assert np.linalg.norm(paper.poses[:, :2] - truth[:, :2], axis=1).max() < 1.0
+  assert _err(paper.poses, truth).max() < 1.0
 
 
 def test_lbfgs_solver_agrees_with_heavy_ball():
@@ -254,42 +372,93 @@ def test_lbfgs_solver_agrees_with_heavy_ball():
   assert np.abs(a.poses[:, :2] - b.poses[:, :2]).max() < 0.05
 
 
-def test_confident_wrong_match_is_gated():
+def test_a_far_match_pulls_little():
+  """The Cauchy kernel: a wrong match (below the re-localization confidence) far from the
+  estimate moves the trajectory less than a near one; the paper's snap is dragged away."""
   truth = _truth()
   inc = _drifted_vo(truth, scale=1.01, yaw_bias_rad=0.0)
-  has = (np.arange(N) % 10) == 0
-  without = has.copy()
-  without[100] = False
+  weights = ((np.arange(N) % 10) == 0) * 0.5
+  without = weights.copy()
+  without[100] = 0.0
   base = _fuse(inc, truth, without, truth[0])  # frame 100 without any detection
+  shift = {}
+  for name, off in (("near", [0.0, 3.0]), ("far", [40.0, -30.0])):
+    moved = truth.copy()
+    moved[100, :2] += off
+    out = _fuse(inc, moved, weights, truth[0])
+    assert out.accepted[100]
+    shift[name] = _err(out.poses, base.poses).max()
+  assert shift["far"] < 0.05 and shift["far"] < shift["near"] / 4, shift
   wrong = truth.copy()
-  wrong[100, :2] += [40.0, -30.0]  # a confident match 50 m from the truth
-  far = _fuse(inc, wrong, has, truth[0])
-  assert not far.accepted[100]
-  np.testing.assert_allclose(far.poses, base.poses, atol=1e-5)
-  # Inside the gate (2.5 m < gate_m = 3 m) it is used, and moves no pose by more than the gate.
-  near = truth.copy()
-  near[100, :2] += [1.5, 2.0]
-  moved = _fuse(inc, near, has, truth[0])
-  assert moved.accepted[100]
-  shift = np.linalg.norm(moved.poses[:, :2] - base.poses[:, :2], axis=1)
-  assert 0.1 < shift.max() <= P.gate_m
-  # Without the gate (the paper's procedure) the far match drags the trajectory away.
-  paper = _fuse(inc, wrong, has, truth[0], mode="paper")
-  assert np.linalg.norm(paper.filtered[100, :2] - truth[100, :2]) > 40.0  # snapped onto it
-  assert np.linalg.norm(paper.poses[100, :2] - truth[100, :2]) > 3 * P.gate_m
+  wrong[100, :2] += [40.0, -30.0]
+  paper = _fuse(inc, wrong, weights > 0, truth[0], mode="paper")
+  assert _err(paper.filtered[100], truth[100]) > 40.0  # snapped onto it
+  assert _err(paper.poses[100], truth[100]) > 5.0
 
 
-def test_gate_widens_with_distance_since_last_match():
+def test_a_far_confident_match_relocalizes():
+  """The robot is carried 32 m at frame 100 (a kidnapping the odometry does not see)."""
   truth = _truth()
-  inc = _drifted_vo(truth, scale=1.06, yaw_bias_rad=0.0)  # 6 % too long
-  has = np.zeros(N, bool)
-  has[[40, 190]] = True  # a 150-frame (120 m) gap: the drift exceeds gate_m = 3 m
-  out = _fuse(inc, truth, has, truth[0])
-  vo = solver_np_accumulate(inc, truth[0])
-  assert np.linalg.norm(vo[190, :2] - truth[190, :2]) > 2 * P.gate_m
-  assert out.accepted[40] and out.accepted[190]
-  fixed = _fuse(inc, truth, has, truth[0], P.replace(gate_per_m=0.0))  # a gate that never grows
-  assert fixed.accepted[40] and not fixed.accepted[190]
+  inc = geometry.increments_np(truth)
+  kidnapped = truth.copy()
+  kidnapped[100:, :2] += [25.0, -20.0]
+  has = (np.arange(N) % 10) == 0
+  out = _fuse(inc, kidnapped, has, truth[0])
+  err = _err(out.poses, kidnapped)
+  assert err[:100 - P.window - P.stride].max() < 0.2  # before: the poses that had left
+  assert err[100:].max() < 0.5, err[100:].max()
+  assert _err(out.filtered, kidnapped)[101:].max() < 0.5
+  # Without re-localization the far matches barely pull (Cauchy): the estimate stays lost.
+  lost = _fuse(inc, kidnapped, has, truth[0], P.replace(reset_m=np.inf))
+  assert _err(lost.poses, kidnapped)[100:].min() > 25.0
+  # A far match that turns the robot around is not near-certain enough to trust.
+  turned = kidnapped.copy()
+  turned[100:, 2] += np.pi
+  out = _fuse(inc, turned, has, truth[0])
+  assert _err(out.poses, kidnapped)[100:].min() > 25.0
+
+
+def test_scale_estimate_converges():
+  """A straight corridor (nodes 1.5 m apart, one detection a frame) driven with odometry 30 %
+  too long: the online scale estimate approaches the true correction 1 / 1.3."""
+  n = N
+  truth = geometry.accumulate_np(np.tile([0.5, 0.0, 0.0], (n - 1, 1)))
+  inc = geometry.increments_np(truth)
+  inc[:, 0] *= 1.3
+  nodes = truth[::3]
+  det = (np.arange(n), np.arange(n) // 3, np.full(n, 0.9))
+  out = solver.fuse_offline(inc, nodes, detections=det, params=P)
+  assert out.scale[0] == 1.0
+  np.testing.assert_allclose(out.scale[-40:], 1 / 1.3, rtol=0.03)
+  vo = geometry.accumulate_np(inc)
+  assert _err(out.poses, truth)[-40:].max() < _err(vo, truth)[-40:].min() / 20
+
+
+def test_no_matches_returns_the_odometry():
+  _, inc, nodes, probs = _place_workload()
+  origin = UTM + [3.0, -4.0, 2.5]
+  vo = geometry.accumulate_np(inc, origin)
+  np.testing.assert_allclose(vo, solver_np_accumulate(inc, origin), atol=1e-6)
+  for kwargs in ({}, {"place_probs": np.zeros_like(probs)}):
+    out = solver.fuse_offline(inc, nodes + UTM, origin=origin, params=P, **kwargs)
+    np.testing.assert_allclose(out.poses, vo, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(out.increments, inc, rtol=0, atol=1e-12)
+    assert not out.accepted.any()
+    np.testing.assert_array_equal(out.scale, 1.0)
+
+
+def test_georeferenced_origin_changes_nothing():
+  """The same workload at the origin and 5e5 m east, 5.4e6 m north (nodes moved too)."""
+  truth, inc, nodes, probs = _place_workload()
+  local = solver.fuse_offline(inc, nodes, place_probs=probs, origin=truth[0], params=P)
+  far = solver.fuse_offline(inc, nodes + UTM, place_probs=probs, origin=truth[0] + UTM,
+                            params=P)
+  assert local.accepted.sum() >= 10
+  np.testing.assert_array_equal(far.accepted, local.accepted)
+  np.testing.assert_array_equal(far.poses[0], truth[0] + UTM)  # the start pose, exactly
+  np.testing.assert_allclose(far.poses - UTM, local.poses, rtol=0, atol=1e-3)
+  np.testing.assert_allclose(far.filtered - UTM, local.filtered, rtol=0, atol=1e-3)
+  assert _err(local.poses, truth).max() < _err(solver_np_accumulate(inc, truth[0]), truth).max()
 
 
 def test_fuse_batch_vmaps_over_trajectories():
@@ -314,28 +483,37 @@ def test_block_update_compiles_once():
   for k in range(6):
     inc = jnp.asarray(rng.uniform(0.5, 1.0, (P.stride, 3)) * [1, 0.1, 0.01], jnp.float32)
     # Changing float parameters (a sweep over lambda) does not retrace either.
-    params = P.replace(lambda_smooth=0.1 * k, delta=0.5 + 0.05 * k)
+    params = P.replace(lambda_smooth=0.1 * k, place_sigma_m=0.5 + 0.1 * k)
     state, out = fn(state, inc, jnp.zeros((P.stride, 3)), jnp.zeros(P.stride, bool), params)
   assert np.isfinite(np.asarray(out["filtered"])).all()
 
 
 # ----------------------------------------------------------------------------------------------
-# Matching: confidence and ambiguity
+# Matching by the paper's rule (the paper mode)
 
 
-def test_ambiguous_matches_are_not_confident():
+def test_delta_rule():
   nodes = np.array([[0.0, 0, 0], [2.0, 0, 0], [80.0, 0, 0]])
   probs = np.array([
-      [0.50, 0.45, 0.05],  # two neighbouring key-frames share the mass: not ambiguous
-      [0.50, 0.00, 0.45],  # two places 80 m apart: ambiguous
-      [0.90, 0.00, 0.10],  # a clear winner
-      [0.30, 0.20, 0.10],  # below delta
+      [0.50, 0.45, 0.05],  # at delta: confident
+      [0.49, 0.00, 0.45],  # below delta
+      [0.40, 0.00, 0.60],  # the best node is the match, wherever it lies
+      [0.50, 0.00, 0.50],  # a tie goes to the lower node
   ])
-  m = matching.matches_from_probs(probs, nodes, FusionParams())
-  assert np.asarray(m.has_match).tolist() == [True, False, True, False]
-  assert np.asarray(m.ambiguous).tolist() == [False, True, False, False]
-  lit = matching.matches_from_probs(probs, nodes, FusionParams(), literal=True)
-  assert np.asarray(lit.has_match).tolist() == [True, True, True, False]
+  m = jax.tree.map(np.asarray, matching.matches_from_probs(probs, nodes, FusionParams()))
+  assert m.has_match.tolist() == [True, False, True, True]
+  assert m.node.tolist() == [0, 0, 2, 0]
+  np.testing.assert_allclose(m.probability, [0.5, 0.49, 0.6, 0.5])
+  np.testing.assert_allclose(m.weight, [1.0, 0.0, 1.0, 1.0])
+  np.testing.assert_allclose(m.targets, nodes[[0, 0, 2, 0]])
+  strict = matching.matches_from_probs(probs, nodes, FusionParams(delta=0.55))
+  assert np.asarray(strict.has_match).tolist() == [False, False, True, False]
+  # Sparse rows in any order give the same matches; a frame without rows has none.
+  fi, ni = np.nonzero(probs)
+  order = np.random.default_rng(0).permutation(len(fi))
+  sparse = matching.matches_from_detections(fi[order], ni[order], probs[fi, ni][order], nodes, 5)
+  assert sparse.has_match.tolist() == [True, False, True, True, False]
+  assert sparse.node.tolist() == [0, 0, 2, 0, -1]
 
 
 def test_sparse_and_dense_matching_agree():
@@ -344,47 +522,128 @@ def test_sparse_and_dense_matching_agree():
   probs = rng.uniform(size=(40, 6)) * (rng.uniform(size=(40, 6)) < 0.4)
   probs[probs.sum(1) == 0, 0] = 0.3
   fi, ni = np.nonzero(probs)
-  params = FusionParams(ambiguity_ratio=0.7, ambiguity_radius_m=10.0)
-  dense = matching.matches_from_probs(probs, nodes, params)
+  params = FusionParams(delta=0.6)
+  dense = jax.tree.map(np.asarray, matching.matches_from_probs(probs, nodes, params))
   sparse = matching.matches_from_detections(fi, ni, probs[fi, ni], nodes, 40, params)
-  np.testing.assert_array_equal(np.asarray(dense.has_match), sparse.has_match)
-  np.testing.assert_array_equal(np.asarray(dense.ambiguous), sparse.ambiguous)
-  sel = sparse.has_match
-  np.testing.assert_allclose(np.asarray(dense.targets)[sel], sparse.targets[sel], atol=1e-5)
+  assert 0 < sparse.has_match.sum() < 40
+  np.testing.assert_array_equal(dense.has_match, sparse.has_match)
+  np.testing.assert_array_equal(dense.node, sparse.node)
+  np.testing.assert_allclose(dense.probability, sparse.probability, atol=1e-6)
+  np.testing.assert_allclose(dense.weight, sparse.weight)
+  np.testing.assert_allclose(dense.targets, sparse.targets, atol=1e-5)
 
 
 # ----------------------------------------------------------------------------------------------
 # Streaming == offline
 
 
-@pytest.mark.parametrize("mode", ["default", "paper"])
-def test_streaming_agrees_with_offline(mode):
-  n = N  # the shape the other tests compiled for
-  truth = _truth(n)
-  inc = _drifted_vo(truth)
-  nodes = truth[::5].copy()
-  nodes[:, :2] += 0.3
-  probs = np.zeros((n, len(nodes)))
-  probs[::5, :] = 0.02
-  probs[np.arange(0, n, 5), np.arange(len(nodes))] = 0.9
-  offline = solver.fuse_offline(inc, nodes, place_probs=probs, origin=truth[0], params=P,
+@pytest.mark.parametrize("mode,params", [("default", P.replace(filter_smooth=False)),
+                                         ("paper", P)])
+def test_streaming_agrees_with_offline(mode, params):
+  truth, inc, nodes, probs = _place_workload()
+  offline = solver.fuse_offline(inc, nodes, place_probs=probs, origin=truth[0], params=params,
                                 mode=mode)
-  loc = streaming.StreamingLocalizer(nodes, P, mode, origin=truth[0])
-  live = np.stack([loc.step(inc[i], probs[i + 1]) for i in range(n - 1)])
+  loc = streaming.StreamingLocalizer(nodes, params, mode, origin=truth[0])
+  live = np.stack([loc.step(inc[i], probs[i + 1]) for i in range(N - 1)])
   np.testing.assert_allclose(live, offline.filtered[1:], atol=1e-3)
   np.testing.assert_allclose(loc.trajectory(), offline.poses, atol=1e-3)
   assert offline.accepted.sum() >= 10
 
 
 def test_streaming_step_compiles_once():
-  params = P
+  nodes = np.stack([np.arange(10.0) * 2.0, np.zeros(10), np.zeros(10)], -1)
+  graph = placefilter.build_graph(nodes, P.filter_neighbours)
   step = jax.jit(chex.assert_max_traces(
-      lambda s, i, t, h: streaming.step(s, i, t, h, params), n=1))
-  state = streaming.init(jnp.zeros(3), params)
-  for k in range(2 * params.stride + 1):
-    state, pose, _ = step(state, jnp.array([0.8, 0.0, 0.01]), jnp.array([0.8 * k, 0.0, 0.0]),
-                          jnp.asarray(k % 3 == 0))
+      lambda s, i, on, op, p: streaming.step(s, i, on, op, graph, p), n=1))
+  state = streaming.init(jnp.zeros(3), graph, P)
+  top = P.filter_top
+  for k in range(2 * P.stride + 1):
+    obs_nodes = jnp.full((top,), -1, jnp.int32).at[0].set(k // 2)
+    obs_probs = jnp.zeros((top,), jnp.float32).at[0].set(0.9 if k % 3 == 0 else 0.0)
+    # Float parameters are traced: a sweep does not retrace.
+    params = P.replace(filter_obs_gain=10.0 + k, reset_m=8.0 + k)
+    state, pose, _ = step(state, jnp.array([0.8, 0.0, 0.01]), obs_nodes, obs_probs, params)
   assert np.isfinite(np.asarray(pose)).all()
+  assert float(pose[0]) > 0.8 * 2 * P.stride
+
+
+# ----------------------------------------------------------------------------------------------
+# Parameters
+
+
+FIELDS = dataclasses.fields(FusionParams)
+
+
+def _refusal(**kwargs) -> str:
+  """The one-line message `FusionParams(**kwargs).validate()` raises."""
+  with pytest.raises(ValueError) as e:
+    FusionParams(**kwargs).validate()
+  message = str(e.value)
+  assert "\n" not in message, message
+  return message
+
+
+@pytest.mark.parametrize("name", [f.name for f in FIELDS])
+def test_every_param_refuses_nan(name):
+  assert _refusal(**{name: math.nan}).startswith(f"{name}: must be "), name
+
+
+@pytest.mark.parametrize("name", [f.name for f in FIELDS])
+def test_every_param_keeps_to_its_range(name):
+  """Each field refuses the values just outside its declared range and infinities unless it
+  allows them; its default is inside."""
+  f = next(f for f in FIELDS if f.name == name)
+  meta = f.metadata
+  assert meta.get("help"), name
+  FusionParams(**{name: f.default}).validate()
+  if "choices" in meta:
+    assert _refusal(**{name: "foo"}) == f"{name}: must be one of {list(meta['choices'])}, got 'foo'"
+    return
+  if isinstance(f.default, bool):
+    assert _refusal(**{name: 1}) == f"{name}: must be true or false, got 1"
+    return
+  step = 1 if isinstance(f.default, int) else 0.5
+  if meta.get("lo") is not None:
+    bad = meta["lo"] if meta.get("open_lo") else meta["lo"] - step
+    assert _refusal(**{name: bad}).startswith(f"{name}: must be in "), name
+  if meta.get("hi") is not None:
+    bad = meta["hi"] if meta.get("open_hi") else meta["hi"] + step
+    assert _refusal(**{name: bad}).startswith(f"{name}: must be in "), name
+  if isinstance(f.default, int):
+    assert _refusal(**{name: float(f.default)}) == f"{name}: must be an integer, got " \
+        f"{float(f.default)!r}"
+  elif meta.get("allow_inf"):
+    FusionParams(**{name: math.inf}).validate()
+  else:
+    assert _refusal(**{name: math.inf}) == f"{name}: must be a finite number, got inf"
+
+
+def test_param_messages():
+  assert _refusal(delta=-0.1) == "delta: must be in [0, 1], got -0.1"
+  assert _refusal(delta=1.5) == "delta: must be in [0, 1], got 1.5"
+  assert _refusal(delta=math.nan) == "delta: must be a finite number, got nan"
+  FusionParams(delta=0.0).validate()
+  FusionParams(delta=1.0).validate()
+  assert _refusal(lambda_smooth=-1.0) == "lambda_smooth: must be in [0, inf), got -1"
+  assert _refusal(odo_weight_tr=-5.0) == "odo_weight_tr: must be in (0, inf), got -5"
+  assert _refusal(odo_weight_theta=0.0) == "odo_weight_theta: must be in (0, inf), got 0"
+  assert _refusal(filter_floor=1.0) == "filter_floor: must be in [0, 1), got 1"
+  assert _refusal(reset_m=-5.0) == "reset_m: must be in (0, inf), got -5"
+  assert _refusal(method="foo") == "method: must be one of ['sgd', 'lbfgs'], got 'foo'"
+  assert _refusal(window=16, stride=5) == "stride: must divide window 16, got 5"
+  assert _refusal(window=True) == "window: must be an integer, got True"
+  assert _refusal(delta="abc") == "delta: must be a number, got 'abc'"
+  FusionParams(window=16, stride=16).validate()
+
+
+def test_bad_params_are_fusion_input_errors():
+  inc = np.tile([0.8, 0.0, 0.0], (9, 1))
+  nodes = np.zeros((2, 3))
+  with pytest.raises(FusionInputError) as e:
+    solver.fuse_offline(inc, nodes, params=FusionParams(delta=math.nan))
+  assert str(e.value) == "[params]: delta: must be a finite number, got nan"
+  with pytest.raises(FusionInputError, match=r"^\[params\]: stride: must divide window 64"):
+    solver.fuse_offline(inc, nodes, params=FusionParams(stride=5), mode="paper")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -440,12 +699,17 @@ _garbage_arrays = st.one_of(
 def test_garbage_inputs_only_raise_fusion_input_errors(inc, nodes, probs, det, origin):
   kwargs = {"place_probs": probs} if det is None else {"detections": det}
   try:
-    out_inc, m, out_origin = solver.prepare_inputs(inc, nodes, origin=origin, **kwargs)
+    out_inc, out_nodes, obs_nodes, obs_probs, out_origin = solver.prepare_inputs(
+        inc, nodes, origin=origin, **kwargs)
   except FusionInputError:
     return
   # Whatever was accepted is clean.
-  assert np.isfinite(out_inc).all() and np.isfinite(out_origin).all()
-  assert m.targets.shape == (len(out_inc) + 1, 3)
+  assert np.isfinite(out_inc).all() and np.isfinite(out_nodes).all()
+  assert np.isfinite(out_origin).all() and out_origin.shape == (3,)
+  n = len(out_inc) + 1
+  assert obs_nodes.shape == obs_probs.shape == (n, min(P.filter_top, max(len(out_nodes), 1)))
+  assert ((obs_nodes >= -1) & (obs_nodes < len(out_nodes))).all()
+  assert ((obs_probs >= 0) & (obs_probs <= 1)).all()
 
 
 @hypothesis.settings(max_examples=60, deadline=None)
@@ -478,10 +742,12 @@ def test_kitti00_fusion_reaches_target():
     odo, fused = rows["odometry"], rows["default"]
     assert 2.5 < odo["t_err_percent"] < 3.5  # the workload: about 3 % VO drift
     assert fused["t_err_percent"] <= 1.0, (variant, fused)
-    assert fused["t_err_percent"] < odo["t_err_percent"]
-    assert fused["r_err_deg_per_m"] < odo["r_err_deg_per_m"]
-    assert fused["accepted_wrong"] == 0
-  # The paper's own procedure is wrecked by wrong matches as probable as right ones.
-  assert results["confident"]["paper"]["t_err_percent"] > results["confident"]["odometry"][
-      "t_err_percent"]
+    # The place filter keeps the wrong detections out, however probable they are.
+    assert fused["accepted_wrong"] <= 0.05 * rows["detections"]["wrong"], (variant, fused)
+  # The default mode is never worse than the odometry, even when wrong matches are as probable
+  # as right ones; the paper's own procedure is wrecked by them.
+  conf = results["confident"]
+  for key in ("t_err_percent", "r_err_deg_per_m", "ate_m"):
+    assert conf["default"][key] < conf["odometry"][key], (key, conf)
+  assert conf["paper"]["t_err_percent"] > conf["odometry"]["t_err_percent"]
   assert results["low"]["paper"]["t_err_percent"] <= 1.5
