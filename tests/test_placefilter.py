@@ -101,6 +101,23 @@ def test_kidnapped_start_is_found_again(init_sigma_m):
   assert err[found:].max() < 2.0, err.round(1)
 
 
+def test_kidnapped_midway_is_found_again():
+  """After 15 m the robot is carried 25 m on along the corridor; the odometry sees one normal
+  step. The belief, sure of the old place by then, finds the new one within 10 m (the
+  re-localization floor spreads mass over the whole map at every motion update)."""
+  jump = 30
+  truth = np.concatenate([_corridor(0.0, jump), _corridor(40.0, N - jump)])
+  inc = geometry.increments_np(truth)
+  inc[jump - 1] = [STEP_M, 0.0, 0.0]
+  fused, m = _fuse(inc, _nearest_node(truth), truth[0])
+  found = jump + 20
+  assert m.has_match[found:].mean() > 0.9
+  assert _dist(m.targets, truth)[found:][m.has_match[found:]].max() <= SPACING_M
+  err = _dist(fused.poses, truth)
+  assert err[:jump - P.window - P.stride].max() < 0.5
+  assert err[found:].max() < 2.0, err.round(1)
+
+
 def test_half_the_detections_wrong_are_rejected():
   """Every other frame on average sees a random node at least 10 m away, as probable as the
   right one; the odometry is 5 % too long and turns 0.003 rad a frame too much."""

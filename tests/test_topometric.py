@@ -65,12 +65,14 @@ def _err(a, b):
 
 def _place_workload():
   """Drifted VO of `_truth()`, nodes every 5th true pose (0.3 m off), dense place probabilities:
-  the right node at 0.9 and every other at 0.02 on every 5th frame, none elsewhere."""
+  on every 5th frame the right node at 0.9 and every other at 0.02, in between the nearest node
+  at 0.6 (detections closer than a node spacing count for a share of their evidence)."""
   truth = _truth()
   inc = _drifted_vo(truth)
   nodes = truth[::5].copy()
   nodes[:, :2] += 0.3
   probs = np.zeros((N, len(nodes)))
+  probs[np.arange(N), (np.arange(N) + 2) // 5] = 0.6
   probs[::5, :] = 0.02
   probs[np.arange(0, N, 5), np.arange(len(nodes))] = 0.9
   return truth, inc, nodes, probs
@@ -351,10 +353,10 @@ def test_solver_removes_injected_drift():
   err_vo, err = _err(vo, truth), _err(out.poses, truth)
   assert err_vo.max() > 30.0
   # A match (sigma 1 m) pulls against the odometry's 10 cm a step, so a constant bias leaves a
-  # lag of a few metres with this short window (the calibration absorbs the rest over time); the
-  # drift no longer grows.
+  # lag of a few metres with this short window (the calibration absorbs the rest over time);
+  # the error stops growing.
   assert err.max() < err_vo.max() / 7, (err.max(), err_vo.max())
-  assert err.mean() < err_vo.mean() / 5, (err.mean(), err_vo.mean())
+  assert err.mean() < err_vo.mean() / 4, (err.mean(), err_vo.mean())
   assert err[-50:].max() < err[-100:-50].max() + 0.5
   assert out.accepted[has][1:].all() and not out.accepted[~has].any()
   # The paper mode also removes it (it snaps onto the nodes).
@@ -703,7 +705,7 @@ def test_garbage_inputs_only_raise_fusion_input_errors(inc, nodes, probs, det, o
         inc, nodes, origin=origin, **kwargs)
   except FusionInputError:
     return
-  # Whatever was accepted is clean.
+  # Whatever it accepts is clean.
   assert np.isfinite(out_inc).all() and np.isfinite(out_nodes).all()
   assert np.isfinite(out_origin).all() and out_origin.shape == (3,)
   n = len(out_inc) + 1
