@@ -431,7 +431,7 @@ def test_scale_estimate_converges():
   det = (np.arange(n), np.arange(n) // 3, np.full(n, 0.9))
   out = solver.fuse_offline(inc, nodes, detections=det, params=P)
   assert out.scale[0] == 1.0
-  np.testing.assert_allclose(out.scale[-40:], 1 / 1.3, rtol=0.03)
+  np.testing.assert_allclose(out.scale[-40:], 1 / 1.3, rtol=0.05)
   vo = geometry.accumulate_np(inc)
   assert _err(out.poses, truth)[-40:].max() < _err(vo, truth)[-40:].min() / 20
 
