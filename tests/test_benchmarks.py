@@ -8,10 +8,9 @@ from __future__ import annotations
 
 import json
 
-import pytest
-
 from experiments.benchmarks import (common, compile_time, data_vs_train, localizer_latency,
                                     suite, train_throughput)
+from tests.conftest import require_torch
 
 
 def _read(path):
@@ -22,7 +21,7 @@ def _read(path):
 
 
 def test_train_throughput_quick_writes_ratios(tmp_path):
-  pytest.importorskip("torch")
+  require_torch()
   path = tmp_path / "tt.json"
   assert train_throughput.main(["--quick", "--models", "vonet_smoke", "--repeats", "1",
                                 "--json", str(path)]) == 0

@@ -13,6 +13,7 @@ import pytest
 from jtopo import configs
 from jtopo.data import pipeline
 from jtopo.data import tfds_builders as tb
+from jtopo.data import vizdoom
 from jtopo.data.route import Route
 from jtopo.errors import ConfigError, ImageError
 from jtopo.train import loop
@@ -269,7 +270,6 @@ def test_vo_pairs_refuse_a_crop(data):
 @pytest.mark.slow
 def test_end_to_end_on_a_vizdoom_route(tmp_path):
   # The renderer's real output through key-frames, both TFDS builds and the pipelines.
-  vizdoom = pytest.importorskip("jtopo.data.vizdoom")
   route = vizdoom.make_route(tmp_path / "route", frames=40, size=(64, 48), depth=True,
                              progress=False)
   ds = tb.build_datasets(route.root, tmp_path / "data")

@@ -6,8 +6,6 @@ need torch skip without it, and fail instead under `JTOPO_REQUIRE_TORCH=1` (CI).
 
 from __future__ import annotations
 
-import os
-
 import numpy as np
 import pytest
 from flax import nnx
@@ -16,20 +14,9 @@ from jtopo.errors import CheckpointError
 from jtopo.models import DenseNet, LocNet, ResNet
 from jtopo.models import layers as L
 from jtopo.models import pretrained
+from tests.conftest import require_torch
 
 TINY_DENSE = dict(block_layers=(2, 1, 2), growth_rate=4, init_features=8)
-
-
-def require_torch():
-  try:
-    import torch
-  except ImportError:
-    msg = "needs PyTorch (pip install torch==2.13.0, the CPU build) for the reference model"
-    if os.environ.get("JTOPO_REQUIRE_TORCH") == "1":
-      pytest.fail(msg + "; JTOPO_REQUIRE_TORCH=1 forbids skipping")
-    pytest.skip(msg)
-  torch.manual_seed(0)
-  return torch
 
 
 def _images(seed, shape=(2, 64, 48, 3)):

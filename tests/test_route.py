@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from jtopo.data import route as route_lib
+from jtopo.data import vizdoom
 from jtopo.data.route import Route, RouteWriter
 from jtopo.errors import ConfigError, ImageError, PoseFileError, RouteError
 
@@ -133,8 +134,6 @@ def test_writer_refuses_a_nan_pose(tmp_path):
 
 
 def test_unknown_map_name():
-  vizdoom = pytest.importorskip("jtopo.data.vizdoom")
-  pytest.importorskip("vizdoom")
   with pytest.raises(ConfigError, match=r"freedoom2.wad \[map\]: unknown map 'MAP77'; valid "
                      r"names: MAP01, MAP02"):
     vizdoom.load_map("freedoom2", "MAP77")
@@ -158,8 +157,6 @@ def test_half_written_route_is_refused(tmp_path):
 
 
 def test_interrupted_rendering_is_refused(tmp_path, monkeypatch):
-  vizdoom = pytest.importorskip("jtopo.data.vizdoom")
-  pytest.importorskip("vizdoom")
   calls = {"n": 0}
   capture = vizdoom.DoomCamera.capture
 
@@ -209,7 +206,6 @@ def test_one_frame_route(tmp_path):
   with pytest.raises(RouteError, match=r"one/map_run/poses.csv: has 1 frame\(s\) \(frame 0\); "
                      "at least 2 needed"):
     Route.open(root, min_frames=2)
-  vizdoom = pytest.importorskip("jtopo.data.vizdoom")
   with pytest.raises(ConfigError, match=r"\[frames\]: frames=1: a route needs at least 2"):
     vizdoom.make_route(tmp_path / "doom1", frames=1, progress=False)
 

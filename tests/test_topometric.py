@@ -62,7 +62,7 @@ def _fuse(inc, targets, has, origin, params=P, mode="default"):
                                             (65, 0.75, "even"), (20, 0.3, "random"),
                                             (40, 1.0, "random")])
 def test_loess_matches_cleveland(n, span, spacing):
-  skmisc_loess = pytest.importorskip("skmisc.loess")
+  from skmisc import loess as skmisc_loess  # a test dependency: never skipped
   rng = np.random.default_rng(n)
   x = np.arange(n, dtype=np.float64) if spacing == "even" else np.sort(rng.uniform(0, 10, n))
   y = np.sin(x / 2.0) + 0.3 * rng.standard_normal(n)

@@ -9,16 +9,13 @@ import os
 import pathlib
 import subprocess
 import sys
-import time
 
 import numpy as np
 import pytest
 
-pytest.importorskip("vizdoom")
-
-from jtopo.data import route as route_lib  # noqa: E402
-from jtopo.data import vizdoom  # noqa: E402
-from jtopo.errors import ConfigError, RouteError  # noqa: E402
+from jtopo.data import route as route_lib
+from jtopo.data import vizdoom
+from jtopo.errors import ConfigError, RouteError
 
 REPO = pathlib.Path(__file__).resolve().parent.parent
 SIZE = (64, 48)
@@ -159,15 +156,21 @@ def test_existing_route_is_not_overwritten(clean_route):
     vizdoom.make_route(clean_route.root, frames=5, size=SIZE, progress=False)
 
 
-def test_default_route_is_cached(tmp_path):
+def test_default_route_is_cached(tmp_path, monkeypatch):
   kw = dict(frames=8, size=SIZE, seed=1, query_conditions="clean", cache_dir=tmp_path,
             progress=False)
+  renders = []
+  make_route = vizdoom.make_route
+  monkeypatch.setattr(vizdoom, "make_route", lambda *a, **k: renders.append(k) or
+                      make_route(*a, **k))
   a = vizdoom.default_route(**kw)
-  t0 = time.perf_counter()
+  stamp = (a.root / route_lib.ROUTE_JSON).stat().st_mtime_ns
   b = vizdoom.default_route(**kw)
-  assert time.perf_counter() - t0 < 0.5  # opened, not rendered again
+  assert len(renders) == 1  # opened, not rendered again
+  assert (b.root / route_lib.ROUTE_JSON).stat().st_mtime_ns == stamp
   assert a.root == b.root and a.root.parent == tmp_path
   c = vizdoom.default_route(**{**kw, "seed": 2})
+  assert len(renders) == 2 and renders[1]["seed"] == 2
   assert c.root != a.root  # the key names every setting
   assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".")] == []
 

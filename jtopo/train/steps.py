@@ -84,10 +84,20 @@ class Trainer:
     mesh: the device mesh (`make_mesh()` by default).
     learning_rate: the schedule (`step -> lr`) or constant, reported in the metrics.
 
-  Example:
+  Example (a tiny VONet, one update on a batch of two pairs):
+    >>> from jtopo import models
+    >>> net = models.init_model("vonet", stem_features=(4, 4), block_layers=(1, 1, 1),
+    ...                         fusion_layers=1, growth_rate=2, spp_levels=(1,), hidden=4,
+    ...                         head_hidden=4)
+    >>> model_def, params, model_state = pure.split_model(net, "vo")
     >>> trainer = Trainer(model_def, optax.adam(1e-3), make_loss_fn("vo"))
     >>> state = trainer.init_state(params, model_state)
+    >>> images = np.zeros((2, 32, 32, 3), np.float32)
+    >>> batch = {"img_prev": images, "img_cur": images,
+    ...          "target": np.array([[1.0, 0.0, 0.0, 1.0]] * 2, np.float32)}
     >>> state, metrics = trainer.train_step(state, trainer.shard_batch(batch))
+    >>> int(state.step), bool(metrics["finite"]), sorted(metrics)[:3]
+    (1, True, ['finite', 'grad_norm', 'learning_rate'])
   """
 
   def __init__(self, model_def: pure.ModelDef, tx: optax.GradientTransformation,
