@@ -170,9 +170,15 @@ def test_sweep_smoke_two_values(route, tmp_path):
                                           ("--config.augmentation.preset=strong",
                                            "augmentation.preset"),
                                           ("--config.lr_schedule=linear", "lr_schedule"),
-                                          ("--config.pair_gaps=(-1,)", "pair_gaps")])
+                                          ("--config.pair_gaps=(-1,)", "pair_gaps"),
+                                          ("--config.beta=-1", "beta"),
+                                          ("--config.model_kwargs.dropout=1.5",
+                                           "model_kwargs.dropout"),
+                                          ("--config.image_hw=2,2", "image_hw")])
 def test_bad_config_prints_the_key_without_traceback(route, tmp_path, override, key):
   r = _run(_cmd("vonet", "experiments/configs/vonet.py:smoke", tmp_path / "bad",
                 f"--config.route={route}", override), timeout=300)
   assert r.returncode == 2
   assert f"[{key}]" in r.stderr and "Traceback" not in r.stderr
+  assert len([l for l in r.stderr.splitlines() if l.startswith("error:")]) == 1, r.stderr
+  assert not (tmp_path / "bad").exists()  # refused before anything is written

@@ -317,3 +317,72 @@ def test_pair_sampling_config_is_checked():
   with pytest.raises(ConfigError, match="pair sampling is for VO models") as e:
     loop.check_config(places)
   assert e.value.key == "pair_gaps"
+
+
+@pytest.mark.parametrize("override,key,message", [
+    ("beta=-1", "beta", "must be >= 0, got -1.0"),
+    ("beta=1e999", "beta", "must be >= 0, got inf"),
+    ("learning_rate=0", "learning_rate", "must be positive"),
+    ("lr_decay=1.5", "lr_decay", r"must be in \(0, 1\], got 1.5"),
+    ("lr_decay_epochs=0", "lr_decay_epochs", "must be positive"),
+    ("momentum=1", "momentum", r"must be in \[0, 1\), got 1.0"),
+    ("grad_clip_norm=-1", "grad_clip_norm", "must be >= 0"),
+    ("num_steps=-5", "num_steps", "must be >= 0"),
+    ("eval_lengths_m=(5,-1)", "eval_lengths_m", "positive metres"),
+    ("model_kwargs.dropout=1.5", "model_kwargs.dropout", r"rate in \[0, 1\), got 1.5"),
+    ("model_kwargs.dropout=-0.1", "model_kwargs.dropout", r"rate in \[0, 1\)"),
+    ("model_kwargs.growth_rate=0", "model_kwargs.growth_rate", "positive integer, got 0"),
+    ("model_kwargs.spp_levels=(2,-1)", "model_kwargs.spp_levels", "positive integers"),
+    ("model_kwargs.stem_features=(4,8,8)", "model_kwargs.stem_features", "two numbers"),
+    ("image_hw=2,2", "image_hw", r"vonet needs images of at least 13 pixels a side.*\(2, 2\)"),
+    ("image_hw=12,64", "image_hw", "at least 13 pixels"),
+])
+def test_out_of_range_hyperparameters_are_refused_naming_the_key(override, key, message):
+  c = configs.load(str(REPO / "experiments/configs/vonet.py") + ":smoke", [override])
+  with pytest.raises(ConfigError, match=message) as e:
+    loop.check_config(c)
+  assert e.value.key == key
+  assert "\n" not in str(e.value)
+
+
+def test_in_range_hyperparameters_pass_the_checks():
+  # The ends of each range that are allowed, and the smallest image VONet takes.
+  c = configs.load(str(REPO / "experiments/configs/vonet.py") + ":smoke",
+                   ["beta=0", "lr_decay=1", "momentum=0", "model_kwargs.dropout=0",
+                    "image_hw=13,13"])
+  loop.check_config(c)
+  places = configs.load(str(REPO / "experiments/configs/locnet.py") + ":smoke",
+                        ["model_kwargs.dropout=0.99"])
+  loop.check_config(places)
+  with pytest.raises(ConfigError, match="at least 29 pixels") as e:
+    loop.check_config(configs.load(str(REPO / "experiments/configs/locnet.py") + ":smoke",
+                                   ["image_hw=28,28"]))
+  assert e.value.key == "image_hw"
+
+
+@pytest.mark.parametrize("name", ["vonet", "locnet121", "depthvo"])
+def test_min_input_size_is_the_smallest_image_each_network_takes(name):
+  """`checks.min_input_size` (the `image_hw` check) against the network itself: at the size
+  it gives the outputs are finite; one pixel less leaves a feature map empty, which fails or
+  averages nothing into NaN."""
+  from jtopo.models import checks
+  from tests.test_models import TINY
+
+  kw = {k: v for k, v in TINY[name].items()}
+  if name == "vonet":
+    kw["block_layers"] = (1, 1, 1, 1)  # three transitions: 29 px, as LocNet's four blocks
+  smallest = checks.min_input_size(name, kw)
+  net = models.build_model(name, rngs=nnx.Rngs(0), **kw)
+  net.eval()
+  channels = 1 if name == "depthvo" else 3
+
+  def run(side):
+    x = jnp.full((1, side, side + 5, channels), 0.5)
+    return np.asarray(net(x, x) if models.MODEL_KINDS[name] == "vo" else net(x))
+
+  assert np.all(np.isfinite(run(smallest)))
+  try:
+    out = run(smallest - 1)
+  except ValueError:
+    return
+  assert not np.all(np.isfinite(out))

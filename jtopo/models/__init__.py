@@ -23,7 +23,7 @@ from __future__ import annotations
 import jax
 from flax import nnx
 
-from jtopo.models import classical, pretrained
+from jtopo.models import checks, classical, pretrained
 from jtopo.models.baselines import (AlexNetStream, BasicBlock, Bottleneck, CnnBspp, DeepVO,
                                     DepthVONet, ResNet)
 from jtopo.models.densenet import DenseBlock, DenseLayer, DenseNet, TransitionLayer
@@ -77,11 +77,13 @@ def build_model(name: str, *, rngs: nnx.Rngs | None = None, seed: int = 0, **kwa
   """Builds the model called `name` (a key of `MODEL_KINDS`) with constructor `kwargs`.
 
   Place models take `num_places` (ResNets accept it for `num_classes`). `rngs` defaults to
-  `nnx.Rngs(seed)`.
+  `nnx.Rngs(seed)`. An argument the model does not take or a value out of its range raises
+  `checks.ModelArgError` (a `ValueError`) naming the argument.
   """
   key = name.lower()
   if key not in _BUILDERS:
     raise ValueError(f"unknown model {name!r}; known: {sorted(_BUILDERS)}")
+  checks.check_kwargs(key, kwargs)  # ModelArgError (a ValueError) naming the argument
   kwargs["rngs"] = rngs if rngs is not None else nnx.Rngs(seed)
   return _BUILDERS[key](kwargs)
 
@@ -118,5 +120,6 @@ __all__ = [
     "VONet", "VONetStream", "LocNet", "DeepVO", "CnnBspp", "DepthVONet", "ResNet",
     "DenseNet", "DenseBlock", "DenseLayer", "TransitionLayer", "SpatialPyramidPooling",
     "AlexNetStream", "BasicBlock", "Bottleneck", "Conv1x1", "adaptive_pool", "normalize_image",
-    "load_torch_weights", "read_state_dict", "to_torch_state_dict", "classical", "pretrained",
+    "load_torch_weights", "read_state_dict", "to_torch_state_dict", "checks", "classical",
+    "pretrained",
 ]

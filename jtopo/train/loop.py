@@ -28,6 +28,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import json
+import math
 import os
 import pathlib
 import signal
@@ -104,6 +105,9 @@ def check_config(config: ml_collections.ConfigDict) -> None:
               "keep_checkpoints"):
     if config[key] <= 0:
       raise ConfigError(None, f"must be positive, got {config[key]}", key=key)
+  for key in ("num_epochs", "num_steps", "worker_count"):
+    if config[key] < 0:
+      raise ConfigError(None, f"must be >= 0, got {config[key]}", key=key)
   if config.num_steps <= 0 and config.num_epochs <= 0:
     raise ConfigError(None, "set num_epochs or num_steps to a positive value", key="num_epochs")
   n = jax.device_count()
@@ -111,17 +115,67 @@ def check_config(config: ml_collections.ConfigDict) -> None:
     if config[key] % n:
       raise ConfigError(None, f"{config[key]} is not a multiple of the {n} devices (the batch "
                         "is split evenly over them)", key=key)
-  hw = tuple(config.image_hw)
-  if len(hw) != 2 or not all(isinstance(v, int) and v > 0 for v in hw):
-    raise ConfigError(None, f"expected (height, width) in pixels, got {hw}", key="image_hw")
-  if not config.learning_rate > 0:
-    raise ConfigError(None, f"must be positive, got {config.learning_rate}",
-                      key="learning_rate")
+  _check_ranges(config)
+  _check_model(config)
   make_augmentation(config)
   _check_schedule(config.get("lr_schedule", "staircase"))
   if pair_sampling(config) != DEFAULT_PAIRS and task != "vo":
     raise ConfigError(None, f"pair sampling is for VO models; {config.model!r} learns places",
                       key="pair_gaps")
+
+
+# The loss and optimiser hyperparameters: (key, lowest, highest, whether each end is allowed).
+# Out of range they train on silently: beta < 0 rewards rotation error, lr_decay > 1 grows the
+# rate, momentum >= 1 never forgets a gradient.
+RANGES = (
+    ("beta", 0.0, math.inf, True, False),
+    ("learning_rate", 0.0, math.inf, False, False),
+    ("lr_decay", 0.0, 1.0, False, True),
+    ("lr_decay_epochs", 0.0, math.inf, False, False),
+    ("momentum", 0.0, 1.0, True, False),
+    ("grad_clip_norm", 0.0, math.inf, True, False),
+)
+
+
+def _interval(lo, hi, lo_in, hi_in) -> str:
+  if hi == math.inf:
+    return f">= {lo:g}" if lo_in else f"> {lo:g}" if lo else "positive"
+  return f"in {'[' if lo_in else '('}{lo:g}, {hi:g}{']' if hi_in else ')'}"
+
+
+def _check_ranges(config) -> None:
+  for key, lo, hi, lo_in, hi_in in RANGES:
+    v = float(config[key])
+    ok = (math.isfinite(v) and (v >= lo if lo_in else v > lo) and
+          (v <= hi if hi_in else v < hi))
+    if not ok:
+      raise ConfigError(None, f"must be {_interval(lo, hi, lo_in, hi_in)}, got {config[key]}",
+                        key=key)
+  for v in config.eval_lengths_m:
+    if not (isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+            and v > 0):
+      raise ConfigError(None, f"segment lengths must be positive metres, got "
+                        f"{tuple(config.eval_lengths_m)}", key="eval_lengths_m")
+
+
+def _check_model(config) -> None:
+  """The model's arguments and the image size it can take (before any data is built)."""
+  from jtopo.models import checks
+
+  kwargs = dict(config.model_kwargs)
+  try:
+    checks.check_kwargs(config.model, kwargs)
+  except checks.ModelArgError as e:
+    raise ConfigError(None, e.reason, key=f"model_kwargs.{e.arg}") from None
+  hw = tuple(config.image_hw)
+  if len(hw) != 2 or not all(isinstance(v, int) and not isinstance(v, bool) and v > 0
+                             for v in hw):
+    raise ConfigError(None, f"expected (height, width) in pixels, got {hw}", key="image_hw")
+  smallest = checks.min_input_size(config.model, kwargs)
+  if min(hw) < smallest:
+    raise ConfigError(None, f"{config.model} needs images of at least {smallest} pixels a side "
+                      f"(its downsampling leaves no pixel of a smaller one), got {hw}",
+                      key="image_hw")
 
 
 DEFAULT_PAIRS = ((1,), False, False)  # the training run's consecutive pairs, as in the paper
