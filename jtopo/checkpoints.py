@@ -6,12 +6,18 @@
   train/   step + optimiser state                             what resuming also needs
   meta/    JSON: format_version, model name and kwargs, task, parameter shapes
   data/    the training data iterator's position (Grain iterator state, one file a process)
+  jtopo_sha256.json   the SHA-256 of every file above, written when the step is complete
 ```
 
 Orbax writes each step into a temporary folder and renames it when complete, so a run killed
 at any moment (even during a save) leaves only complete checkpoints; `latest_step()` sees only
 those. The manager keeps the last `max_to_keep` steps and, besides them, the best one (lowest
 `best_metric`, e.g. the training loss since the previous save).
+
+Orbax does not notice most damaged array files (flipped bytes restore as other numbers), and
+reports the others with pages of TensorStore detail. So every restore first checks the step's
+files against `jtopo_sha256.json`: a damaged step is a one-line `CheckpointError` that names
+the intact earlier steps and how to resume from one (`resume_step`).
 
 This module never imports the training loop: `load(workdir)` rebuilds the network from the
 checkpoint's own metadata and restores only `model/`.
@@ -23,8 +29,11 @@ checkpoint's own metadata and restores only `model/`.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import hashlib
 import json
+import logging
 import os
 import pathlib
 import shutil
@@ -41,9 +50,79 @@ from jtopo.errors import CheckpointError
 
 FORMAT_VERSION = 1
 CHECKPOINT_DIR = "checkpoints"
+# Where a resume from an earlier step moves the later steps (damaged or abandoned).
+SET_ASIDE_DIR = "checkpoints_set_aside"
 ITEMS = ("model", "train", "meta", "data")
 # Orbax writes step N into `N<TMP_SUFFIX>` and renames it when complete.
 TMP_SUFFIX = ".orbax-checkpoint-tmp"
+MANIFEST = "jtopo_sha256.json"
+
+
+def saved_steps(directory) -> list[int]:
+  """The complete steps in a checkpoint folder (its folders named by a step number)."""
+  directory = pathlib.Path(directory)
+  if not directory.is_dir():
+    return []
+  return sorted(int(p.name) for p in directory.iterdir() if p.is_dir() and p.name.isdigit())
+
+
+def _file_digests(step_dir: pathlib.Path) -> dict[str, str]:
+  out = {}
+  for path in sorted(step_dir.rglob("*")):
+    if path.is_file() and path.name != MANIFEST:
+      h = hashlib.sha256()
+      with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+          h.update(block)
+      out[path.relative_to(step_dir).as_posix()] = h.hexdigest()
+  return out
+
+
+def write_manifest(step_dir) -> None:
+  """Records the SHA-256 of every file of a complete step (`MANIFEST`, written atomically)."""
+  step_dir = pathlib.Path(step_dir)
+  tmp = step_dir / f".tmp-{MANIFEST}"
+  tmp.write_text(json.dumps(_file_digests(step_dir), indent=1, sort_keys=True) + "\n")
+  os.replace(tmp, step_dir / MANIFEST)
+
+
+def verify_step(step_dir) -> str | None:
+  """What is wrong with a step's files (a missing, changed or unreadable one), or None when
+  they match its manifest or the step has none (nothing to check against)."""
+  step_dir = pathlib.Path(step_dir)
+  try:
+    want = json.loads((step_dir / MANIFEST).read_text())
+  except FileNotFoundError:
+    return None
+  except (OSError, ValueError) as e:
+    return f"{MANIFEST} is unreadable ({e})"
+  try:
+    have = _file_digests(step_dir)
+  except OSError as e:
+    return f"a file cannot be read ({e.strerror or e})"
+  for name, digest in sorted(want.items()):
+    if name not in have:
+      return f"{name} is missing"
+    if have[name] != digest:
+      return f"{name} differs from the file that was saved"
+  return None
+
+
+def set_aside_steps_after(directory, step: int, dest) -> list[int]:
+  """Moves the steps after `step` from `directory` into `dest` (kept, out of the resume's way);
+  returns them. Only process 0 moves (the folder is shared)."""
+  later = [s for s in saved_steps(directory) if s > step]
+  if jax.process_index() != 0 or not later:
+    return later
+  dest = pathlib.Path(dest)
+  dest.mkdir(parents=True, exist_ok=True)
+  for s in later:
+    target = dest / str(s)
+    n = 1
+    while target.exists():
+      target, n = dest / f"{s}.{n}", n + 1
+    os.rename(pathlib.Path(directory) / str(s), target)
+  return later
 
 
 def _remove_partial_steps(directory: pathlib.Path, step: int | None = None) -> None:
@@ -146,6 +225,8 @@ class Checkpoints:
       saved = self.manager.save(int(step), args=ocp.args.Composite(**items), metrics=metrics,
                                 force=True)
       self.manager.wait_until_finished()
+      if saved and jax.process_index() == 0:
+        write_manifest(self.directory / str(int(step)))
     except OSError as e:
       # The first failing item raises while Orbax's threads still write the others: let them
       # end before deleting what they wrote, else they recreate the half-written step.
@@ -210,14 +291,53 @@ class Checkpoints:
                             f"{expected.get('task')!r}", key="task")
     return meta
 
-  def restore(self, abstract_state, *, step: int | None = None, data_iter=None):
+  def intact_steps(self, before: int | None = None) -> list[int]:
+    """The saved steps (before `before`) whose files match their manifest, latest first."""
+    steps = [s for s in self.all_steps() if before is None or s < before]
+    return [s for s in reversed(steps) if (self.directory / str(s) / MANIFEST).exists()
+            and verify_step(self.directory / str(s)) is None]
+
+  def damaged(self, step: int, problem: str, fallback: str) -> CheckpointError:
+    """The one-line error of a damaged step: what is wrong, which earlier steps are intact
+    and `fallback`, a format string of how to use one (`{step}` is the latest intact)."""
+    intact = self.intact_steps(before=step)
+    if intact:
+      how = (f"the intact earlier checkpoints are steps {', '.join(map(str, intact))}; "
+             + fallback.format(step=intact[0]))
+    else:
+      how = (f"no earlier checkpoint is intact; move {self.directory} away to train from "
+             f"the start")
+    return CheckpointError(self.directory / str(step), f"checkpoint step {step} is damaged "
+                           f"({problem}); {how}")
+
+  def verify(self, step: int, fallback: str = "resume from one with --resume_step={step}"):
+    """Raises `damaged(...)` when step `step`'s files do not match its manifest."""
+    problem = verify_step(self.directory / str(step))
+    if problem is not None:
+      raise self.damaged(step, problem, fallback)
+
+  def _restore(self, step: int, args, fallback: str):
+    """`manager.restore` with Orbax's failure reduced to one line (its asyncio tasks log
+    every failed array, with the TensorStore spec, at ERROR)."""
+    try:
+      with _quiet_asyncio():
+        return self.manager.restore(step, args=args)
+    except Exception as e:  # orbax raises many kinds for a damaged folder
+      reason = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+      reason = reason.split(" See full TensorStore details")[0].split(" [tensorstore_spec")[0]
+      raise self.damaged(step, f"cannot restore: {reason[:200]}", fallback) from None
+
+  def restore(self, abstract_state, *, step: int | None = None, data_iter=None,
+              fallback: str = "resume from one with --resume_step={step}"):
     """Restores a `TrainState` like `abstract_state` (and `data_iter`'s position in place).
 
-    `step` defaults to the latest complete checkpoint.
+    `step` defaults to the latest complete checkpoint. A damaged step raises the one-line
+    `CheckpointError` of `damaged` (with `fallback`: how to use an intact earlier step).
     """
     step = self.latest_step() if step is None else step
     if step is None:
       raise CheckpointError(self.directory, "no checkpoint to restore")
+    self.verify(step, fallback)
     self.check(step)
     items = {
         "model": ocp.args.StandardRestore({"params": abstract_state.params,
@@ -232,10 +352,7 @@ class Checkpoints:
       items["data"] = grain.checkpoint.CheckpointRestore(data_iter)
     elif has_data:
       items["data"] = ocp.args.JsonRestore()
-    try:
-      out = self.manager.restore(step, args=ocp.args.Composite(**items))
-    except Exception as e:
-      raise CheckpointError(self.directory / str(step), f"cannot restore: {e}") from None
+    out = self._restore(step, ocp.args.Composite(**items), fallback)
     if has_data and not grain_data:
       data_iter.set_state(out["data"])
     return dataclasses.replace(abstract_state, step=out["train"]["step"],
@@ -243,7 +360,8 @@ class Checkpoints:
                                model_state=out["model"]["model_state"],
                                opt_state=out["train"]["opt_state"])
 
-  def restore_model(self, params_like, model_state_like, *, step: int | None = None):
+  def restore_model(self, params_like, model_state_like, *, step: int | None = None,
+                    fallback: str = "load one with step={step}"):
     """Restores only `model/` (params, model_state) as numpy-backed arrays."""
     step = self.latest_step() if step is None else step
     if step is None:
@@ -255,16 +373,24 @@ class Checkpoints:
     abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype,
                                                            sharding=replicated),
                             {"params": params_like, "model_state": model_state_like})
-    try:
-      out = self.manager.restore(step, args=ocp.args.Composite(
-          model=ocp.args.StandardRestore(abstract)))
-    except Exception as e:
-      raise CheckpointError(self.directory / str(step), f"cannot restore: {e}") from None
+    out = self._restore(step, ocp.args.Composite(model=ocp.args.StandardRestore(abstract)),
+                        fallback)
     return out["model"]["params"], out["model"]["model_state"]
 
   def close(self):
     self.manager.wait_until_finished()
     self.manager.close()
+
+
+@contextlib.contextmanager
+def _quiet_asyncio():
+  logger = logging.getLogger("asyncio")
+  level = logger.level
+  logger.setLevel(logging.CRITICAL)
+  try:
+    yield
+  finally:
+    logger.setLevel(level)
 
 
 @dataclasses.dataclass
@@ -302,6 +428,7 @@ def load(workdir, *, step: int | None = None) -> Loaded:
     step = ckpts.latest_step() if step is None else step
     if step is None:
       raise CheckpointError(directory, "holds no complete checkpoint")
+    ckpts.verify(step, "load one with load(workdir, step={step})")
     meta = ckpts.check(step, expected=None)
     try:
       model = models.init_model(meta["model"], seed=0, **meta["model_kwargs"])
@@ -312,7 +439,8 @@ def load(workdir, *, step: int | None = None) -> Loaded:
                                                       meta.get("inputs", "image"))
     ckpts.check(step, expected={"model": meta["model"], "task": meta["task"],
                                 "param_shapes": pure.flat_shapes(params)})
-    params, model_state = ckpts.restore_model(params, model_state, step=step)
+    params, model_state = ckpts.restore_model(params, model_state, step=step,
+                                              fallback="load one with load(workdir, step={step})")
   finally:
     ckpts.close()
   return Loaded(model_def, params, model_state, meta, int(step))

@@ -2,8 +2,9 @@
 
 `experiments/vonet.py` and friends are three lines: they call `run(default_config)`, which
 parses `--config FILE[:ARG]`, any number of `--config.field=value` overrides (typed, checked by
-`jtopo.configs`) and `--workdir`, starts `jax.distributed` when a cluster environment is present,
-and calls `jtopo.train.train_and_evaluate`. A `JtopoError` (bad config, route, checkpoint, a
+`jtopo.configs`), `--workdir` and the resume controls `--allow_config_change` and
+`--resume_step`, starts `jax.distributed` when a cluster environment is present, and calls
+`jtopo.train.train_and_evaluate`. A `JtopoError` (bad config, route, checkpoint, a
 NaN loss, an interruption) is printed as one line, without a traceback, and the process exits
 non-zero (2; 128 + signal number for SIGTERM/Ctrl-C).
 
@@ -68,6 +69,12 @@ def _define_flags(default_config: str):
                         "config file and variant, e.g. experiments/configs/vonet.py:quick; "
                         "override fields with --config.field=value")
     flags.DEFINE_string("workdir", None, "where checkpoints, metrics and results go")
+    flags.DEFINE_bool("allow_config_change", False,
+                      "let a resumed run change num_steps, num_epochs or the evaluation fields "
+                      "(recorded in config_changes.jsonl); other fields cannot change")
+    flags.DEFINE_integer("resume_step", None,
+                         "resume from this saved step instead of the latest (e.g. the last "
+                         "intact one before a damaged checkpoint)")
 
 
 def run(default_config: str, main: Callable | None = None, argv: Sequence[str] | None = None):
@@ -84,14 +91,20 @@ def run(default_config: str, main: Callable | None = None, argv: Sequence[str] |
   def app_main(_):
     if not flags.FLAGS["verbosity"].present:
       logging.set_verbosity(logging.WARNING)  # Orbax logs every save at INFO
-    sys.exit(execute(flags.FLAGS.config, overrides, flags.FLAGS.workdir, main))
+    resume = {"allow_config_change": flags.FLAGS.allow_config_change,
+              "resume_step": flags.FLAGS.resume_step}
+    sys.exit(execute(flags.FLAGS.config, overrides, flags.FLAGS.workdir, main, resume))
 
   app.run(app_main, argv=list(argv) if argv is not None else None, flags_parser=parse)
 
 
 def execute(config_spec: str, overrides: Sequence[str], workdir: str | None,
-            main: Callable | None = None) -> int:
-  """Loads the config, starts JAX (distributed if needed) and runs; returns the exit status."""
+            main: Callable | None = None, resume: dict | None = None) -> int:
+  """Loads the config, starts JAX (distributed if needed) and runs; returns the exit status.
+
+  `resume` (`allow_config_change`, `resume_step`) goes to `train_and_evaluate` when `main` is
+  the default; a custom `main` trains nothing to resume and takes none.
+  """
   try:
     from jtopo import configs
 
@@ -105,8 +118,14 @@ def execute(config_spec: str, overrides: Sequence[str], workdir: str | None,
 
     jtopo.enable_compilation_cache()
     if main is None:
-      from jtopo.train import train_and_evaluate as main
-    main(config, workdir)
+      from jtopo.train import train_and_evaluate
+
+      train_and_evaluate(config, workdir, **(resume or {}))
+    else:
+      given = [k for k, v in (resume or {}).items() if v not in (None, False)]
+      if given:
+        raise ConfigError(None, "this command resumes no training run", key=given[0])
+      main(config, workdir)
     return 0
   except JtopoError as e:
     print(f"error: {e}", file=sys.stderr)

@@ -54,12 +54,19 @@ def test_vonet_smoke_then_rerun_resumes_and_continues_the_step_count(route, tmp_
   assert json.loads((wd / "config.json").read_text())["model"] == "vonet"
   assert (wd / "vo_predictions_query_run.csv").exists()
   assert _steps(wd) == [1, 2, 3, 4]
-  # The same command with more steps resumes from the last checkpoint (step 4).
+  # More steps resume from the last checkpoint (step 4) when the change is allowed.
   r = _run(_cmd("vonet", cfg, wd, f"--config.route={route}", "--config.num_steps=6"))
+  assert r.returncode == 2 and "Traceback" not in r.stderr
+  assert "num_steps 4 -> 6; pass --allow_config_change" in r.stderr
+  r = _run(_cmd("vonet", cfg, wd, f"--config.route={route}", "--config.num_steps=6",
+                "--allow_config_change"))
   assert r.returncode == 0, r.stderr[-3000:]
   assert "resumed from step 4" in r.stdout
   assert _steps(wd) == [1, 2, 3, 4, 5, 6]
   assert json.loads((wd / "results.json").read_text())["train_steps"] == 6
+  assert json.loads((wd / "config.json").read_text())["num_steps"] == 4
+  change = json.loads((wd / "config_changes.jsonl").read_text())
+  assert change["step"] == 4 and change["changes"] == {"num_steps": [4, 6]}
 
 
 def test_locnet_smoke(route, tmp_path):

@@ -19,6 +19,7 @@ from flax import nnx
 from jtopo import checkpoints, configs, models, pure
 from jtopo.errors import CheckpointError, ConfigError, NumericalError
 from jtopo.train import loop, steps
+from jtopo.train import workdir as workdir_lib
 from tests import synthetic_routes
 
 REPO = pathlib.Path(__file__).resolve().parent.parent
@@ -208,6 +209,7 @@ def test_restoring_a_newer_format_names_the_key(tmp_path):
   obj = json.loads(meta_file.read_text())
   obj["format_version"] = checkpoints.FORMAT_VERSION + 1
   meta_file.write_text(json.dumps(obj))
+  checkpoints.write_manifest(tmp_path / "1")  # as the newer jtopo that wrote it would
   with pytest.raises(CheckpointError, match=r"\[format_version\].*newer"):
     checkpoints.Checkpoints(tmp_path, meta=meta).restore(
         trainer.abstract_state(params, model_state))
@@ -227,16 +229,57 @@ def _smoke_config(route, **overrides):
   return c
 
 
+def _metric_steps(workdir, kind="train"):
+  rows = [json.loads(l) for l in (workdir / "metrics.jsonl").read_text().splitlines()]
+  return [r["step"] for r in rows if r["kind"] == kind]
+
+
 def test_resumed_run_equals_uninterrupted_run(smoke_route, tmp_path):
   full = loop.train_and_evaluate(_smoke_config(smoke_route, num_steps=4), tmp_path / "full")
-  loop.train_and_evaluate(_smoke_config(smoke_route, num_steps=2), tmp_path / "split")
-  resumed = loop.train_and_evaluate(_smoke_config(smoke_route, num_steps=4), tmp_path / "split")
+  split = tmp_path / "split"
+  loop.train_and_evaluate(_smoke_config(smoke_route, num_steps=2), split)
+  recorded = (split / "config.json").read_bytes()
+  # A longer run is a config change: refused unless allowed, then recorded beside config.json.
+  with pytest.raises(ConfigError, match=r"config.json \[num_steps\]: the checkpoint \(step 2\) "
+                     r"was trained with num_steps 2 -> 4; pass --allow_config_change"):
+    loop.train_and_evaluate(_smoke_config(smoke_route, num_steps=4), split)
+  resumed = loop.train_and_evaluate(_smoke_config(smoke_route, num_steps=4), split,
+                                    allow_config_change=True)
   assert full["train_steps"] == resumed["train_steps"] == 4
-  a, b = checkpoints.load(tmp_path / "full"), checkpoints.load(tmp_path / "split")
+  a, b = checkpoints.load(tmp_path / "full"), checkpoints.load(split)
   assert a.step == b.step == 4
   assert _equal(a.params, b.params) and _equal(a.model_state, b.model_state)
   assert full["t_err_percent"] == resumed["t_err_percent"]
   assert json.loads((tmp_path / "full" / "config.json").read_text())["num_steps"] == 4
+  assert (split / "config.json").read_bytes() == recorded  # how steps 1-2 were trained
+  changes = [json.loads(l) for l in (split / "config_changes.jsonl").read_text().splitlines()]
+  assert [(c["step"], c["changes"]) for c in changes] == [(2, {"num_steps": [2, 4]})]
+  assert workdir_lib.read_config(split)["num_steps"] == 4
+  # The same command again: the config in force is config.json with the recorded change.
+  again = loop.train_and_evaluate(_smoke_config(smoke_route, num_steps=4), split)
+  assert again["train_steps"] == 4
+  assert _metric_steps(split) == [1, 2, 3, 4]
+
+
+def test_resume_with_another_config_is_refused_naming_the_keys(smoke_route, tmp_path):
+  wd = tmp_path / "run"
+  loop.train_and_evaluate(_smoke_config(smoke_route, num_steps=2), wd)
+  files = lambda: {p.name: p.read_bytes() for p in wd.iterdir() if p.is_file()
+                   and p.name != ".lock"}
+  before = files()
+  before_steps = checkpoints.saved_steps(wd / "checkpoints")
+  for allow in (False, True):  # the learning rate and batch size never change on a resume
+    with pytest.raises(ConfigError) as e:
+      loop.train_and_evaluate(_smoke_config(smoke_route, num_steps=2, learning_rate=0.1,
+                                            batch_size=4), wd, allow_config_change=allow)
+    msg = str(e.value)
+    assert "\n" not in msg and msg.startswith(f"{wd / 'config.json'} [batch_size]: ")
+    assert "batch_size 2 -> 4, learning_rate 0.001 -> 0.1" in msg and "another --workdir" in msg
+  assert files() == before and checkpoints.saved_steps(wd / "checkpoints") == before_steps
+  # Bookkeeping fields (how often to log, save or keep) change freely.
+  again = loop.train_and_evaluate(_smoke_config(smoke_route, num_steps=2, log_every_steps=2,
+                                                keep_checkpoints=5), wd)
+  assert again["train_steps"] == 2 and not (wd / "config_changes.jsonl").exists()
 
 
 def test_bad_config_fields_are_config_errors(smoke_route, tmp_path):

@@ -2,7 +2,9 @@
 evaluation on the query run.
 
 The run, in order:
-  1. checks the config (`ConfigError` naming the key) and the workdir (absolute, writable);
+  1. checks the config (`ConfigError` naming the key) and the workdir (absolute, writable),
+     takes the workdir's lock (a second run on it is refused) and, when the workdir holds a
+     checkpoint, checks that the config is the one it was trained with (`jtopo.train.workdir`);
   2. opens the route (the default ViZDoom route, rendered on first use, when `config.route` is
      empty), builds or reuses its TFDS datasets and makes the Grain iterator of the training run
      (`map_run`), shuffled with a seed derived from `jax.random.key(config.seed)`;
@@ -10,7 +12,9 @@ The run, in order:
      (`jtopo.pure`) and compiles one `Trainer` step for the device mesh;
   4. resumes from the latest checkpoint of the workdir if there is one (parameters, optimiser,
      step and the data iterator's position), so rerunning the same command continues the run;
-     then writes the resolved `config.json` (a config the checkpoint refuses leaves it alone);
+     a damaged checkpoint is a one-line error naming the intact earlier steps; then cuts the
+     steps after the checkpoint from `metrics.jsonl` and writes the resolved `config.json`
+     (or, on a resume, records an allowed config change beside it);
   5. trains with a progress bar (loss, examples/s), writing `metrics.jsonl` (and TensorBoard
      event files when a writer is installed); checkpoints every `checkpoint_every_steps` and at
      the end; a NaN/inf loss or gradient stops the run with `NumericalError` naming the step,
@@ -44,9 +48,10 @@ from flax import nnx
 from jax.experimental import multihost_utils
 
 from jtopo import checkpoints as ckpt_lib
-from jtopo import configs, pure
+from jtopo import pure
 from jtopo.errors import ConfigError, JtopoError, NumericalError
-from jtopo.train import evaluation, steps
+from jtopo.train import evaluation, steps, stopping
+from jtopo.train import workdir as workdir_lib
 
 REQUIRED_FIELDS = {
     "model": str, "model_kwargs": ml_collections.ConfigDict, "method": str, "loss": str,
@@ -322,29 +327,6 @@ def _tensorboard_writer(logdir):
   return None
 
 
-@contextlib.contextmanager
-def _stop_signals():
-  """Turns SIGTERM and SIGINT into a flag the loop checks after each step."""
-  caught: list[int] = []
-  handlers = {}
-
-  def handler(signum, frame):
-    if caught:  # a second signal: stop now
-      signal.signal(signum, handlers.get(signum, signal.SIG_DFL))
-      raise KeyboardInterrupt
-    caught.append(signum)
-
-  main_thread = sys.modules["threading"].current_thread() is sys.modules["threading"].main_thread()
-  if main_thread:
-    for s in (signal.SIGTERM, signal.SIGINT):
-      handlers[s] = signal.signal(s, handler)
-  try:
-    yield caught
-  finally:
-    for s, h in handlers.items():
-      signal.signal(s, h)
-
-
 # ----------------------------------------------------------------------------- data
 
 def resolve_route(config):
@@ -407,26 +389,79 @@ def model_key(seed: int):
 
 # ----------------------------------------------------------------------------- the run
 
-def train_and_evaluate(config: ml_collections.ConfigDict, workdir) -> dict:
+def train_and_evaluate(config: ml_collections.ConfigDict, workdir, *,
+                       allow_config_change: bool = False, resume_step: int | None = None) -> dict:
   """Trains `config.model` on the route's training run, evaluates it, returns `results.json`.
 
   Args:
     config: an experiment config (`experiments/configs/*.py`).
     workdir: where config.json, metrics.jsonl, checkpoints/ and results.json go; a workdir
-      with checkpoints is resumed from its latest step.
+      with checkpoints is resumed from its latest step, with the config it was trained with.
+    allow_config_change: let a resumed run change the fields of `workdir.CHANGEABLE` (the
+      length of the run, the evaluation); the change is recorded in `config_changes.jsonl`.
+    resume_step: resume from this saved step instead of the latest (e.g. the last intact one
+      before a damaged checkpoint); the later steps move to `checkpoints_set_aside/`.
 
   Returns:
     The results dict written to `<workdir>/results.json`.
 
   Raises:
-    ConfigError, RouteError, CheckpointError, ...: bad inputs (all `JtopoError`).
+    ConfigError, RouteError, CheckpointError, ...: bad inputs (all `JtopoError`), including
+      a second run on the same workdir and a resume with another config.
     NumericalError: a NaN/inf loss or gradient (names the step).
     Interrupted: SIGTERM or Ctrl-C (after saving a checkpoint).
   """
   t_start = time.time()
   check_config(config)
   workdir = prepare_workdir(workdir)
+  with _workdir_lock(workdir):
+    return _train_and_evaluate(config, workdir, t_start, allow_config_change, resume_step)
+
+
+@contextlib.contextmanager
+def _workdir_lock(workdir: pathlib.Path):
+  """Process 0 holds the workdir's lock (`workdir.lock`); every process learns its outcome."""
+  error = None
+  with contextlib.ExitStack() as stack:
+    if is_main_process():
+      try:
+        stack.enter_context(workdir_lib.lock(workdir))
+      except ConfigError as e:
+        error = e
+    if jax.process_count() > 1:
+      refused = bool(multihost_utils.broadcast_one_to_all(np.int32(error is not None)))
+      if refused and error is None:
+        error = ConfigError(workdir / workdir_lib.LOCK_FILE, "process 0 found the workdir in "
+                            "use by another run", key="workdir")
+    if error is not None:
+      raise error
+    yield
+
+
+def _resume_point(workdir: pathlib.Path, config, allow_config_change: bool,
+                  resume_step: int | None):
+  """`(step to resume or None, latest saved step, allowed config changes)`, checked before
+  any data is built: the step exists, and the config is the one it was trained with."""
+  saved = ckpt_lib.saved_steps(workdir / ckpt_lib.CHECKPOINT_DIR)
+  latest = saved[-1] if saved else None
+  start = latest
+  if resume_step is not None:
+    if resume_step not in saved:
+      raise ConfigError(workdir / ckpt_lib.CHECKPOINT_DIR, f"no checkpoint of step "
+                        f"{resume_step} to resume from; saved steps: "
+                        f"{', '.join(map(str, saved)) or 'none'}", key="resume_step")
+    start = resume_step
+  changes = {}
+  if start is not None:
+    changes = workdir_lib.check_resume_config(workdir, config, start, allow_config_change)
+  return start, latest, changes
+
+
+def _train_and_evaluate(config, workdir: pathlib.Path, t_start: float,
+                        allow_config_change: bool, resume_step: int | None) -> dict:
   main = is_main_process()
+  start, latest, config_changes = _resume_point(workdir, config, allow_config_change,
+                                                resume_step)
   log = MetricsLog(workdir, enabled=main)
   say = print if main else (lambda *a, **k: None)
 
@@ -471,18 +506,29 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir) -> dict:
   num_params = pure.count_params(params)
   meta = ckpt_lib.checkpoint_meta(config.model, model_kwargs, task, params, extra={
       "inputs": inputs, "image_hw": list(config.image_hw), "method": config.method})
+  if start is not None and start != latest:
+    moved = ckpt_lib.set_aside_steps_after(workdir / ckpt_lib.CHECKPOINT_DIR, start,
+                                           workdir / ckpt_lib.SET_ASIDE_DIR)
+    if jax.process_count() > 1:
+      multihost_utils.sync_global_devices("jtopo:checkpoints-set-aside")
+    say(f"moved the checkpoints of steps {', '.join(map(str, moved))} to "
+        f"{workdir / ckpt_lib.SET_ASIDE_DIR}")
   ckpts = ckpt_lib.Checkpoints(workdir / ckpt_lib.CHECKPOINT_DIR, meta=meta,
                                max_to_keep=config.keep_checkpoints)
   state = trainer.init_state(params, model_state)
-  start = ckpts.latest_step()
   if start is not None:
-    state = ckpts.restore(trainer.abstract_state(params, model_state), data_iter=train_iter)
+    fallback = (f"rerun with --resume_step={{step}} to resume from step {{step}} (the later "
+                f"steps move to {workdir / ckpt_lib.SET_ASIDE_DIR})")
+    state = ckpts.restore(trainer.abstract_state(params, model_state), step=start,
+                          data_iter=train_iter, fallback=fallback)
     say(f"resumed from step {int(state.step)} (checkpoint {ckpts.directory / str(start)})")
   del params, model_state
   # Written only now: a rerun whose config does not fit the workdir's checkpoint (refused
-  # above) must leave the config.json that describes that checkpoint as it was.
+  # above) leaves the config.json that describes that checkpoint as it was; the steps a
+  # killed run logged after its last checkpoint are trained again, so their rows go.
   if main:
-    configs.write_json(config, workdir / "config.json")
+    workdir_lib.trim_metrics(workdir, start)
+    workdir_lib.record_config(workdir, config, start, config_changes)
     _write_train_route(workdir, route, ds.topomap if task == "place" else None)
 
   say(f"{config.method}: {config.model} ({evaluation.format_params(num_params)} parameters), "
@@ -548,12 +594,18 @@ def train_loop(config, trainer, state_box, train_iter, ckpts, log, say, total_st
   bar = tqdm(total=total_steps, initial=step, disable=not (config.progress and
                                                           is_main_process()),
              dynamic_ncols=True, desc=config.method, file=sys.stderr)
-  with _stop_signals() as caught:
+  # `(step, data position after it)`: a second Ctrl-C may land inside `next(train_iter)`,
+  # and the checkpoint it leaves must resume with the first batch that step did not train on.
+  checkpointable = hasattr(train_iter, "get_state")
+  position = (step, train_iter.get_state()) if checkpointable else None
+  with stopping.stop_signals(ckpts.manager) as stop:
     try:
       while step < total_steps:
         batch = next(train_iter)
         state, m = trainer.train_step(state, trainer.shard_batch(batch))
         state_box[0] = state
+        if checkpointable:
+          position = (step + 1, train_iter.get_state())
         m = jax.device_get(m)
         step += 1
         if not bool(m["finite"]):
@@ -577,23 +629,30 @@ def train_loop(config, trainer, state_box, train_iter, ckpts, log, say, total_st
           log.write(step, scalars)
           bar.set_postfix(loss=f"{scalars['loss']:.4g}", ex_s=f"{n_log / dt:.1f}")
           window, t_log, n_log = {}, time.time(), 0
-        if caught:
-          ckpts.save(step, state, data_iter=train_iter,
-                     metrics={"loss": float(np.mean(since_save))})
-          name = signal.Signals(caught[0]).name
+        # Every process asks at every step: on several hosts the answer is agreed (one step
+        # for all), so the collective save below starts on all of them together.
+        if stop.should_stop(step):
+          with stop.saving_checkpoint():
+            ckpts.save(step, state, data_iter=train_iter,
+                       metrics={"loss": float(np.mean(since_save))})
           bar.close()
-          raise Interrupted(f"stopped by {name} at step {step}; checkpoint saved in "
-                            f"{ckpts.directory}; rerun the same command to resume",
-                            caught[0])
+          raise Interrupted(f"{stop.reason(step)}; checkpoint saved in {ckpts.directory}; "
+                            "rerun the same command to resume",
+                            stop.signals[0] if stop.signals else signal.SIGTERM)
         if step % config.checkpoint_every_steps == 0 or step == total_steps:
-          ckpts.save(step, state, data_iter=train_iter,
-                     metrics={"loss": float(np.mean(since_save))})
+          with stop.saving_checkpoint():
+            ckpts.save(step, state, data_iter=train_iter,
+                       metrics={"loss": float(np.mean(since_save))})
           since_save = []
     except KeyboardInterrupt:
-      # A second Ctrl-C during a step: the state in hand is the last completed step.
+      # A second Ctrl-C during a step (one process only): the state in hand is the last
+      # completed step, the data position the one saved after it.
+      stop.saving = True  # later signals are counted, never raised
       bar.close()
       step_done = int(state_box[0].step)
       if ckpts.latest_step() != step_done:
+        if position is not None and position[0] == step_done:
+          train_iter.set_state(position[1])
         ckpts.save(step_done, state_box[0], data_iter=train_iter)
       raise Interrupted(f"interrupted at step {step_done}; checkpoint saved in "
                         f"{ckpts.directory}; rerun the same command to resume",
@@ -719,10 +778,10 @@ def evaluate_workdir(workdir, *, route=None, eval_run: str = "query_run",
   from jtopo.data import route as route_lib
 
   workdir = pathlib.Path(workdir).absolute()
-  try:
-    config = ml_collections.ConfigDict(json.loads((workdir / "config.json").read_text()))
-  except (OSError, json.JSONDecodeError) as e:
-    raise ConfigError(workdir / "config.json", f"cannot read the run's config: {e}") from None
+  recorded = workdir_lib.read_config(workdir)  # config.json with the recorded changes
+  if not recorded:
+    raise ConfigError(workdir / workdir_lib.CONFIG_JSON, "missing: not a training workdir")
+  config = ml_collections.ConfigDict(recorded)
   config.image_hw = tuple(config.image_hw)
   net = inference.load(workdir)
   task, depth = net.task, net.meta.get("inputs", "image") == "depth"
