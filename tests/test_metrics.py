@@ -107,7 +107,8 @@ def test_se2_and_se3_inputs_agree(shared_path):
   b = metrics.kitti_errors(geometry.se2_to_se3(gt2, "kitti"), geometry.se2_to_se3(est2, "kitti"),
                            lengths=(100, 200))
   assert a.t_err_percent == pytest.approx(b.t_err_percent, rel=1e-9)
-  assert a.num_segments == b.num_segments > 0
+  assert a.r_err_deg_per_m == pytest.approx(b.r_err_deg_per_m, rel=1e-6)
+  assert a.r_err_deg_per_m > 0 and a.num_segments == b.num_segments > 0
 
 
 def test_short_route_without_segments_is_nan_not_a_crash():
@@ -151,3 +152,69 @@ def test_table_has_units_in_headers():
   assert "t_err_percent" in table and "r_err_deg_per_m" in table and "length_m" in table
   d = r.as_dict()
   assert set(d) >= {"t_err_percent", "r_err_deg_per_m", "num_segments", "per_length"}
+
+
+# ----------------------------------------------------------------------------------------------
+# Tables 1-4: the evaluation of trained networks (`jtopo.train.evaluation`) on known answers
+
+
+def _curving_run(n=120, origin=(100.0, -40.0, 0.3)):
+  """A query run `[n, 3]` whose steps change length and heading frame to frame."""
+  rng = np.random.default_rng(3)
+  inc = np.stack([rng.uniform(0.2, 0.6, n - 1), rng.normal(0, 0.02, n - 1),
+                  0.15 * np.sin(np.arange(n - 1) / 7.0)], -1)
+  return np.asarray(geometry.accumulate(inc, np.asarray(origin)), np.float64)
+
+
+def _true_predictions(gt):
+  import jax.numpy as jnp
+
+  local = np.asarray(gt) - np.asarray(gt)[:1] * [1, 1, 0]
+  return np.asarray(geometry.euler6_encode(geometry.increments(jnp.asarray(local, jnp.float32))))
+
+
+def test_vo_results_of_perfect_predictions_have_no_error():
+  from jtopo.train import evaluation
+
+  gt = _curving_run()
+  res, est = evaluation.vo_results(_true_predictions(gt), gt)
+  assert res["num_segments"] > 0
+  assert res["t_err_percent"] < 1e-3 and res["r_err_deg_per_m"] < 1e-3
+  assert res["ate_m"] < 1e-4
+  np.testing.assert_allclose(est, gt, atol=1e-4)
+  assert res["prediction_spread"] == pytest.approx(1.0, abs=1e-4)
+  assert all(v == pytest.approx(1.0, abs=1e-6) for v in res["motion_r2"].values())
+
+
+def test_vo_results_of_predictions_one_pair_off_are_wrong():
+  from jtopo.train import evaluation
+
+  gt = _curving_run()
+  truth = _true_predictions(gt)
+  shifted = np.concatenate([truth[1:], truth[-1:]])  # each pair given the next pair's motion
+  res, _ = evaluation.vo_results(shifted, gt)
+  assert res["t_err_percent"] > 1.0 and res["ate_m"] > 0.1
+  assert res["motion_r2"]["dtheta"] < 0.99
+  # The spread only measures variation: it cannot tell; the errors do.
+  assert res["prediction_spread"] == pytest.approx(1.0, abs=0.05)
+
+
+def test_place_results_of_the_true_places_are_the_share_near_their_node():
+  from jtopo.train import evaluation
+
+  rng = np.random.default_rng(5)
+  nodes = np.stack([np.arange(10) * 3.0, rng.normal(0, 0.5, 10), np.zeros(10)], -1)
+  frames = np.stack([rng.uniform(-1, 28, 200), rng.normal(0, 1.0, 200),
+                     rng.normal(0, 0.3, 200)], -1)
+  dist = np.linalg.norm(frames[:, None, :2] - nodes[None, :, :2], axis=-1)
+  labels = np.argmin(dist, axis=1)
+  oracle = np.eye(len(nodes))[labels]
+  res = evaluation.place_results(oracle, frames, nodes, labels)
+  want = float(np.mean(dist[np.arange(200), labels] <= 1.0))
+  assert 0.1 < want < 0.9  # some frames lie farther than 1 m from every node
+  assert res["accuracy_1m"] == pytest.approx(want, abs=1e-12)
+  assert res["label_accuracy"] == 1.0 and res["mean_top_probability"] == 1.0
+  assert res["accuracy_1m_percent"] == pytest.approx(100 * want)
+  # One place off for every frame: the accuracy of the neighbouring nodes, not the oracle's.
+  wrong = np.eye(len(nodes))[(labels + 1) % len(nodes)]
+  assert evaluation.place_results(wrong, frames, nodes, labels)["accuracy_1m"] < want / 2

@@ -191,3 +191,40 @@ def test_route_csv_property_round_trip(tmp_path_factory, rows):
   back = poses.read_route_csv(p)
   np.testing.assert_allclose(back.poses, traj.poses, atol=1e-6)
   np.testing.assert_array_equal(back.frames, traj.frames)
+
+
+def test_tum_estimate_is_paired_with_the_ground_truth_at_its_timestamps(tmp_path):
+  """A TUM estimate covering part of the ground truth, stamped 5 ms off, on motion whose
+  speed, heading and frame rate all change: each estimate must meet the ground-truth pose of
+  its own time, so the error is zero, and a pairing one or two frames off is not."""
+  import json
+
+  from experiments import evaluate
+
+  n = 50
+  rng = np.random.default_rng(7)
+  ts = np.cumsum(rng.uniform(0.05, 0.15, n))
+  yaw = 0.8 * np.sin(ts)
+  speed = 1.0 + 2.0 * ts  # accelerating
+  T = np.tile(np.eye(4), (n, 1, 1))
+  T[:, :3, :3] = Rotation.from_euler("z", yaw[:, None]).as_matrix()
+  step = np.diff(ts, prepend=ts[0])[:, None] * speed[:, None]
+  T[:, :2, 3] = np.cumsum(step * np.stack([np.cos(yaw), np.sin(yaw)], -1), axis=0)
+  poses.write_tum(tmp_path / "gt.txt", ts, T)
+
+  def run(est_poses, name):
+    poses.write_tum(tmp_path / f"{name}.txt", ts[5:40] + 0.005, est_poses)
+    out = tmp_path / f"{name}.json"
+    assert evaluate.main(["--gt", str(tmp_path / "gt.txt"), "--est", str(tmp_path / f"{name}.txt"),
+                          "--format", "tum", "--lengths", "1", "--step", "1",
+                          "--json", str(out)]) == 0
+    return json.loads(out.read_text())
+
+  res = run(T[5:40], "est")
+  assert res["num_poses"] == 35 and res["num_segments"] > 0
+  assert res["t_err_percent"] == pytest.approx(0.0, abs=1e-5)
+  assert res["r_err_deg_per_m"] == pytest.approx(0.0, abs=1e-5)
+  assert res["ate_m"] == pytest.approx(0.0, abs=1e-6)
+  for lag in (1, 2):  # the same estimate paired with poses `lag` frames later
+    off = run(T[5 - lag:40 - lag], f"lag{lag}")
+    assert off["ate_m"] > 0.05 and off["t_err_percent"] > 1.0, off

@@ -137,14 +137,46 @@ def test_odometry_term_by_hand():
   assert float(cost.odometry_term(anchor, poses, incs, 20.0, 100.0)) == pytest.approx(5.0, 1e-5)
 
 
-def test_cost_is_the_sum_of_its_terms():
+def _wrap(a):
+  return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
+
+
+def _cost_by_hand(poses, w, params):
+  """C = F + B + lambda S + O written out from Section 3.3 in float64 numpy, term by term."""
+  p, t, wt = (np.asarray(x, np.float64) for x in (poses, w.targets, w.weights))
+  anchor, inc, valid = (np.asarray(x, np.float64) for x in (w.anchor, w.increments, w.valid))
+  n = len(p)
+  sq = np.sum((p[:, :2] - t[:, :2]) ** 2, axis=1)
+  sq_yaw = _wrap(p[:, 2] - t[:, 2]) ** 2
+  F = wt[-1] * (sq[-1] + sq_yaw[-1])
+  age = (n - 1) - np.arange(n - 1)  # t - tau of the earlier poses
+  B = np.sum(wt[:-1] * (np.exp(-params.lambda_tr * age) * sq[:-1]
+                        + np.exp(-params.lambda_theta * age) * sq_yaw[:-1]))
+  P_ = np.concatenate([anchor[None, :2], p[:, :2]])
+  H = loess.smoother_matrix(np.arange(n + 1, dtype=np.float64), params.span)
+  S = np.sum(np.concatenate([[1.0], valid]) * np.sum((P_ - H @ P_) ** 2, axis=1))
+  before = np.concatenate([anchor[None], p[:-1]])
+  c, s_ = np.cos(before[:, 2]), np.sin(before[:, 2])
+  d = p[:, :2] - before[:, :2]
+  rel = np.stack([c * d[:, 0] + s_ * d[:, 1], -s_ * d[:, 0] + c * d[:, 1]], axis=1)
+  O = np.sum(valid * (params.odo_weight_tr * np.sum((rel - inc[:, :2]) ** 2, axis=1)
+                      + params.odo_weight_theta * _wrap(_wrap(p[:, 2] - before[:, 2])
+                                                        - inc[:, 2]) ** 2))
+  return {"F": F, "B": B, "S": S, "O": O, "total": F + B + params.lambda_smooth * S + O}
+
+
+def test_cost_terms_equal_the_papers_formulas_by_hand():
   rng = np.random.default_rng(1)
   w = _random_window(rng, P.window)
-  poses = solver.window_poses(w, jnp.asarray(rng.standard_normal((P.window, 3)), jnp.float32), P)
-  t = cost.cost_terms(poses, w, P)
-  assert float(t["total"]) == pytest.approx(
-      float(t["F"] + t["B"] + P.lambda_smooth * t["S"] + t["O"]), rel=1e-6)
-  assert all(float(t[k]) > 0 for k in ("F", "B", "S", "O"))
+  w = w.replace(valid=w.valid.at[:3].set(0.0))  # three slots before the first frame
+  poses = cost.chain(w.anchor, w.increments + 0.1 * jnp.asarray(
+      rng.standard_normal((P.window, 3)), jnp.float32))
+  want = _cost_by_hand(poses, w, P)
+  got = cost.cost_terms(poses, w, P)
+  for k in ("F", "B", "S", "O", "total"):
+    assert float(got[k]) == pytest.approx(want[k], rel=2e-4), k
+  assert float(cost.topometric_cost(poses, w, P)) == pytest.approx(want["total"], rel=2e-4)
+  assert all(want[k] > 0 for k in ("F", "B", "S", "O"))
 
 
 def _random_window(rng, window, dtype=np.float32):
@@ -403,10 +435,11 @@ def test_invalid_arrays_raise_fusion_input_errors():
     solver.prepare_inputs(bad_inc, nodes)
   probs = np.zeros((10, 2))
   probs[3, 1] = 1.5
-  with pytest.raises(FusionInputError, match=r"frame 3.*not in \[0, 1\]|not in \[0, 1\]"):
+  with pytest.raises(FusionInputError, match=r"\(frame 3\) \[place_probs\]: probability of node 1 "
+                     r"is 1.5, not in \[0, 1\]"):
     solver.prepare_inputs(inc, nodes, place_probs=probs)
   probs[3, 1] = np.nan
-  with pytest.raises(FusionInputError):
+  with pytest.raises(FusionInputError, match=r"\(frame 3\) \[place_probs\]: .* is nan"):
     solver.prepare_inputs(inc, nodes, place_probs=probs)
   with pytest.raises(FusionInputError, match="shape"):
     solver.prepare_inputs(inc, nodes, place_probs=np.zeros((9, 2)))

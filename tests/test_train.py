@@ -429,3 +429,89 @@ def test_min_input_size_is_the_smallest_image_each_network_takes(name):
   except ValueError:
     return
   assert not np.all(np.isfinite(out))
+
+
+_HOLD_LOCK = """
+import pathlib, sys, time
+from jtopo.train import workdir
+with workdir.lock(pathlib.Path(sys.argv[1])):
+  print("locked", flush=True)
+  time.sleep(600)
+"""
+
+
+def test_a_second_run_on_a_workdir_is_refused_until_the_first_ends(smoke_route, tmp_path):
+  import os
+  import signal
+  import subprocess
+  import sys
+
+  wd = tmp_path / "run"
+  wd.mkdir()
+  holder = subprocess.Popen([sys.executable, "-c", _HOLD_LOCK, str(wd)], cwd=REPO,
+                            stdout=subprocess.PIPE, text=True,
+                            env=dict(os.environ, PYTHONPATH=str(REPO)))
+  try:
+    assert holder.stdout.readline().strip() == "locked"
+    with pytest.raises(ConfigError, match=rf"\.lock \[workdir\]: another run \(pid "
+                       rf"{holder.pid} on .*\) is using this workdir") as e:
+      loop.train_and_evaluate(_smoke_config(smoke_route, num_steps=2), wd)
+    assert "\n" not in str(e.value)
+    assert sorted(p.name for p in wd.iterdir()) == [".lock"]  # nothing written
+  finally:
+    holder.send_signal(signal.SIGKILL)  # a dead holder: the kernel drops its lock
+    holder.wait()
+  assert json.loads((wd / ".lock").read_text())["pid"] == holder.pid  # the stale record...
+  res = loop.train_and_evaluate(_smoke_config(smoke_route, num_steps=2), wd)  # ...is no obstacle
+  assert res["train_steps"] == 2
+  assert json.loads((wd / ".lock").read_text())["pid"] == os.getpid()
+
+
+def test_trim_metrics_drops_the_steps_after_the_checkpoint_and_a_torn_line(tmp_path):
+  rows = [{"step": s, "kind": "train", "loss": 1.0 / s} for s in range(1, 8)]
+  text = "".join(json.dumps(r) + "\n" for r in rows) + '{"step": 8, "kind": "tr'
+  (tmp_path / "metrics.jsonl").write_text(text)
+  assert workdir_lib.trim_metrics(tmp_path, 6) == 2
+  assert _metric_steps(tmp_path) == [1, 2, 3, 4, 5, 6]
+  assert workdir_lib.trim_metrics(tmp_path, 6) == 0
+  assert workdir_lib.trim_metrics(tmp_path, None) == 6  # no checkpoint: nothing stands
+  assert (tmp_path / "metrics.jsonl").read_text() == ""
+
+
+def _damage(step_dir: pathlib.Path) -> pathlib.Path:
+  """Flips bytes in the largest array file of a checkpoint step (what a bad disk does)."""
+  f = max((p for p in (step_dir / "model").rglob("*") if p.is_file()),
+          key=lambda p: p.stat().st_size)
+  data = bytearray(f.read_bytes())
+  for i in range(64, 96):
+    data[i] ^= 0xFF
+  f.write_bytes(bytes(data))
+  return f
+
+
+def test_a_damaged_checkpoint_names_the_intact_ones_and_resumes_from_one(smoke_route,
+                                                                          tmp_path):
+  ref, wd = tmp_path / "reference", tmp_path / "run"
+  cfg = lambda: _smoke_config(smoke_route, num_steps=6, checkpoint_every_steps=2,
+                              keep_checkpoints=5)
+  loop.train_and_evaluate(cfg(), ref)
+  loop.train_and_evaluate(cfg(), wd)
+  assert checkpoints.saved_steps(wd / "checkpoints") == [2, 4, 6]
+  _damage(wd / "checkpoints" / "6")
+  with pytest.raises(CheckpointError) as e:
+    loop.train_and_evaluate(cfg(), wd)
+  msg = str(e.value)
+  assert "\n" not in msg and len(msg) < 600, msg
+  assert msg.startswith(f"{wd / 'checkpoints' / '6'}: checkpoint step 6 is damaged (model/")
+  assert ("the intact earlier checkpoints are steps 4, 2; rerun with --resume_step=4 to "
+          "resume from step 4") in msg
+  with pytest.raises(CheckpointError, match=r"step 6 is damaged.*load\(workdir, step=4\)"):
+    checkpoints.load(wd)
+  with pytest.raises(ConfigError, match=r"\[resume_step\]: no checkpoint of step 5.*2, 4, 6"):
+    loop.train_and_evaluate(cfg(), wd, resume_step=5)
+  res = loop.train_and_evaluate(cfg(), wd, resume_step=4)
+  assert res["train_steps"] == 6
+  assert (wd / "checkpoints_set_aside" / "6").is_dir()  # kept, out of the way
+  assert _metric_steps(wd) == [1, 2, 3, 4, 5, 6]
+  a, b = checkpoints.load(ref), checkpoints.load(wd)
+  assert a.step == b.step == 6 and _equal(a.params, b.params)
