@@ -57,7 +57,8 @@ def test_vonet_smoke_then_rerun_resumes_and_continues_the_step_count(route, tmp_
   # More steps resume from the last checkpoint (step 4) when the change is allowed.
   r = _run(_cmd("vonet", cfg, wd, f"--config.route={route}", "--config.num_steps=6"))
   assert r.returncode == 2 and "Traceback" not in r.stderr
-  assert "num_steps 4 -> 6; pass --allow_config_change" in r.stderr
+  assert ("[num_steps]: the checkpoint (step 4) was trained with another config: num_steps "
+          "4 -> 6; pass --allow_config_change") in r.stderr
   r = _run(_cmd("vonet", cfg, wd, f"--config.route={route}", "--config.num_steps=6",
                 "--allow_config_change"))
   assert r.returncode == 0, r.stderr[-3000:]
@@ -116,33 +117,72 @@ def test_conditions_need_the_default_route(route, tmp_path):
 
 
 
-def test_overfit_check_smoke(route, tmp_path):
+@pytest.fixture(scope="module")
+def varied_route(tmp_path_factory):
+  """A route whose steps differ in length and turn from frame to frame, so that no constant
+  motion predicts its pairs (the smoke route moves one step length along a gentle curve)."""
+  from jtopo.data.route import RouteWriter
+
+  root = tmp_path_factory.mktemp("cli") / "varied"
+  rng = np.random.default_rng(11)
+  with RouteWriter(root, name="varied", source="synthetic") as w:
+    for run, n in (("map_run", 12), ("query_run", 8)):
+      pose = np.zeros(3)
+      with w.traversal(run) as t:
+        for i in range(n):
+          t.add(synthetic_routes.texture(*pose, hw=(48, 64)), tuple(pose), timestamp_s=0.1 * i)
+          step, turn = rng.uniform(0.1, 1.0), rng.uniform(-0.3, 0.3)
+          pose = pose + [step * np.cos(pose[2]), step * np.sin(pose[2]), turn]
+  return root
+
+
+def _overfit(config, route, workdir, *flags):
+  r = _run([sys.executable, "-m", "experiments.overfit", "--config", config,
+            f"--config.route={route}", "--workdir", str(workdir), *flags])
+  assert r.returncode == 0, r.stderr[-3000:]
+  return r, json.loads((pathlib.Path(workdir) / "overfit.json").read_text())
+
+
+def test_overfit_check_vonet_learns_four_pairs(varied_route, tmp_path):
+  """The tiny VONet fits 4 pairs of different motion in 40 passes (one batch of 4, so that
+  BatchNorm's running statistics are the batch's): its eval-mode loss ends below half the
+  best constant prediction's (about a quarter of it). Gradient ascent, or targets wired to
+  the wrong pairs, stay above it."""
   import jax.numpy as jnp
 
   from jtopo import geometry
   from jtopo.data import route as route_lib
   from jtopo.train import losses
 
-  wd = tmp_path / "of"
-  r = _run([sys.executable, "-m", "experiments.overfit", "--config",
-            "experiments/configs/vonet.py:smoke", f"--config.route={route}", "--pairs", "4",
-            "--passes", "2", "--workdir", str(wd)])
-  assert r.returncode == 0, r.stderr[-3000:]
-  assert "pairs after 2 passes" in r.stdout
-  rec = json.loads((wd / "overfit.json").read_text())
-  assert [row["pass"] for row in rec["rows"]] == [2] and rec["num_pairs"] == 4
+  r, rec = _overfit("experiments/configs/vonet.py:smoke", varied_route, tmp_path / "vo",
+                    "--pairs", "4", "--passes", "40", "--config.model_kwargs.dropout=0",
+                    "--config.batch_size=4", "--config.learning_rate=0.002")
+  assert "VONet: fits 4 pairs after 40 passes" in r.stdout, r.stdout[-2000:]
+  assert [row["pass"] for row in rec["rows"]] == [10, 20, 30, 40] and rec["num_pairs"] == 4
+  last = rec["rows"][-1]
+  assert rec["fits"] and last["eval_loss"] < 0.5 * last["constant_loss"]
   # The best constant's loss, from the route's first five poses.
-  poses = route_lib.Route.open(route)["map_run"].poses[:5]
+  poses = route_lib.Route.open(varied_route)["map_run"].poses[:5]
   target = np.asarray(geometry.euler6_encode(geometry.increments(
       jnp.asarray(poses - poses[0] * [1, 1, 0], jnp.float32))))
   const = np.broadcast_to(np.median(target, axis=0), target.shape)
   expected = float(losses.vo_loss(jnp.asarray(const), jnp.asarray(target), beta=10.0)[0])
-  assert rec["rows"][0]["constant_loss"] == pytest.approx(expected, rel=1e-4)
-  # Place models are refused with the key.
-  r = _run([sys.executable, "-m", "experiments.overfit", "--config",
-            "experiments/configs/locnet.py:smoke", f"--config.route={route}", "--workdir",
-            str(tmp_path / "of2")])
-  assert r.returncode == 2 and "[model]" in r.stderr and "Traceback" not in r.stderr
+  assert last["constant_loss"] == pytest.approx(expected, rel=1e-4)
+  assert expected > 0.2  # the pairs differ: a constant is a poor answer
+
+
+def test_overfit_check_locnet_learns_four_places(route, tmp_path):
+  """The tiny LocNet tells 4 images of different places apart in 30 passes: eval-mode
+  cross-entropy below half the constant's (log 4 for 4 labels)."""
+  r, rec = _overfit("experiments/configs/locnet.py:smoke", route, tmp_path / "places",
+                    "--pairs", "4", "--passes", "30", "--spread",
+                    "--config.model_kwargs.dropout=0")
+  assert "LocNet-121: fits 4 examples after 30 passes" in r.stdout, r.stdout[-2000:]
+  last = rec["rows"][-1]
+  assert rec["fits"] and last["accuracy"] == 1.0
+  assert last["constant_loss"] == pytest.approx(np.log(4), rel=1e-6)  # four places, once each
+  assert last["eval_loss"] < 0.5 * last["constant_loss"]
+
 
 def test_baselines_smoke_deepvo(route, tmp_path):
   wd = tmp_path / "deepvo"

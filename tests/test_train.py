@@ -241,7 +241,8 @@ def test_resumed_run_equals_uninterrupted_run(smoke_route, tmp_path):
   recorded = (split / "config.json").read_bytes()
   # A longer run is a config change: refused unless allowed, then recorded beside config.json.
   with pytest.raises(ConfigError, match=r"config.json \[num_steps\]: the checkpoint \(step 2\) "
-                     r"was trained with num_steps 2 -> 4; pass --allow_config_change"):
+                     r"was trained with another config: num_steps 2 -> 4; pass "
+                     r"--allow_config_change"):
     loop.train_and_evaluate(_smoke_config(smoke_route, num_steps=4), split)
   resumed = loop.train_and_evaluate(_smoke_config(smoke_route, num_steps=4), split,
                                     allow_config_change=True)

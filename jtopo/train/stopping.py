@@ -48,12 +48,12 @@ class StopRequest:
     return bool(self._agree(step, bool(self.signals)))
 
   def reason(self, step: int) -> str:
-    """`"stopped by SIGTERM at step 9"`, or for a host that got no signal itself, that
-    another one did."""
+    """`"stopped by SIGINT at step 9"`; where JAX's preemption service caught the signal
+    (SIGTERM on some host of the run), that it did."""
     if self.signals:
       return f"stopped by {signal.Signals(self.signals[0]).name} at step {step}"
-    return (f"stopped at step {step}: another process of the run received a stop signal "
-            f"(SIGTERM: preemption)")
+    return (f"stopped at step {step}, agreed by all processes: a process of the run received "
+            f"SIGTERM (preemption)")
 
   @contextlib.contextmanager
   def saving_checkpoint(self):

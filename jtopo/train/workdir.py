@@ -178,9 +178,9 @@ def check_resume_config(workdir: pathlib.Path, config: ml_collections.ConfigDict
                           f"{', '.join(CHANGEABLE)})" if not allow else ""), key=_top(
                               next(iter(fixed))))
   if not allow:
-    raise ConfigError(path, f"the checkpoint (step {step}) was trained with {shown(changeable)}; "
-                      f"pass --allow_config_change to resume with the new value "
-                      f"(the change is recorded in {CONFIG_CHANGES})",
+    raise ConfigError(path, f"the checkpoint (step {step}) was trained with another config: "
+                      f"{shown(changeable)}; pass --allow_config_change to resume with the new "
+                      f"value (the change is recorded in {CONFIG_CHANGES})",
                       key=_top(next(iter(changeable))))
   return changeable
 
