@@ -86,7 +86,7 @@ def _place_workload():
                                             (65, 0.75, "even"), (20, 0.3, "random"),
                                             (40, 1.0, "random")])
 def test_loess_matches_cleveland(n, span, spacing):
-  skmisc_loess = pytest.importorskip("skmisc.loess")
+  from skmisc import loess as skmisc_loess  # a test dependency: never skipped
   rng = np.random.default_rng(n)
   x = np.arange(n, dtype=np.float64) if spacing == "even" else np.sort(rng.uniform(0, 10, n))
   y = np.sin(x / 2.0) + 0.3 * rng.standard_normal(n)
@@ -664,10 +664,11 @@ def test_invalid_arrays_raise_fusion_input_errors():
     solver.prepare_inputs(bad_inc, nodes)
   probs = np.zeros((10, 2))
   probs[3, 1] = 1.5
-  with pytest.raises(FusionInputError, match=r"frame 3.*not in \[0, 1\]|not in \[0, 1\]"):
+  with pytest.raises(FusionInputError, match=r"\(frame 3\) \[place_probs\]: probability of node 1 "
+                     r"is 1.5, not in \[0, 1\]"):
     solver.prepare_inputs(inc, nodes, place_probs=probs)
   probs[3, 1] = np.nan
-  with pytest.raises(FusionInputError):
+  with pytest.raises(FusionInputError, match=r"\(frame 3\) \[place_probs\]: .* is nan"):
     solver.prepare_inputs(inc, nodes, place_probs=probs)
   with pytest.raises(FusionInputError, match="shape"):
     solver.prepare_inputs(inc, nodes, place_probs=np.zeros((9, 2)))

@@ -19,6 +19,7 @@ from flax import nnx
 from jtopo import checkpoints, configs, models, pure
 from jtopo.errors import CheckpointError, ConfigError, NumericalError
 from jtopo.train import loop, steps
+from jtopo.train import workdir as workdir_lib
 from tests import synthetic_routes
 
 REPO = pathlib.Path(__file__).resolve().parent.parent
@@ -208,6 +209,7 @@ def test_restoring_a_newer_format_names_the_key(tmp_path):
   obj = json.loads(meta_file.read_text())
   obj["format_version"] = checkpoints.FORMAT_VERSION + 1
   meta_file.write_text(json.dumps(obj))
+  checkpoints.write_manifest(tmp_path / "1")  # as the newer jtopo that wrote it would
   with pytest.raises(CheckpointError, match=r"\[format_version\].*newer"):
     checkpoints.Checkpoints(tmp_path, meta=meta).restore(
         trainer.abstract_state(params, model_state))
@@ -227,16 +229,58 @@ def _smoke_config(route, **overrides):
   return c
 
 
+def _metric_steps(workdir, kind="train"):
+  rows = [json.loads(l) for l in (workdir / "metrics.jsonl").read_text().splitlines()]
+  return [r["step"] for r in rows if r["kind"] == kind]
+
+
 def test_resumed_run_equals_uninterrupted_run(smoke_route, tmp_path):
   full = loop.train_and_evaluate(_smoke_config(smoke_route, num_steps=4), tmp_path / "full")
-  loop.train_and_evaluate(_smoke_config(smoke_route, num_steps=2), tmp_path / "split")
-  resumed = loop.train_and_evaluate(_smoke_config(smoke_route, num_steps=4), tmp_path / "split")
+  split = tmp_path / "split"
+  loop.train_and_evaluate(_smoke_config(smoke_route, num_steps=2), split)
+  recorded = (split / "config.json").read_bytes()
+  # A longer run is a config change: refused unless allowed, then recorded beside config.json.
+  with pytest.raises(ConfigError, match=r"config.json \[num_steps\]: the checkpoint \(step 2\) "
+                     r"was trained with another config: num_steps 2 -> 4; pass "
+                     r"--allow_config_change"):
+    loop.train_and_evaluate(_smoke_config(smoke_route, num_steps=4), split)
+  resumed = loop.train_and_evaluate(_smoke_config(smoke_route, num_steps=4), split,
+                                    allow_config_change=True)
   assert full["train_steps"] == resumed["train_steps"] == 4
-  a, b = checkpoints.load(tmp_path / "full"), checkpoints.load(tmp_path / "split")
+  a, b = checkpoints.load(tmp_path / "full"), checkpoints.load(split)
   assert a.step == b.step == 4
   assert _equal(a.params, b.params) and _equal(a.model_state, b.model_state)
   assert full["t_err_percent"] == resumed["t_err_percent"]
   assert json.loads((tmp_path / "full" / "config.json").read_text())["num_steps"] == 4
+  assert (split / "config.json").read_bytes() == recorded  # how steps 1-2 were trained
+  changes = [json.loads(l) for l in (split / "config_changes.jsonl").read_text().splitlines()]
+  assert [(c["step"], c["changes"]) for c in changes] == [(2, {"num_steps": [2, 4]})]
+  assert workdir_lib.read_config(split)["num_steps"] == 4
+  # The same command again: the config in force is config.json with the recorded change.
+  again = loop.train_and_evaluate(_smoke_config(smoke_route, num_steps=4), split)
+  assert again["train_steps"] == 4
+  assert _metric_steps(split) == [1, 2, 3, 4]
+
+
+def test_resume_with_another_config_is_refused_naming_the_keys(smoke_route, tmp_path):
+  wd = tmp_path / "run"
+  loop.train_and_evaluate(_smoke_config(smoke_route, num_steps=2), wd)
+  files = lambda: {p.name: p.read_bytes() for p in wd.iterdir() if p.is_file()
+                   and p.name != ".lock"}
+  before = files()
+  before_steps = checkpoints.saved_steps(wd / "checkpoints")
+  for allow in (False, True):  # the learning rate and batch size never change on a resume
+    with pytest.raises(ConfigError) as e:
+      loop.train_and_evaluate(_smoke_config(smoke_route, num_steps=2, learning_rate=0.1,
+                                            batch_size=4), wd, allow_config_change=allow)
+    msg = str(e.value)
+    assert "\n" not in msg and msg.startswith(f"{wd / 'config.json'} [batch_size]: ")
+    assert "batch_size 2 -> 4, learning_rate 0.001 -> 0.1" in msg and "another --workdir" in msg
+  assert files() == before and checkpoints.saved_steps(wd / "checkpoints") == before_steps
+  # Bookkeeping fields (how often to log, save or keep) change freely.
+  again = loop.train_and_evaluate(_smoke_config(smoke_route, num_steps=2, log_every_steps=2,
+                                                keep_checkpoints=5), wd)
+  assert again["train_steps"] == 2 and not (wd / "config_changes.jsonl").exists()
 
 
 def test_bad_config_fields_are_config_errors(smoke_route, tmp_path):
@@ -317,3 +361,158 @@ def test_pair_sampling_config_is_checked():
   with pytest.raises(ConfigError, match="pair sampling is for VO models") as e:
     loop.check_config(places)
   assert e.value.key == "pair_gaps"
+
+
+@pytest.mark.parametrize("override,key,message", [
+    ("beta=-1", "beta", "must be >= 0, got -1.0"),
+    ("beta=1e999", "beta", "must be >= 0, got inf"),
+    ("learning_rate=0", "learning_rate", "must be positive"),
+    ("lr_decay=1.5", "lr_decay", r"must be in \(0, 1\], got 1.5"),
+    ("lr_decay_epochs=0", "lr_decay_epochs", "must be positive"),
+    ("momentum=1", "momentum", r"must be in \[0, 1\), got 1.0"),
+    ("grad_clip_norm=-1", "grad_clip_norm", "must be >= 0"),
+    ("num_steps=-5", "num_steps", "must be >= 0"),
+    ("eval_lengths_m=(5,-1)", "eval_lengths_m", "positive metres"),
+    ("model_kwargs.dropout=1.5", "model_kwargs.dropout", r"rate in \[0, 1\), got 1.5"),
+    ("model_kwargs.dropout=-0.1", "model_kwargs.dropout", r"rate in \[0, 1\)"),
+    ("model_kwargs.growth_rate=0", "model_kwargs.growth_rate", "positive integer, got 0"),
+    ("model_kwargs.spp_levels=(2,-1)", "model_kwargs.spp_levels", "positive integers"),
+    ("model_kwargs.stem_features=(4,8,8)", "model_kwargs.stem_features", "two numbers"),
+    ("image_hw=2,2", "image_hw", r"vonet needs images of at least 13 pixels a side.*\(2, 2\)"),
+    ("image_hw=12,64", "image_hw", "at least 13 pixels"),
+])
+def test_out_of_range_hyperparameters_are_refused_naming_the_key(override, key, message):
+  c = configs.load(str(REPO / "experiments/configs/vonet.py") + ":smoke", [override])
+  with pytest.raises(ConfigError, match=message) as e:
+    loop.check_config(c)
+  assert e.value.key == key
+  assert "\n" not in str(e.value)
+
+
+def test_in_range_hyperparameters_pass_the_checks():
+  # The ends of each range that are allowed, and the smallest image VONet takes.
+  c = configs.load(str(REPO / "experiments/configs/vonet.py") + ":smoke",
+                   ["beta=0", "lr_decay=1", "momentum=0", "model_kwargs.dropout=0",
+                    "image_hw=13,13"])
+  loop.check_config(c)
+  places = configs.load(str(REPO / "experiments/configs/locnet.py") + ":smoke",
+                        ["model_kwargs.dropout=0.99"])
+  loop.check_config(places)
+  with pytest.raises(ConfigError, match="at least 29 pixels") as e:
+    loop.check_config(configs.load(str(REPO / "experiments/configs/locnet.py") + ":smoke",
+                                   ["image_hw=28,28"]))
+  assert e.value.key == "image_hw"
+
+
+@pytest.mark.parametrize("name", ["vonet", "locnet121", "depthvo"])
+def test_min_input_size_is_the_smallest_image_each_network_takes(name):
+  """`checks.min_input_size` (the `image_hw` check) against the network itself: at the size
+  it gives the outputs are finite; one pixel less leaves a feature map empty, which fails or
+  averages nothing into NaN."""
+  from jtopo.models import checks
+  from tests.test_models import TINY
+
+  kw = {k: v for k, v in TINY[name].items()}
+  if name == "vonet":
+    kw["block_layers"] = (1, 1, 1, 1)  # three transitions: 29 px, as LocNet's four blocks
+  smallest = checks.min_input_size(name, kw)
+  net = models.build_model(name, rngs=nnx.Rngs(0), **kw)
+  net.eval()
+  channels = 1 if name == "depthvo" else 3
+
+  def run(side):
+    x = jnp.full((1, side, side + 5, channels), 0.5)
+    return np.asarray(net(x, x) if models.MODEL_KINDS[name] == "vo" else net(x))
+
+  assert np.all(np.isfinite(run(smallest)))
+  try:
+    out = run(smallest - 1)
+  except ValueError:
+    return
+  assert not np.all(np.isfinite(out))
+
+
+_HOLD_LOCK = """
+import pathlib, sys, time
+from jtopo.train import workdir
+with workdir.lock(pathlib.Path(sys.argv[1])):
+  print("locked", flush=True)
+  time.sleep(600)
+"""
+
+
+def test_a_second_run_on_a_workdir_is_refused_until_the_first_ends(smoke_route, tmp_path):
+  import os
+  import signal
+  import subprocess
+  import sys
+
+  wd = tmp_path / "run"
+  wd.mkdir()
+  holder = subprocess.Popen([sys.executable, "-c", _HOLD_LOCK, str(wd)], cwd=REPO,
+                            stdout=subprocess.PIPE, text=True,
+                            env=dict(os.environ, PYTHONPATH=str(REPO)))
+  try:
+    assert holder.stdout.readline().strip() == "locked"
+    with pytest.raises(ConfigError, match=rf"\.lock \[workdir\]: another run \(pid "
+                       rf"{holder.pid} on .*\) is using this workdir") as e:
+      loop.train_and_evaluate(_smoke_config(smoke_route, num_steps=2), wd)
+    assert "\n" not in str(e.value)
+    assert sorted(p.name for p in wd.iterdir()) == [".lock"]  # nothing written
+  finally:
+    holder.send_signal(signal.SIGKILL)  # a dead holder: the kernel drops its lock
+    holder.wait()
+  assert json.loads((wd / ".lock").read_text())["pid"] == holder.pid  # the stale record...
+  res = loop.train_and_evaluate(_smoke_config(smoke_route, num_steps=2), wd)  # ...is no obstacle
+  assert res["train_steps"] == 2
+  assert json.loads((wd / ".lock").read_text())["pid"] == os.getpid()
+
+
+def test_trim_metrics_drops_the_steps_after_the_checkpoint_and_a_torn_line(tmp_path):
+  rows = [{"step": s, "kind": "train", "loss": 1.0 / s} for s in range(1, 8)]
+  text = "".join(json.dumps(r) + "\n" for r in rows) + '{"step": 8, "kind": "tr'
+  (tmp_path / "metrics.jsonl").write_text(text)
+  assert workdir_lib.trim_metrics(tmp_path, 6) == 2
+  assert _metric_steps(tmp_path) == [1, 2, 3, 4, 5, 6]
+  assert workdir_lib.trim_metrics(tmp_path, 6) == 0
+  assert workdir_lib.trim_metrics(tmp_path, None) == 6  # no checkpoint: nothing stands
+  assert (tmp_path / "metrics.jsonl").read_text() == ""
+
+
+def _damage(step_dir: pathlib.Path) -> pathlib.Path:
+  """Flips bytes in the largest array file of a checkpoint step (what a bad disk does)."""
+  f = max((p for p in (step_dir / "model").rglob("*") if p.is_file()),
+          key=lambda p: p.stat().st_size)
+  data = bytearray(f.read_bytes())
+  for i in range(64, 96):
+    data[i] ^= 0xFF
+  f.write_bytes(bytes(data))
+  return f
+
+
+def test_a_damaged_checkpoint_names_the_intact_ones_and_resumes_from_one(smoke_route,
+                                                                          tmp_path):
+  ref, wd = tmp_path / "reference", tmp_path / "run"
+  cfg = lambda: _smoke_config(smoke_route, num_steps=6, checkpoint_every_steps=2,
+                              keep_checkpoints=5)
+  loop.train_and_evaluate(cfg(), ref)
+  loop.train_and_evaluate(cfg(), wd)
+  assert checkpoints.saved_steps(wd / "checkpoints") == [2, 4, 6]
+  _damage(wd / "checkpoints" / "6")
+  with pytest.raises(CheckpointError) as e:
+    loop.train_and_evaluate(cfg(), wd)
+  msg = str(e.value)
+  assert "\n" not in msg and len(msg) < 600, msg
+  assert msg.startswith(f"{wd / 'checkpoints' / '6'}: checkpoint step 6 is damaged (model/")
+  assert ("the intact earlier checkpoints are steps 4, 2; rerun with --resume_step=4 to "
+          "resume from step 4") in msg
+  with pytest.raises(CheckpointError, match=r"step 6 is damaged.*load\(workdir, step=4\)"):
+    checkpoints.load(wd)
+  with pytest.raises(ConfigError, match=r"\[resume_step\]: no checkpoint of step 5.*2, 4, 6"):
+    loop.train_and_evaluate(cfg(), wd, resume_step=5)
+  res = loop.train_and_evaluate(cfg(), wd, resume_step=4)
+  assert res["train_steps"] == 6
+  assert (wd / "checkpoints_set_aside" / "6").is_dir()  # kept, out of the way
+  assert _metric_steps(wd) == [1, 2, 3, 4, 5, 6]
+  a, b = checkpoints.load(ref), checkpoints.load(wd)
+  assert a.step == b.step == 6 and _equal(a.params, b.params)
