@@ -635,6 +635,8 @@ def test_param_messages():
   assert _refusal(window=16, stride=5) == "stride: must divide window 16, got 5"
   assert _refusal(window=True) == "window: must be an integer, got True"
   assert _refusal(delta="abc") == "delta: must be a number, got 'abc'"
+  assert _refusal(delta="0.5") == "delta: must be a number, got '0.5'"  # a string, not a number
+  assert _refusal(delta=True) == "delta: must be a number, got True"
   FusionParams(window=16, stride=16).validate()
 
 

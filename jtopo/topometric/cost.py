@@ -156,6 +156,8 @@ class FusionParams:
       if isinstance(f.default, int):
         if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, np.integer)):
           raise ValueError(f"{f.name}: must be an integer, got {v!r}")
+      if isinstance(v, (str, bytes, bool, np.bool_)):
+        raise ValueError(f"{f.name}: must be a number, got {v!r}")
       try:
         x = float(np.asarray(v))
       except (TypeError, ValueError):
