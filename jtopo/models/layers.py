@@ -97,7 +97,9 @@ def normalize_image(x: jax.Array) -> jax.Array:
   check_image_batch(x)
   x = to_float_image(x)
   if not isinstance(x, jax.core.Tracer) and x.size:
-    warn_image_range(jnp.min(x), jnp.max(x))
+    lo, hi = jnp.min(x), jnp.max(x)  # tracers too when a constant image is traced by jit
+    if not isinstance(lo, jax.core.Tracer):
+      warn_image_range(lo, hi)
   c = x.shape[-1]
   if c == 3:
     mean, std = IMAGENET_MEAN, IMAGENET_STD

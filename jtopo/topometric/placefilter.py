@@ -30,9 +30,9 @@ each update costs O(K * max_neighbours), whatever the map's shape (loops, crossi
 >>> nodes = np.stack([np.arange(20.0) * 2.0, np.zeros(20), np.zeros(20)], -1)
 >>> g = build_graph(nodes)
 >>> inc = np.tile([0.5, 0.0, 0.0], (39, 1))
->>> obs_nodes = np.minimum(np.arange(40) // 4, 19)[:, None]
+>>> obs_nodes = np.round(np.arange(40) * 0.25).astype(int)[:, None]  # the nearest node
 >>> m = filter_places(inc, obs_nodes, np.full((40, 1), 0.9), g, np.zeros(3), FusionParams())
->>> int(m.has_match.sum()) > 30, float(abs(m.targets[39, 0] - 19.5)) < 1.5
+>>> int(m.has_match.sum()) > 30, float(abs(m.targets[39, 0] - 19.5)) <= 1.0
 (True, True)
 """
 

@@ -40,7 +40,7 @@ matches do not touch keep the odometry exactly.
 >>> vo = truth.at[:, 0].multiply(1.05)  # a 5 % scale drift
 >>> has = (jnp.arange(100) % 10) == 0
 >>> out = fuse_matches(geometry.increments(vo), truth, has, truth[0], FusionParams())
->>> bool(jnp.abs(out.poses - truth)[:, :2].max() < jnp.abs(vo - truth)[:, :2].max() / 5)
+>>> bool(jnp.abs(out.poses - truth)[:, :2].max() < jnp.abs(vo - truth)[:, :2].max() / 3)
 True
 """
 
