@@ -64,6 +64,27 @@ def _dist(a, b):
   return np.linalg.norm(a[..., :2] - b[..., :2], axis=-1)
 
 
+def test_an_odometry_that_under_reports_the_motion_keeps_the_evidence_and_the_spread():
+  """Known values: a detection's weight counts the frames times the typical step when the VO
+  reports less, and a motion update spreads by the expected distance when that is longer."""
+  # 0.3 m of VO in 3 frames of a typical 0.5 m: 1.5 m, one spacing (full weight).
+  w = placefilter.evidence_weight(0.3, GRAPH, unobserved_frames=3.0, typical_step_m=0.5)
+  assert float(w) == pytest.approx(1.0)
+  assert float(placefilter.evidence_weight(0.3, GRAPH)) == pytest.approx(0.2)
+  assert float(placefilter.evidence_weight(0.3, GRAPH, 1.0, 0.1)) == pytest.approx(0.2)
+  # From node 0, 1.5 m forward: node 1 gets most; with 6 m expected, node 3 (4.5 m) gets more.
+  travel = np.array([SPACING_M, 0.0, 0.0], np.float32)
+  near = np.asarray(placefilter._transition_weights(GRAPH, travel, P))[0]
+  wide = np.asarray(placefilter._transition_weights(GRAPH, travel, P, 6.0))[0]
+  nbr = np.asarray(GRAPH.nbr)[0]
+  assert nbr[np.argmax(near)] == 1 and nbr[np.argmax(wide)] == 1
+  to3 = nbr == 3
+  assert wide[to3].sum() > 10 * near[to3].sum()
+  sigma = np.hypot(P.filter_motion_sigma_m, P.filter_scale_sigma * 6.0)
+  expected = np.exp(-0.5 * (2 * SPACING_M / sigma) ** 2)  # node 3 against node 1
+  assert wide[to3].sum() / wide[nbr == 1].sum() == pytest.approx(expected, rel=1e-4)
+
+
 @pytest.mark.parametrize("reverse", [False, True])
 def test_right_detections_give_matches_at_the_truth(reverse):
   truth = _corridor(reverse=reverse)

@@ -409,7 +409,12 @@ def test_a_far_confident_match_relocalizes():
   err = _err(out.poses, kidnapped)
   assert err[:100 - P.window - P.stride].max() < 0.2  # before: the poses that had left
   assert err[100:].max() < 0.5, err[100:].max()
-  assert _err(out.filtered, kidnapped)[101:].max() < 0.5
+  # The causal estimate waits for reset_persist_m (5 m) of far matches: the next match, 8 m
+  # on, confirms the one at frame 100.
+  filtered = _err(out.filtered, kidnapped)
+  assert filtered[101:106].min() > 25.0 and filtered[111:].max() < 0.5, filtered[98:112]
+  at_once = _fuse(inc, kidnapped, has, truth[0], P.replace(reset_persist_m=0.0))
+  assert _err(at_once.filtered, kidnapped)[101:].max() < 0.5
   # Without re-localization the far matches barely pull (Cauchy): the estimate stays lost.
   lost = _fuse(inc, kidnapped, has, truth[0], P.replace(reset_m=np.inf))
   assert _err(lost.poses, kidnapped)[100:].min() > 25.0

@@ -118,6 +118,8 @@ class FusionParams:
                                 "heading within this [rad]", lo=0.0)
   reset_confidence: float = _param(0.9, "belief mass a re-localizing match needs", lo=0.0,
                                    hi=1.0)
+  reset_persist_m: float = _param(5.0, "far near-certain matches must go on for this travel "
+                                  "before they re-localize [m] (0: at the first)", lo=0.0)
   learning_rate: float = _param(1.0, "factor on the sgd rate derived from the window's "
                                 "curvature", lo=0.0, open_lo=True)
   window: int = _param(64, "t_w, free poses in the sliding window", static=True, lo=2)

@@ -8,6 +8,8 @@ The belief `b [K]` is the probability that node k is the robot's nearest node. T
   a scale error of the odometry is absorbed), and a small share `floor` of the mass is spread
   over the whole map: the filter can always find its place again (global re-localization after
   a kidnapping, a long stretch of wrong matches or a large odometry error).
+  Where the VO reports less motion than its typical step (a tracking failure), the spread
+  grows with the distance the robot usually covers in the frames since the last update.
 * Observation (the place recogniser): a frame's top-M node probabilities, blurred over the
   neighbouring nodes (`filter_obs_sigma` node spacings: a neighbouring key-frame is nearly
   right), multiply the belief by
@@ -49,6 +51,9 @@ from jtopo.topometric.cost import FusionParams
 from jtopo.topometric.matching import Matches
 
 Array = jax.Array
+# The running mean of the VO step length forgets with this rate per frame (about 200 frames of
+# memory).
+STEP_RATE = 0.005
 
 
 @flax.struct.dataclass
@@ -127,10 +132,20 @@ class FilterState:
     belief: `[K]` the posterior over the nodes.
     travel: `[3]` the odometry not yet applied by a motion update.
     unobserved_m: VO metres since the last frame with a detection.
+    unobserved_frames: frames since the last frame with a detection.
+    step_sum: a running mean of the VO step length forgetting at `STEP_RATE` a frame, and
+    step_norm: its normalizer (`step_sum / step_norm` is the typical step, unbiased from the
+      first frame): the expected travel of a frame where the odometry under-reports the
+      motion (a tracking failure).
+    travel_frames: frames since the last motion update.
   """
   belief: Array
   travel: Array
   unobserved_m: Array
+  unobserved_frames: Array
+  step_sum: Array
+  step_norm: Array
+  travel_frames: Array
 
 
 def init_belief(graph: PlaceGraph, origin, params: FusionParams):
@@ -149,36 +164,42 @@ def init_belief(graph: PlaceGraph, origin, params: FusionParams):
 
 
 def init(graph: PlaceGraph, origin, params: FusionParams) -> FilterState:
+  zero = jnp.zeros((), jnp.float32)
   return FilterState(init_belief(graph, origin, params), jnp.zeros(3, jnp.float32),
-                     graph.spacing_m)
+                     graph.spacing_m, zero, zero, zero, zero)
 
 
-def _transition_weights(graph: PlaceGraph, travel, params: FusionParams):
-  """`[K, M]` row-stochastic weights from node i to its neighbours after moving by `travel`."""
+def _transition_weights(graph: PlaceGraph, travel, params: FusionParams, expected_m=0.0):
+  """`[K, M]` row-stochastic weights from node i to its neighbours after moving by `travel`.
+
+  The spread grows with the distance travelled: the VO's, or `expected_m` (the frames since the
+  last update times the typical step) when that is longer, so where the odometry under-reports
+  the motion the belief still spreads as far as the robot usually moves.
+  """
   n = graph.poses
   c, s = jnp.cos(n[:, 2]), jnp.sin(n[:, 2])
   pred = n[:, :2] + jnp.stack([c * travel[0] - s * travel[1], s * travel[0] + c * travel[1]],
                               axis=-1)
   d2 = jnp.sum((n[graph.nbr, :2] - pred[:, None]) ** 2, axis=-1)
   dyaw = geometry.angle_diff(n[graph.nbr, 2], (n[:, 2] + travel[2])[:, None])
-  dist = jnp.linalg.norm(travel[:2])
+  dist = jnp.maximum(jnp.linalg.norm(travel[:2]), expected_m)
   var = params.filter_motion_sigma_m ** 2 + (params.filter_scale_sigma * dist) ** 2
   logw = -0.5 * d2 / var - 0.5 * jnp.square(dyaw / params.filter_heading_sigma_rad)
   logw = jnp.where(graph.nbr_ok, logw, -jnp.inf)
   return jax.nn.softmax(logw, axis=-1)
 
 
-def predict(belief, graph: PlaceGraph, travel, params: FusionParams):
+def predict(belief, graph: PlaceGraph, travel, params: FusionParams, expected_m=0.0):
   """The motion update `b'_j = sum_i b_i T_ij`, then the re-localization floor."""
-  w = _transition_weights(graph, travel, params)
+  w = _transition_weights(graph, travel, params, expected_m)
   moved = jnp.zeros_like(belief).at[graph.nbr].add(belief[:, None] * w)
   k = belief.shape[0]
   return (1.0 - params.filter_floor) * moved + params.filter_floor / k
 
 
-def retrodict(message, graph: PlaceGraph, travel, params: FusionParams):
+def retrodict(message, graph: PlaceGraph, travel, params: FusionParams, expected_m=0.0):
   """The backward message through the same transition: `m'_i = sum_j T_ij m_j`."""
-  w = _transition_weights(graph, travel, params)
+  w = _transition_weights(graph, travel, params, expected_m)
   k = message.shape[0]
   return ((1.0 - params.filter_floor) * jnp.sum(w * message[graph.nbr], axis=-1)
           + params.filter_floor * jnp.sum(message) / k)
@@ -205,14 +226,19 @@ def likelihood(score, params: FusionParams, weight=1.0):
   return jnp.exp(weight * jnp.log1p(params.filter_obs_gain * score))
 
 
-def evidence_weight(unobserved_m, graph: PlaceGraph):
-  """The weight of a frame's detection: the VO distance since the last one, in node spacings.
+def evidence_weight(unobserved_m, graph: PlaceGraph, unobserved_frames=0.0,
+                    typical_step_m=0.0):
+  """The weight of a frame's detection: the distance since the last one, in node spacings.
 
   Consecutive frames of one place see nearly the same image, so their detections are not
   independent: a recogniser says about one thing per node passed, however often it is asked.
-  Capped at 1, so sparse detections (one a key-frame) count fully.
+  The distance is the VO's, or the frames times the typical VO step when that is longer: an
+  odometry that stops tracking (and reports almost no motion) must not silence the recogniser,
+  which is then the only source of information. Capped at 1, so sparse detections (one a
+  key-frame) count fully.
   """
-  return jnp.clip(unobserved_m / graph.spacing_m, 0.0, 1.0)
+  dist = jnp.maximum(unobserved_m, unobserved_frames * typical_step_m)
+  return jnp.clip(dist / graph.spacing_m, 0.0, 1.0)
 
 
 def _normalize(b):
@@ -231,19 +257,28 @@ def step(state: FilterState, increment, obs_nodes, obs_probs, graph: PlaceGraph,
   """One frame: motion by `increment` `[3]`, then the detections `[M]`. Returns (state, out).
 
   `out` holds the posterior `belief [K]`, the prior `prior [K]`, the `score [K]`, `moved`
-  (whether the motion update ran) and `travel [3]` (what it moved by).
+  (whether the motion update ran), `travel [3]` (what it moved by) and `expected` (the frames
+  since the last update times the typical step).
   """
   move, travel, rest = _step_travel(state, increment, graph, params)
-  prior = jax.lax.cond(move, lambda b: predict(b, graph, travel, params), lambda b: b,
-                       state.belief)
+  step_m = jnp.linalg.norm(increment[:2])
+  step_sum = (1.0 - STEP_RATE) * state.step_sum + STEP_RATE * step_m
+  step_norm = (1.0 - STEP_RATE) * state.step_norm + STEP_RATE
+  typical = step_sum / step_norm
+  expected = (state.travel_frames + 1.0) * typical
+  prior = jax.lax.cond(move, lambda b: predict(b, graph, travel, params, expected),
+                       lambda b: b, state.belief)
   score = observation_score(graph, obs_nodes, obs_probs, params)
   has_obs = jnp.any((obs_nodes >= 0) & (obs_probs > 0))
-  unobserved = state.unobserved_m + jnp.linalg.norm(increment[:2])
-  weight = jnp.where(has_obs, evidence_weight(unobserved, graph), 0.0)
+  unobserved = state.unobserved_m + step_m
+  frames = state.unobserved_frames + 1.0
+  weight = jnp.where(has_obs, evidence_weight(unobserved, graph, frames, typical), 0.0)
   belief = _normalize(prior * likelihood(score, params, weight))
-  state = FilterState(belief, rest, jnp.where(has_obs, 0.0, unobserved))
+  state = FilterState(belief, rest, jnp.where(has_obs, 0.0, unobserved),
+                      jnp.where(has_obs, 0.0, frames), step_sum, step_norm,
+                      jnp.where(move, 0.0, state.travel_frames + 1.0))
   return state, {"belief": belief, "score": score, "weight": weight, "moved": move,
-                 "travel": travel}
+                 "travel": travel, "expected": expected}
 
 
 def match_from_belief(belief, obs_nodes, obs_probs, graph: PlaceGraph, params: FusionParams):
@@ -292,14 +327,15 @@ def filter_places(increments, obs_nodes, obs_probs, graph: PlaceGraph, origin,
   def fwd(state, xs):
     inc, on, op = xs
     state, out = step(state, inc, on, op, graph, params)
-    return state, (out["belief"], out["score"], out["weight"], out["moved"], out["travel"])
+    return state, (out["belief"], out["score"], out["weight"], out["moved"], out["travel"],
+                   out["expected"])
 
-  _, (beliefs, scores, weights, moved, travel) = jax.lax.scan(
+  _, (beliefs, scores, weights, moved, travel, expected) = jax.lax.scan(
       fwd, state0, (increments, obs_nodes[1:], obs_probs[1:]))
   beliefs = jnp.concatenate([state0.belief[None], beliefs], axis=0)
   scores = jnp.concatenate([score0[None], scores], axis=0)
   if smooth:
-    beliefs = _smooth(beliefs, scores, weights, moved, travel, graph, params)
+    beliefs = _smooth(beliefs, scores, weights, moved, travel, expected, graph, params)
   target, confident, mass, node = jax.vmap(
       lambda b, on, op: match_from_belief(b, on, op, graph, params))(beliefs, obs_nodes,
                                                                       obs_probs)
@@ -310,24 +346,26 @@ def filter_places(increments, obs_nodes, obs_probs, graph: PlaceGraph, origin,
                  jnp.where(confident, mass * share, 0.0))
 
 
-def _smooth(beliefs, scores, weights, moved, travel, graph, params):
+def _smooth(beliefs, scores, weights, moved, travel, expected, graph, params):
   """Forward-backward: `gamma_t ∝ alpha_t * beta_t`, beta through the same transitions.
 
-  `scores [N, K]`, `weights [N - 1]`, `moved [N - 1]`, `travel [N - 1, 3]` of frames 1..N-1
-  (scores include frame 0).
+  `scores [N, K]`, `weights [N - 1]`, `moved [N - 1]`, `travel [N - 1, 3]`, `expected [N - 1]`
+  of frames 1..N-1 (scores include frame 0).
   """
   k = beliefs.shape[1]
 
   def bwd(beta, xs):
-    score_next, weight_next, moved_next, travel_next = xs
+    score_next, weight_next, moved_next, travel_next, expected_next = xs
     m = beta * likelihood(score_next, params, weight_next)
-    m = jax.lax.cond(moved_next, lambda v: retrodict(v, graph, travel_next, params),
+    m = jax.lax.cond(moved_next,
+                     lambda v: retrodict(v, graph, travel_next, params, expected_next),
                      lambda v: v, m)
     m = _normalize(m)
     return m, m
 
   beta_last = jnp.full((k,), 1.0 / k, beliefs.dtype)
-  _, betas = jax.lax.scan(bwd, beta_last, (scores[1:], weights, moved, travel), reverse=True)
+  _, betas = jax.lax.scan(bwd, beta_last, (scores[1:], weights, moved, travel, expected),
+                          reverse=True)
   betas = jnp.concatenate([betas, beta_last[None]], axis=0)
   return jax.vmap(_normalize)(beliefs * betas)
 

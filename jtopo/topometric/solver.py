@@ -6,9 +6,10 @@ Default mode (`mode="default"`):
    per-frame matches with weights: only detections that the sequence and the motion agree on.
 2. Every `stride` frames the window slides by `stride` poses; the poses leaving it are final.
    The new VO increments are calibrated by the online estimate of the odometry's scale and yaw
-   bias. A match with belief mass >= `reset_confidence` farther than `reset_m` from the
-   prediction re-localizes the window (a rigid move of its free poses onto the match: after a
-   kidnapping or a long drift no small correction can reach the truth).
+   bias. Matches with belief mass >= `reset_confidence` farther than `reset_m` from the
+   prediction, going on for `reset_persist_m` of travel, re-localize the window (a rigid move
+   of its free poses onto the match: after a kidnapping or a long drift no small correction can
+   reach the truth).
 3. `iterations` steps of optax minimise C = F + B + lambda * S + O (`jtopo.topometric.cost`)
    over the window, warm-started from the previous window's solution.
 4. The solution updates the calibration: the log of the ratio of the solved to the VO path
@@ -75,12 +76,16 @@ class SolverState:
     poses: `[t_w, 3]` the window's poses for `z` (`window_poses(window, z, params)`).
     log_scale: the log of the odometry's estimated scale correction.
     yaw_rate: the odometry's estimated yaw correction per metre [rad/m].
+    far_run_m: VO metres since the first of the current run of far, near-certain matches (0
+      when the last near-certain match agreed with the estimate): re-localization waits for
+      `reset_persist_m` of them.
   """
   window: Window
   z: Array
   poses: Array
   log_scale: Array
   yaw_rate: Array
+  far_run_m: Array
 
 
 @flax.struct.dataclass
@@ -242,7 +247,7 @@ def init_state(origin, params: FusionParams) -> SolverState:
   window = Window.empty(origin, params.window)
   zero = jnp.zeros((), origin.dtype)
   return SolverState(window, jnp.zeros((params.window, 3), origin.dtype),
-                     jnp.tile(origin[None], (params.window, 1)), zero, zero)
+                     jnp.tile(origin[None], (params.window, 1)), zero, zero, zero)
 
 
 def calibrate(increments, log_scale, yaw_rate):
@@ -253,23 +258,36 @@ def calibrate(increments, log_scale, yaw_rate):
                           increments[:, 2:] + (yaw_rate * step_m)[:, None]], axis=-1)
 
 
-def _relocalize(window: Window, z, poses, predicted, targets, weights, params: FusionParams):
-  """Moves the window rigidly onto the newest far, near-certain match, if there is one.
+def _relocalize(window: Window, z, poses, predicted, targets, weights, step_m, far_run_m,
+                params: FusionParams):
+  """Moves the window rigidly onto a far, near-certain match that has persisted, if any.
 
-  Returns `(window, z, poses, predicted, reset)`: when a new frame k has a match with weight >=
-  `reset_confidence` whose target is farther than `reset_m` from its prediction and within
-  `reset_yaw_rad` of its heading (odometry keeps the heading far better than the position, so a
-  match that turns the robot around is a wrong one), the free poses
-  and predictions are moved by `T = target_k ⊖ predicted_k` (left-composed), the first window
+  Returns `(window, z, poses, predicted, reset, far_run_m)`. A new frame's match is far when its
+  weight is >= `reset_confidence`, its target is farther than `reset_m` from its prediction
+  and within `reset_yaw_rad` of its heading (odometry keeps the heading far better than the
+  position, so a match that turns the robot around is a wrong one). Far matches must go on for
+  `reset_persist_m` of travel (`step_m` `[s]`, the new frames' steps), with no near-certain
+  match near the estimate between them: a recogniser that is wrong with confidence for a few
+  metres then moves nothing. At the newest frame k where that holds, the free poses and
+  predictions are moved by `T = target_k ⊖ predicted_k` (left-composed), the first window
   increment taking the jump.
   """
   s = predicted.shape[0]
   err = jnp.linalg.norm(predicted[:, :2] - targets[:, :2], axis=-1)
   turn = jnp.abs(geometry.angle_diff(targets[:, 2], predicted[:, 2]))
-  far = (weights >= params.reset_confidence) & (err > params.reset_m) & (
-      turn <= params.reset_yaw_rad)
-  k = jnp.max(jnp.where(far, jnp.arange(s), -1))
+  sure = weights >= params.reset_confidence
+  far = sure & (err > params.reset_m) & (turn <= params.reset_yaw_rad)
+  near = sure & (err <= params.reset_m)
+
+  def count(run, xs):
+    f, n, d = xs
+    run = jnp.where(n, 0.0, jnp.where(f | (run > 0), run + d, 0.0))
+    return run, f & (run >= params.reset_persist_m)
+
+  far_run_m, fire = jax.lax.scan(count, far_run_m, (far, near, step_m.astype(far_run_m.dtype)))
+  k = jnp.max(jnp.where(fire, jnp.arange(s), -1))
   reset = k >= 0
+  far_run_m = jnp.where(reset, 0.0, far_run_m)
   kk = jnp.maximum(k, 0)
   T = geometry.compose(targets[kk], geometry.inverse(predicted[kk]))
 
@@ -286,7 +304,7 @@ def _relocalize(window: Window, z, poses, predicted, targets, weights, params: F
 
   window, z, poses, predicted = jax.lax.cond(reset, move, lambda a: a,
                                              (window, z, poses, predicted))
-  return window, z, poses, predicted, reset
+  return window, z, poses, predicted, reset, far_run_m
 
 
 def block_update(state: SolverState, increments, targets, weights, params: FusionParams, H,
@@ -321,8 +339,9 @@ def block_update(state: SolverState, increments, targets, weights, params: Fusio
   z0 = shift(state.z, jnp.zeros((s, 3), dtype))
   kept = state.poses[s:]
   sure = weights if certainty is None else certainty.astype(dtype) * (weights > 0)
-  window, z0, kept, predicted, _ = _relocalize(window, z0, kept, predicted, targets, sure,
-                                               params)
+  step_m = jnp.linalg.norm(cal[:, :2], axis=-1)
+  window, z0, kept, predicted, _, far_run_m = _relocalize(
+      window, z0, kept, predicted, targets, sure, step_m, state.far_run_m, params)
   # The shifted window's poses before solving: the kept poses and the VO predictions.
   poses0 = jnp.concatenate([kept, predicted], axis=0)
   z = solve_window(window, z0, params, H, poses0)
@@ -353,7 +372,7 @@ def block_update(state: SolverState, increments, targets, weights, params: Fusio
   out = {"finalized": finalized, "finalized_increments": finalized_inc, "filtered": filtered,
          "accepted": weights > 0,
          "scale": jnp.full((s,), jnp.exp(state.log_scale), dtype)}
-  return SolverState(window, z, solved, log_scale, yaw_rate), out
+  return SolverState(window, z, solved, log_scale, yaw_rate, far_run_m), out
 
 
 def window_trajectory(state: SolverState, params: FusionParams):
