@@ -1,11 +1,16 @@
 """Renders a ViZDoom route folder (a `map_run` and a `query_run` of one loop through a map).
 
   python -m experiments.make_routes --wad freedoom2 --map MAP01 --out routes/doom01 \
-      [--frames N | --length-m L] [--size 128x96] [--depth] [--seed S] [--conditions both]
+      [--frames N | --length-m L] [--size 128x96] [--depth] [--seed S] [--conditions both] \
+      [--train-runs N [--train-conditions random]]
 
-Bad input (an unknown map, a size that is not 4:3, a negative seed, an existing folder, a file
-where the folder should be) prints jtopo's message, which names what is wrong, and exits with
-status 2 before anything is rendered.
+`--train-runs N` adds N training traversals `train_run_1..N` of the mapping run's stretch, each
+with its own speed, frame spacing, wandering and (`random`) light, fog, noise and monsters;
+`--train-conditions clean` (or another condition name) gives them all that condition.
+
+Bad input (an unknown map, a size that is not 4:3, a negative seed or number of training runs,
+unknown conditions, an existing folder, a file where the folder should be) prints jtopo's
+message, which names what is wrong, and exits with status 2 before anything is rendered.
 
 Ctrl-C or SIGTERM stops the rendering: the command prints one line and exits with status 130
 or 143. A new folder is left marked incomplete (`route.json` has `"complete": false`, and
@@ -66,6 +71,11 @@ def parse_args(argv=None) -> argparse.Namespace:
   p.add_argument("--conditions", default="both",
                  help=f"query-run conditions: {', '.join(vizdoom.CONDITIONS)}")
   p.add_argument("--map-conditions", default="clean", help="mapping-run conditions")
+  p.add_argument("--train-runs", type=int, default=0,
+                 help="extra training runs train_run_1..N (default 0)")
+  p.add_argument("--train-conditions", default="random",
+                 help=f"training-run conditions: {', '.join(vizdoom.TRAIN_CONDITIONS)} "
+                      "(random: drawn per run)")
   p.add_argument("--closed-doors", action="store_true",
                  help="render the map as shipped (default: manual doors open for good)")
   p.add_argument("--overwrite", action="store_true", help="replace an existing route folder")
@@ -104,7 +114,8 @@ def main(argv=None) -> int:
           args.out, wad=args.wad, map_name=args.map_name, frames=args.frames,
           length_m=args.length_m, size=args.size, depth=args.depth, seed=args.seed,
           query_conditions=args.conditions, map_conditions=args.map_conditions,
-          open_doors=not args.closed_doors, overwrite=args.overwrite,
+          open_doors=not args.closed_doors, train_runs=args.train_runs,
+          train_conditions=args.train_conditions, overwrite=args.overwrite,
           progress=not args.no_progress)
     except JtopoError as e:
       print(f"error: {e}", file=sys.stderr)
@@ -117,9 +128,10 @@ def main(argv=None) -> int:
   finally:
     _restore(handlers)
   stats = {n: route.meta["runs"][n]["stats"] for n in ("map_run", "query_run")}
+  train = "".join(f", {name} {len(route[name])} frames" for name in route.train_run_names)
   print(f"wrote {route.root}: map_run {len(route.map_run)} frames, query_run "
-        f"{len(route.query_run)} frames ({stats['query_run']['refused_frames']} refused), "
-        f"route {route.meta['renderer']['route_length_m']:.1f} m")
+        f"{len(route.query_run)} frames ({stats['query_run']['refused_frames']} refused)"
+        f"{train}, route {route.meta['renderer']['route_length_m']:.1f} m")
   return 0
 
 

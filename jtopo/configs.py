@@ -2,7 +2,8 @@
 
 A config file is a Python file with `get_config(arg: str) -> ml_collections.ConfigDict`;
 `"experiments/configs/vonet.py:quick"` calls it with `arg="quick"`. Overrides are
-`"field=value"` strings (`"beta=1"`, `"model_kwargs.growth_rate=8"`, `"image_hw=(48,64)"`),
+`"field=value"` strings (`"beta=1"`, `"model_kwargs.growth_rate=8"`, `"image_hw=(48,64)"`,
+`"train_runs=map_run,train_run_1"` for a tuple of names),
 the same that `--config.field=value` passes on the command line; each is checked against the
 existing field: an unknown field or a value of the wrong type is a `ConfigError` naming the key.
 
@@ -76,10 +77,11 @@ def load_config_file(spec: str) -> ml_collections.ConfigDict:
 
 def _parse_value(key: str, text: str, current):
   """Parses `text` as a value of the type of `current` (the field's present value)."""
+  bare = False
   try:
     value = ast.literal_eval(text)
   except (ValueError, SyntaxError):
-    value = text  # a bare word: a string
+    value, bare = text, True  # a bare word: a string
   if isinstance(current, bool):
     if isinstance(value, str) and value.lower() in ("true", "false"):
       return value.lower() == "true"
@@ -94,6 +96,8 @@ def _parse_value(key: str, text: str, current):
   elif isinstance(current, str):
     return text
   elif isinstance(current, (tuple, list)):
+    if bare and "," in value:  # bare words: `map_run,train_run_1` is two names
+      value = tuple(w.strip() for w in value.split(",") if w.strip())
     if isinstance(value, (int, float, str)) and not isinstance(value, bool):
       value = (value,)
     if isinstance(value, (tuple, list)):

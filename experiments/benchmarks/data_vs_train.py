@@ -42,6 +42,7 @@ def main(argv=None) -> int:
   import jtopo  # pylint: disable=g-import-not-at-top
   from jtopo.data import pipeline, tfds_builders  # pylint: disable=g-import-not-at-top
   from jtopo.data.route import Route  # pylint: disable=g-import-not-at-top
+  from jtopo.train import loop  # pylint: disable=g-import-not-at-top
   from experiments.benchmarks import pipeline as pipe_bench  # pylint: disable=g-import-not-at-top
   from experiments.benchmarks import train_throughput as tt  # pylint: disable=g-import-not-at-top
   jtopo.enable_compilation_cache()
@@ -61,7 +62,7 @@ def main(argv=None) -> int:
     step, _ = tt.jtopo_side(name, hw, batch, kw, cfg)
     step()
     make = pipeline.vo_dataset if kind == "vo" else pipeline.place_dataset
-    source = (data.vo if kind == "vo" else data.places)[cfg.train_run]
+    source = loop.training_source(data, cfg, kind, pairs=False)
     for workers in (int(v) for v in args.workers.split(",")):
       ds = make(source, batch_size=batch, image_hw=hw, seed=0, train=True, num_epochs=None,
                 augmentation=pipeline.Augmentation() if cfg.augment else None)

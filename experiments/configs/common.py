@@ -66,7 +66,12 @@ def base(model: str, method: str, variant: str) -> ml_collections.ConfigDict:
   c.route = ""
   c.route_kwargs = ml_collections.ConfigDict({"size": (512, 384)})
   c.data_dir = ""              # TFDS data_dir; empty -> "<route>.tfds" beside the route
-  c.train_run = "map_run"
+  # The runs trained on, concatenated: the mapping run alone is the paper's protocol; routes
+  # rendered with training runs (`make_routes --train-runs N`) add `train_run_1..N`, e.g.
+  # `--config.train_runs=map_run,train_run_1,train_run_2` (the default route then renders the
+  # training runs named, with random conditions unless `route_kwargs` holds others).
+  # Key-frames, and so the place classes, come from `map_run` whatever is listed.
+  c.train_runs = ("map_run",)
   c.eval_run = "query_run"
   c.eval_lengths_m = ()        # KITTI segment lengths; empty -> scaled to the route
   c.keyframe_kwargs = ml_collections.ConfigDict()

@@ -448,6 +448,26 @@ class VOPairs:
     return out
 
 
+def concat_sources(sources: Sequence):
+  """Several random-access sources as one: the examples of `sources[0]`, then `sources[1]`...
+
+  This is how training takes several runs (`map_run`, `train_run_1`, ...): each run's source
+  (its VO pairs, or `VOPairs` of them, or its places) is made alone, so that no pair spans two
+  runs, and the shuffle of `vo_dataset` / `place_dataset` mixes the runs in every epoch. A
+  single source is returned as it is.
+
+  >>> both = concat_sources([[{"frame": 0}, {"frame": 1}], [{"frame": 0}]])
+  >>> len(both), [both[i]["frame"] for i in range(len(both))]
+  (3, [0, 1, 0])
+  """
+  sources = list(sources)
+  if not sources:
+    raise ConfigError(None, "no source to concatenate", key="source")
+  if len(sources) == 1:
+    return sources[0]
+  return grain.MapDataset.concatenate([grain.MapDataset.source(s) for s in sources])
+
+
 def vo_dataset(source, *, batch_size: int, image_hw: tuple[int, int], seed: int,
                train: bool, num_epochs: int | None = None, shard_index: int = 0,
                shard_count: int = 1, depth: bool = False,

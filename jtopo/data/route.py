@@ -3,7 +3,7 @@
 ```
 <route>/
   route.json            name, source, metres_per_unit, intrinsics, traversals, complete
-  <traversal>/          e.g. map_run/, query_run/
+  <traversal>/          e.g. map_run/, query_run/, train_run_1/
     rgb/000000.png ...  frames in order (8-bit RGB, stored as PNG)
     depth/000000.png    optional (16-bit, millimetres)
     poses.csv           frame,timestamp_s,x_m,y_m,yaw_rad
@@ -42,6 +42,8 @@ from jtopo.errors import ImageError, PoseFileError, RouteError
 FORMAT_VERSION = 1
 ROUTE_JSON = "route.json"
 POSES_CSV = "poses.csv"
+# Extra training traversals are named `train_run_1`, `train_run_2`, ... (`Route.train_run_names`).
+TRAIN_RUN_PREFIX = "train_run_"
 
 
 def frame_name(frame: int) -> str:
@@ -247,6 +249,16 @@ class Route:
   @property
   def query_run(self) -> Traversal:
     return self["query_run"]
+
+  @property
+  def train_run_names(self) -> list[str]:
+    """The extra training traversals `train_run_1..N` by index (`map_run` is not one).
+
+    Key-frames and place classes come from `map_run` alone; these runs only add examples.
+    """
+    index = {name: int(name[len(TRAIN_RUN_PREFIX):]) for name in self.traversals
+             if name.startswith(TRAIN_RUN_PREFIX) and name[len(TRAIN_RUN_PREFIX):].isdigit()}
+    return sorted(index, key=index.get)
 
   @staticmethod
   def open(path, *, validate_images: bool = False, min_frames: int = 1) -> "Route":

@@ -10,6 +10,10 @@ from the WAD), then teleports the ViZDoom player along it twice:
   and heading jitter (correlated over metres, like a person walking, never white noise), and
   other conditions: Doom's monsters walking about (`monsters`), and/or a photometric change of
   light and weather (darker, colour-shifted, fog, sensor noise: `light`), see `CONDITIONS`.
+* `train_run_1..N` (optional, `train_runs=N`): more traversals to train on, each with its own
+  seed, from which its speed, frame spacing, wandering and conditions are drawn from ranges
+  that cover both runs' values (`train_run_settings`). The query run stays unseen: its seed
+  and trajectory are its own.
 
 Poses are the engine's own report after each move (`warp` truncates to whole map units and
 the turn is quantised, so the commanded pose is never recorded), converted to metres with
@@ -705,6 +709,84 @@ MAP_RUN = RunSpec(speed_mps=1.5, tics_per_frame=6)
 QUERY_RUN = RunSpec(speed_mps=1.3, tics_per_frame=5, speed_jitter=0.15, lateral_std_m=0.35,
                     heading_std_deg=6.0, correlation_m=3.0)
 
+# Training runs (`train_run_1..N`): each draws how it moves and what it sees from these ranges
+# (uniform), which cover the mapping run's values and the query run's (in brackets). Motion:
+TRAIN_STEP_M = (0.15, 0.30)  # frame spacing (map 0.257 m, query 0.186 m)
+TRAIN_TICS_PER_FRAME = (5, 6)  # (map 6, query 5)
+TRAIN_SPEED_JITTER = (0.0, 0.2)  # (map 0, query 0.15)
+TRAIN_LATERAL_STD_M = (0.0, 0.5)  # (map 0, query 0.35 m)
+TRAIN_HEADING_STD_DEG = (0.0, 8.0)  # (map 0, query 6 deg)
+# Conditions ("random"): light, fog, noise and monsters are each on with probability
+# `TRAIN_ASPECT_P`, else as in `clean`; when on, drawn from (clean, dusk = `both`):
+TRAIN_ASPECT_P = 0.5
+TRAIN_BRIGHTNESS = (0.5, 1.0)  # (1, 0.6)
+TRAIN_GAMMA = (1.0, 1.3)  # (1, 1.2)
+TRAIN_WARMTH = (-0.5, 1.0)  # colour cast, from cool (< 0) through none (0) to dusk's (1)
+TRAIN_FOG_M = (15.0, 40.0)  # (none, 20 m)
+TRAIN_FOG_LEVEL = (60.0, 140.0)  # grey level of the fog, a little bluer (70)
+TRAIN_NOISE_STD = (0.0, 6.0)  # (0, 4)
+TRAIN_CONDITIONS = ("random", *CONDITIONS)
+"""`train_conditions` names: drawn per run (`"random"`), or one of `CONDITIONS` for every run."""
+
+
+def train_run_name(index: int) -> str:
+  """The traversal name of the `index`-th training run (from 1): `"train_run_<index>"`."""
+  return f"{route_lib.TRAIN_RUN_PREFIX}{int(index)}"
+
+
+def train_run_seed(seed: int, index: int) -> int:
+  """The seed of training run `index` of a route rendered with `seed` (31 bits).
+
+  Its own stream (`SeedSequence([seed, 3, index])`): the mapping and query runs draw theirs
+  from `[seed, 1]` and `[seed, 2]`, so no training run shares the query run's trajectory.
+  """
+  return int(np.random.SeedSequence([int(seed), 3, int(index)]).generate_state(1)[0] >> 1)
+
+
+def _draw(rng: np.random.Generator, lo_hi: tuple[float, float], digits: int = 4) -> float:
+  return round(float(rng.uniform(*lo_hi)), digits)
+
+
+def train_run_settings(seed: int, index: int,
+                       conditions="random") -> tuple[int, RunSpec, Conditions]:
+  """`(run seed, RunSpec, Conditions)` of training run `index` (from 1) of a route.
+
+  The motion is drawn from the `TRAIN_*` ranges; the conditions too for `"random"`, else they
+  are `conditions` (a name of `CONDITIONS` or a `Conditions`) for every run. The values are
+  rounded to 4 digits, so that `route.json` records exactly what is rendered.
+
+  >>> s, spec, cond = train_run_settings(0, 1)
+  >>> s == train_run_settings(0, 1)[0] != train_run_settings(0, 2)[0]
+  True
+  >>> 0.15 <= round(spec.spacing_m, 3) <= 0.30, spec.lateral_std_m <= 0.5
+  (True, True)
+  """
+  fixed = None if conditions == "random" else _resolve_train_conditions(conditions)
+  run_seed = train_run_seed(seed, index)
+  rng = np.random.default_rng([run_seed, 0])
+  tics = int(rng.integers(TRAIN_TICS_PER_FRAME[0], TRAIN_TICS_PER_FRAME[1] + 1))
+  step_m = float(rng.uniform(*TRAIN_STEP_M))
+  spec = RunSpec(speed_mps=round(step_m * TICRATE / tics, 4), tics_per_frame=tics,
+                 speed_jitter=_draw(rng, TRAIN_SPEED_JITTER),
+                 lateral_std_m=_draw(rng, TRAIN_LATERAL_STD_M),
+                 heading_std_deg=_draw(rng, TRAIN_HEADING_STD_DEG),
+                 correlation_m=QUERY_RUN.correlation_m)
+  # The conditions draw from their own stream: a fixed condition leaves the motion as drawn.
+  crng = np.random.default_rng([run_seed, 1])
+  on = crng.uniform(size=4) < TRAIN_ASPECT_P  # light, fog, noise, monsters
+  kw = {}
+  if on[0]:
+    warmth = float(crng.uniform(*TRAIN_WARMTH))
+    kw.update(brightness=_draw(crng, TRAIN_BRIGHTNESS), gamma=_draw(crng, TRAIN_GAMMA),
+              color=tuple(round(1.0 + warmth * (c - 1.0), 4) for c in _DUSK["color"]))
+  if on[1]:
+    level = _draw(crng, TRAIN_FOG_LEVEL, 1)
+    kw.update(fog_m=_draw(crng, TRAIN_FOG_M, 2), fog_color=(level, level, level + 10.0))
+  if on[2]:
+    kw.update(noise_std=_draw(crng, TRAIN_NOISE_STD, 2))
+  cond = Conditions(monsters=bool(on[3]), **kw) if fixed is None else fixed
+  return run_seed, spec, cond
+
 
 def _smooth_noise(rng: np.random.Generator, n: int, corr_samples: float) -> np.ndarray:
   """`[n]` zero-mean, unit-variance noise correlated over about `corr_samples` samples."""
@@ -1061,6 +1143,22 @@ def _resolve_conditions(c) -> Conditions:
   return CONDITIONS[c]
 
 
+def _resolve_train_conditions(c):
+  """`"random"`, or the `Conditions` of a name of `CONDITIONS` (or of a `Conditions`)."""
+  if isinstance(c, str) and c not in TRAIN_CONDITIONS:
+    raise ConfigError(None, f"unknown train conditions {c!r}; valid names: "
+                      f"{', '.join(TRAIN_CONDITIONS)}", key="train_conditions")
+  return c if c == "random" else _resolve_conditions(c)
+
+
+def _check_train_runs(train_runs) -> int:
+  if (isinstance(train_runs, bool) or not isinstance(train_runs, (int, np.integer))
+      or train_runs < 0):
+    raise ConfigError(None, f"train_runs={train_runs}: must be a non-negative integer",
+                      key="train_runs")
+  return int(train_runs)
+
+
 def _render_run(t: route_lib.TraversalWriter, *, wad: str, map_name: str,
                 geom: MapGeometry, fs: FreeSpace, poses_units: np.ndarray, spec: RunSpec,
                 cond: Conditions, size, depth: bool, seed: int, bar,
@@ -1140,8 +1238,14 @@ def make_route(out_dir, *, wad: str = "freedoom2", map_name: str = "MAP01",
                depth: bool = False, seed: int = 0, query_conditions="both",
                map_conditions="clean", map_run: RunSpec = MAP_RUN,
                query_run: RunSpec = QUERY_RUN, open_doors: bool = True,
+               train_runs: int = 0, train_conditions="random",
                overwrite: bool = False, progress: bool = True) -> route_lib.Route:
   """Renders a route folder with a `map_run` and a `query_run` of one loop through a map.
+
+  With `train_runs=N`, also N training runs `train_run_1..N` of the mapping run's stretch of
+  the loop, each with its own seed (`train_run_seed`) and the speed, wandering and conditions
+  drawn from it (`train_run_settings`). The mapping and query runs do not depend on them:
+  they are the same files with or without training runs.
 
   Args:
     out_dir: the route folder to write.
@@ -1156,6 +1260,9 @@ def make_route(out_dir, *, wad: str = "freedoom2", map_name: str = "MAP01",
       seed and settings give byte-identical folders.
     query_conditions, map_conditions: a name of `CONDITIONS` or a `Conditions`.
     map_run, query_run: how each run moves (`MAP_RUN`, `QUERY_RUN`).
+    train_runs: the number of training runs (0: none).
+    train_conditions: `"random"` (drawn per run) or a name of `CONDITIONS` (or a
+      `Conditions`) for every training run; see `TRAIN_CONDITIONS`.
     open_doors: render the map with its manual doors open for good (`open_doors_wad`), so
       the route can pass between rooms; False renders the map as shipped.
     overwrite: replace an existing route folder. The new route is rendered beside it and
@@ -1180,11 +1287,14 @@ def make_route(out_dir, *, wad: str = "freedoom2", map_name: str = "MAP01",
     raise ConfigError(None, f"length_m={length_m} must be positive and finite", key="length_m")
   if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
     raise ConfigError(None, f"seed={seed}: must be a non-negative integer", key="seed")
+  train_runs = _check_train_runs(train_runs)
+  tc = _resolve_train_conditions(train_conditions)
   out_dir = pathlib.Path(out_dir).absolute()
   replacing = _check_out_dir(out_dir, overwrite)
   size = _parse_size(size)
   mc, qc = _resolve_conditions(map_conditions), _resolve_conditions(query_conditions)
-  for spec in (map_run, query_run):
+  train = [train_run_settings(seed, k, tc) for k in range(1, train_runs + 1)]
+  for spec in (map_run, query_run, *(spec for _, spec, _ in train)):
     if spec.tics_per_frame < SETTLE_TICS:
       raise ConfigError(None, f"tics_per_frame={spec.tics_per_frame}: at least {SETTLE_TICS} "
                         "so the camera settles after each teleport", key="tics_per_frame")
@@ -1203,6 +1313,13 @@ def make_route(out_dir, *, wad: str = "freedoom2", map_name: str = "MAP01",
     map_poses = map_poses[:int(frames)]
   query_poses, _ = run_trajectory(plan, query_run, length_units,
                                   np.random.default_rng([seed, 2]))
+  # (name, commanded poses, spec, conditions, render seed) of every run, in route.json order.
+  # The mapping and query runs render with seeds 2 seed and 2 seed + 1.
+  runs = [("map_run", map_poses, map_run, mc, int(seed) * 2),
+          ("query_run", query_poses, query_run, qc, int(seed) * 2 + 1)]
+  for k, (run_seed, spec, cond) in enumerate(train, 1):
+    poses, _ = run_trajectory(plan, spec, length_units, np.random.default_rng([run_seed, 2]))
+    runs.append((train_run_name(k), poses, spec, cond, run_seed))
   meta = {
       "renderer": {"name": "jtopo.data.vizdoom", "version": RENDERER_VERSION,
                    "wad": str(wad), "map": map_name, "seed": int(seed),
@@ -1217,11 +1334,17 @@ def make_route(out_dir, *, wad: str = "freedoom2", map_name: str = "MAP01",
                "query_run": {"spec": dataclasses.asdict(query_run),
                              "conditions": qc.as_dict()}},
   }
+  if train_runs:
+    meta["renderer"].update(train_runs=train_runs, train_conditions=(
+        tc if isinstance(tc, str) else tc.as_dict()))
+    for name, _, spec, cond, run_seed in runs[2:]:
+      meta["runs"][name] = {"seed": run_seed, "spec": dataclasses.asdict(spec),
+                            "conditions": cond.as_dict()}
   bar = None
   if progress:
     from tqdm import tqdm
 
-    bar = tqdm(total=len(map_poses) + len(query_poses), unit="frame",
+    bar = tqdm(total=sum(len(poses) for _, poses, *_ in runs), unit="frame",
                desc=f"{wad}/{map_name}")
   # An existing route is replaced only once the new one is complete: rendered into a hidden
   # sibling folder (same file system, so the swap is two renames).
@@ -1233,21 +1356,22 @@ def make_route(out_dir, *, wad: str = "freedoom2", map_name: str = "MAP01",
         target, name=f"vizdoom-{wad}-{map_name}-s{seed}", source=f"vizdoom:{wad}/{map_name}",
         metres_per_unit=METRES_PER_UNIT, intrinsics=doom_intrinsics(*size),
         overwrite=overwrite, meta={**meta, "camera_se2": "flu"})
-    runs = (("map_run", map_poses, map_run, mc), ("query_run", query_poses, query_run, qc))
-    # The two runs are independent (own engine, own seeds): rendered side by side, one engine
+    # The runs are independent (own engine, own seeds): rendered two at a time, one engine
     # process each, so both CPU cores work. The output does not depend on the interleaving.
     tws = [writer.traversal(name, depth=depth) for name, *_ in runs]
     stop = threading.Event()
     with concurrent.futures.ThreadPoolExecutor(max_workers=2) as ex:
       futures = [ex.submit(_render_run, tw, wad=wad, map_name=map_name, geom=geom, fs=fs,
                            poses_units=poses, spec=spec, cond=cond, size=size, depth=depth,
-                           seed=int(seed) * 2 + i, bar=bar, open_doors=open_doors, stop=stop)
-                 for i, (tw, (name, poses, spec, cond)) in enumerate(zip(tws, runs))]
+                           seed=run_seed, bar=bar, open_doors=open_doors, stop=stop)
+                 for tw, (name, poses, spec, cond, run_seed) in zip(tws, runs)]
       try:
         for (name, *_), f in zip(runs, futures):
           writer.meta["runs"][name]["stats"] = f.result()
       except BaseException:
         stop.set()
+        for f in futures:
+          f.cancel()  # the runs not started yet
         raise
     writer.finish()
     if replacing:
@@ -1319,19 +1443,24 @@ def default_route(*, wad: str = DEFAULT_MAP[0], map_name: str = DEFAULT_MAP[1],
                   frames: int | None = None,
                   length_m: float | None = None, size=(128, 96), depth: bool = False,
                   seed: int = 0, query_conditions="both", map_conditions="clean",
-                  open_doors: bool = True, cache_dir=None,
-                  progress: bool = True) -> route_lib.Route:
+                  open_doors: bool = True, train_runs: int = 0, train_conditions="random",
+                  cache_dir=None, progress: bool = True) -> route_lib.Route:
   """The cached default route: rendered on first use, opened (quickly) afterwards.
 
   The folder is `<cache_dir>/<route_key(...)>`, the key a hash of every argument, so two
-  settings never share a folder. Rendering goes to a temporary folder renamed into place when
-  complete, so a crash or a second process never leaves a half route under the key.
+  settings never share a folder (the training runs' settings enter it only when there are
+  any, so a route without them keeps its key). Rendering goes to a temporary folder renamed
+  into place when complete, so a crash or a second process never leaves a half route under
+  the key.
   """
   size = _parse_size(size)
   mc, qc = _resolve_conditions(map_conditions), _resolve_conditions(query_conditions)
+  train_runs = _check_train_runs(train_runs)
+  tc = _resolve_train_conditions(train_conditions)
+  extra = {"train_runs": train_runs, "train_conditions": tc} if train_runs else {}
   key = route_key(wad=str(wad), map_name=str(map_name).upper(), frames=frames,
                   length_m=length_m, size=size, depth=bool(depth), seed=int(seed),
-                  query_conditions=qc, map_conditions=mc, open_doors=bool(open_doors))
+                  query_conditions=qc, map_conditions=mc, open_doors=bool(open_doors), **extra)
   cache = pathlib.Path(cache_dir) if cache_dir is not None else routes_cache_dir()
   final = cache / key
   if (final / route_lib.ROUTE_JSON).exists():
@@ -1344,7 +1473,8 @@ def default_route(*, wad: str = DEFAULT_MAP[0], map_name: str = DEFAULT_MAP[1],
   try:
     make_route(tmp / "route", wad=wad, map_name=map_name, frames=frames, length_m=length_m,
                size=size, depth=depth, seed=seed, query_conditions=qc, map_conditions=mc,
-               open_doors=open_doors, progress=progress)
+               open_doors=open_doors, train_runs=train_runs, train_conditions=tc,
+               progress=progress)
     try:
       os.rename(tmp / "route", final)
     except OSError:

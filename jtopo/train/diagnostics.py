@@ -44,7 +44,7 @@ def overfit_check(config, num_pairs: int = 32, iterations: int = 60, every: int 
   hw = tuple(config.image_hw)
   route = loop.resolve_route(config)
   ds = loop.open_data(config, route)
-  src = loop._source(ds, task, config.train_run, "train_run")
+  src = loop.training_source(ds, config, task, pairs=False)
   if len(src) < num_pairs:
     raise ConfigError(None, f"the training run has only {len(src)} examples", key="num_pairs")
   sub = [src[i] for i in _pick(len(src), num_pairs, spread)]

@@ -6,8 +6,9 @@ The run, in order:
      takes the workdir's lock (a second run on it is refused) and, when the workdir holds a
      checkpoint, checks that the config is the one it was trained with (`jtopo.train.workdir`);
   2. opens the route (the default ViZDoom route, rendered on first use, when `config.route` is
-     empty), builds or reuses its TFDS datasets and makes the Grain iterator of the training run
-     (`map_run`), shuffled with a seed derived from `jax.random.key(config.seed)`;
+     empty), builds or reuses its TFDS datasets and makes the Grain iterator of the training runs
+     (`config.train_runs`: `map_run`, as in the paper, and any `train_run_<k>`, concatenated),
+     shuffled with a seed derived from `jax.random.key(config.seed)`;
   3. builds the network (`jtopo.models.build_model`), splits it at the pure boundary
      (`jtopo.pure`) and compiles one `Trainer` step for the device mesh;
   4. resumes from the latest checkpoint of the workdir if there is one (parameters, optimiser,
@@ -60,7 +61,7 @@ REQUIRED_FIELDS = {
     "lr_decay_epochs": float, "momentum": float, "nesterov": bool, "grad_clip_norm": float,
     "batch_size": int, "eval_batch_size": int, "num_epochs": int, "num_steps": int,
     "image_hw": tuple, "augment": bool, "seed": int, "route": str,
-    "route_kwargs": ml_collections.ConfigDict, "data_dir": str, "train_run": str,
+    "route_kwargs": ml_collections.ConfigDict, "data_dir": str, "train_runs": tuple,
     "eval_run": str, "eval_lengths_m": tuple, "keyframe_kwargs": ml_collections.ConfigDict,
     "log_every_steps": int, "checkpoint_every_steps": int, "keep_checkpoints": int,
     "worker_count": int, "progress": bool,
@@ -122,6 +123,7 @@ def check_config(config: ml_collections.ConfigDict) -> None:
       raise ConfigError(None, f"{config[key]} is not a multiple of the {n} devices (the batch "
                         "is split evenly over them)", key=key)
   _check_ranges(config)
+  check_train_runs(config)
   _check_model(config)
   make_augmentation(config)
   _check_schedule(config.get("lr_schedule", "staircase"))
@@ -182,6 +184,21 @@ def _check_model(config) -> None:
     raise ConfigError(None, f"{config.model} needs images of at least {smallest} pixels a side "
                       f"(its downsampling leaves no pixel of a smaller one), got {hw}",
                       key="image_hw")
+
+
+def check_train_runs(config) -> tuple[str, ...]:
+  """`config.train_runs` as a tuple of distinct run names, else `ConfigError [train_runs]`.
+
+  Whether the route has them is checked once it is open (`training_source`).
+  """
+  runs = config.train_runs
+  if (not isinstance(runs, (tuple, list)) or not runs
+      or not all(isinstance(r, str) and r.strip() for r in runs)):
+    raise ConfigError(None, f"expected run names like ('map_run', 'train_run_1'), got {runs!r}",
+                      key="train_runs")
+  if len(set(runs)) != len(runs):
+    raise ConfigError(None, f"names a run twice: {tuple(runs)}", key="train_runs")
+  return tuple(runs)
 
 
 DEFAULT_PAIRS = ((1,), False, False)  # the training run's consecutive pairs, as in the paper
@@ -340,7 +357,20 @@ def resolve_route(config):
 
   kw = dict(config.route_kwargs)
   kw.setdefault("progress", config.progress and is_main_process())
+  # The default route renders the training runs the config names (`train_run_3` needs 3).
+  kw.setdefault("train_runs", default_route_train_runs(config))
   return vizdoom.default_route(**kw)
+
+
+def default_route_train_runs(config) -> int:
+  """How many training runs the default route needs for `config.train_runs`: the largest
+  `k` of a `train_run_<k>` it names (0 when it names none)."""
+  from jtopo.data import route as route_lib
+
+  prefix = route_lib.TRAIN_RUN_PREFIX
+  return max([int(r[len(prefix):]) for r in config.get("train_runs", ())
+              if isinstance(r, str) and r.startswith(prefix) and r[len(prefix):].isdigit()],
+             default=0)
 
 
 def open_data(config, route):
@@ -375,6 +405,22 @@ def _source(ds, task: str, run: str, key: str):
   if run not in sources:
     raise ConfigError(None, f"the route has no run {run!r} (has {sorted(sources)})", key=key)
   return sources[run]
+
+
+def training_source(ds, config, task: str, pairs: bool = True):
+  """The training examples of `config.train_runs`, one run after another
+  (`pipeline.concat_sources`); with `pairs`, each VO run's pairs are `VOPairs` of the config's
+  `pair_sampling` (gaps and reversal within one run, never across two).
+
+  Raises:
+    ConfigError [train_runs]: the route has no such run.
+  """
+  from jtopo.data import pipeline
+
+  sources = [_source(ds, task, run, "train_runs") for run in check_train_runs(config)]
+  if pairs and task == "vo" and pair_sampling(config) != DEFAULT_PAIRS:
+    sources = [pipeline.VOPairs(s, *pair_sampling(config)) for s in sources]
+  return pipeline.concat_sources(sources)
 
 
 def data_seed(seed: int) -> int:
@@ -472,10 +518,8 @@ def _train_and_evaluate(config, workdir: pathlib.Path, t_start: float,
   task, inputs = _task(config), _inputs(config)
   route = resolve_route(config)
   ds = open_data(config, route)
-  train_source = _source(ds, task, config.train_run, "train_run")
+  train_source = training_source(ds, config, task)
   eval_source = _source(ds, task, config.eval_run, "eval_run")
-  if task == "vo" and pair_sampling(config) != DEFAULT_PAIRS:
-    train_source = pipeline.VOPairs(train_source, *pair_sampling(config))
 
   nproc, pid = jax.process_count(), jax.process_index()
   local_batch = config.batch_size // nproc
@@ -533,7 +577,7 @@ def _train_and_evaluate(config, workdir: pathlib.Path, t_start: float,
     _write_train_route(workdir, route, ds.topomap if task == "place" else None)
 
   say(f"{config.method}: {config.model} ({evaluation.format_params(num_params)} parameters), "
-      f"{len(train_source)} training examples of {route.name}:{config.train_run}, "
+      f"{len(train_source)} training examples of {route.name}:{'+'.join(config.train_runs)}, "
       f"{steps_per_epoch} steps/epoch, {total_steps} steps, batch {config.batch_size} on "
       f"{trainer.num_devices} device(s)")
   state_box = [state]
@@ -547,7 +591,7 @@ def _train_and_evaluate(config, workdir: pathlib.Path, t_start: float,
   results = _evaluate(config, trainer, state, eval_source, ds, route, workdir, task, depth)
   results.update(
       method=config.method, model=config.model, task=task, route=os.fspath(route.root),
-      route_name=route.name, train_run=config.train_run, eval_run=config.eval_run,
+      route_name=route.name, train_runs=list(config.train_runs), eval_run=config.eval_run,
       num_params=num_params, train_steps=int(state.step), steps_per_epoch=steps_per_epoch,
       batch_size=config.batch_size, image_hw=list(config.image_hw), seed=config.seed,
       train_time_s=train_time, wall_time_s=time.time() - t_start,

@@ -122,6 +122,10 @@ def read_config(workdir) -> dict:
     config = json.loads(path.read_text())
   except (OSError, json.JSONDecodeError) as e:
     raise ConfigError(path, f"cannot read the run's config: {e}") from None
+  # A config.json that names its one training run as `train_run` trained on
+  # `train_runs = [that run]`: the same config, so its checkpoints resume.
+  if isinstance(config, dict) and "train_run" in config and "train_runs" not in config:
+    config["train_runs"] = [config.pop("train_run")]
   changes = workdir / CONFIG_CHANGES
   if changes.exists():
     for row in _read_json_lines(changes):
