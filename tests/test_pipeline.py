@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import json
+import pathlib
 
 import cv2
 import numpy as np
@@ -361,3 +362,60 @@ def test_bad_pair_gaps(data, gaps, match):
   assert e.value.key == "pair_gaps"
   with pytest.raises(IndexError):
     pipeline.VOPairs(ds.vo["map_run"])[len(ds.vo["map_run"])]
+
+
+@pytest.fixture(scope="module")
+def train_data(tmp_path_factory):
+  """A route with two training runs beside the mapping run."""
+  root = tmp_path_factory.mktemp("pipe_train")
+  route = synthetic_routes.make_route(root / "route", n_map=14, n_query=6, n_train=(11, 9))
+  return Route.open(route), tb.build_datasets(route, root / "data")
+
+
+def _config(**overrides):
+  return configs.load(str(pathlib.Path(__file__).resolve().parent.parent
+                          / "experiments/configs/vonet.py") + ":smoke",
+                      [f"{k}={v}" for k, v in overrides.items()])
+
+
+def test_several_training_runs_are_one_source_of_all_their_examples(train_data):
+  route, ds = train_data
+  runs = ("map_run", "train_run_1", "train_run_2")
+  parts = [ds.vo[r] for r in runs]
+  both = pipeline.concat_sources(parts)
+  assert len(both) == 13 + 10 + 8
+  assert pipeline.concat_sources(parts[:1]) is parts[0]
+  # In order, every pair of every run once ...
+  want = [(r, i) for r, p in zip(runs, parts) for i in range(len(p))]
+  seen = [b["target"][j] for b in pipeline.make_iterator(pipeline.vo_eval_dataset(
+      both, batch_size=4, image_hw=HW)) for j in range(4) if b["valid"][j]]
+  assert len(seen) == len(want)
+  for t, (r, i) in zip(seen, want):
+    np.testing.assert_array_equal(t, ds.vo[r][i]["target"])
+  # ... and shuffled together for training: an epoch holds each of them once.
+  batches = list(pipeline.make_iterator(pipeline.vo_dataset(
+      both, batch_size=1, image_hw=HW, seed=0, train=True, num_epochs=1, augmentation=None)))
+  key = lambda t: tuple(np.round(np.asarray(t, np.float64), 6))
+  assert sorted(key(b["target"][0]) for b in batches) == sorted(key(t) for t in seen)
+  assert [key(b["target"][0]) for b in batches] != [key(t) for t in seen]
+
+
+def test_training_source_follows_the_config(train_data):
+  route, ds = train_data
+  runs = "map_run,train_run_1,train_run_2"
+  assert len(loop.training_source(ds, _config(), "vo")) == 13  # the paper's: map_run only
+  assert len(loop.training_source(ds, _config(train_runs=runs), "vo")) == 31
+  assert len(loop.training_source(ds, _config(train_runs=runs), "place")) == 14 + 11 + 9
+  # Gap and reversed pairs are made within each run, never from two runs' frames.
+  src = loop.training_source(ds, _config(train_runs=runs, pair_gaps=(0, 1, 2),
+                                         pair_reverse=True), "vo")
+  per_run = {r: len(pipeline.VOPairs(ds.vo[r], (0, 1, 2), True)) for r in runs.split(",")}
+  assert len(src) == sum(per_run.values())
+  poses = {r: route[r].poses for r in runs.split(",")}
+  for i in range(len(src)):
+    ex = src[i]
+    home = [r for r, p in poses.items() if (p == ex["pose_prev"]).all(1).any()]
+    assert len(home) == 1 and (poses[home[0]] == ex["pose_cur"]).all(1).any()
+  with pytest.raises(ConfigError, match=r"\[train_runs\]: the route has no run 'train_run_3' "
+                     r"\(has \['map_run', 'query_run', 'train_run_1', 'train_run_2'\]\)"):
+    loop.training_source(ds, _config(train_runs="map_run,train_run_3"), "vo")

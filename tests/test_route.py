@@ -56,6 +56,14 @@ def test_round_trip(route_dir):
     np.testing.assert_allclose(t.trajectory.timestamps_s, 0.2 * np.arange(6))
 
 
+def test_training_runs_are_listed_by_index(tmp_path):
+  runs = ("map_run", "train_run_10", "query_run", "train_run_2", "train_run_x", "train_run_1")
+  route = Route.open(_write(tmp_path / "route", n=2, depth=False, runs=runs))
+  assert list(route.traversals) == list(runs)
+  assert route.train_run_names == ["train_run_1", "train_run_2", "train_run_10"]
+  assert Route.open(_write(tmp_path / "plain", n=2, depth=False)).train_run_names == []
+
+
 def test_missing_frame(route_dir):
   (route_dir / "map_run" / "rgb" / "000003.png").unlink()
   with pytest.raises(RouteError, match=r"map_run/rgb: 1 frame\(s\) listed in poses.csv are "

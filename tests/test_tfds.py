@@ -84,6 +84,33 @@ def test_unchanged_route_reuses_the_build_and_a_changed_one_rebuilds(tmp_path):
   assert len(ds3.vo["map_run"]) == 14
 
 
+def test_training_runs_are_splits_labelled_by_the_mapping_runs_key_frames(tmp_path):
+  route_dir = synthetic_routes.make_route(tmp_path / "route", n_map=16, n_query=8,
+                                          n_train=(12, 9))
+  ds = tb.build_datasets(route_dir, tmp_path / "data")
+  route = Route.open(route_dir)
+  runs = ["map_run", "query_run", "train_run_1", "train_run_2"]
+  assert sorted(ds.vo) == sorted(ds.places) == runs
+  assert [len(ds.vo[r]) for r in runs] == [15, 7, 11, 8]
+  assert [len(ds.places[r]) for r in runs] == [16, 8, 12, 9]
+  # The classes are the mapping run's key-frames, whatever other runs the route holds.
+  tm = ds.topomap
+  only_map = keyframes.select_keyframes(Route.open(
+      synthetic_routes.make_route(tmp_path / "map_only", n_map=16, n_query=8)))
+  np.testing.assert_array_equal(tm.node_frames, only_map.node_frames)
+  np.testing.assert_array_equal(tm.node_poses, route.map_run.poses[tm.node_frames])
+  for run in ("train_run_1", "train_run_2"):
+    trav = route[run]
+    nearest = np.linalg.norm(trav.poses[:, None, :2] - tm.node_poses[None, :, :2],
+                             axis=-1).argmin(1)
+    assert [ds.places[run][i]["label"] for i in range(len(trav))] == nearest.tolist()
+    p = trav.poses
+    for i in range(len(trav) - 1):
+      want = np.asarray(geometry.euler6_encode(geometry.between(p[i], p[i + 1])))
+      np.testing.assert_allclose(ds.vo[run][i]["target"], want, atol=1e-5)
+      np.testing.assert_array_equal(_decode(ds.vo[run][i]["img_cur"]), trav.load_rgb(i + 1))
+
+
 def test_spilled_writer_buffer_keeps_order(tmp_path):
   # With a 1 kB writer buffer TFDS spills every example to its temporary buckets (the path a
   # 100,000-frame route takes); the order must survive it.

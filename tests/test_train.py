@@ -363,6 +363,36 @@ def test_pair_sampling_config_is_checked():
   assert e.value.key == "pair_gaps"
 
 
+def test_train_runs_config(tmp_path):
+  """`train_runs`: the mapping run by default; run names on the command line; bad lists
+  refused naming the key; the default route renders the training runs a config names."""
+  spec = str(REPO / "experiments/configs/vonet.py") + ":smoke"
+  c = configs.load(spec)
+  assert c.train_runs == ("map_run",) and loop.default_route_train_runs(c) == 0
+  c = configs.load(spec, ["train_runs=map_run,train_run_1,train_run_3"])
+  assert c.train_runs == ("map_run", "train_run_1", "train_run_3")
+  assert loop.check_train_runs(c) == c.train_runs and loop.default_route_train_runs(c) == 3
+  assert configs.load(spec, ["train_runs=('map_run', 'train_run_2')"]).train_runs == (
+      "map_run", "train_run_2")
+  for value, message in [(("map_run", "map_run"), "names a run twice"),
+                         ((), "expected run names"), ((1, 2), "expected run names")]:
+    bad = configs.load(spec)
+    with bad.unlocked():  # a config file of the user's own
+      bad.train_runs = value
+    with pytest.raises(ConfigError, match=message) as e:
+      loop.check_config(bad)
+    assert e.value.key == "train_runs" and "\n" not in str(e.value)
+  # A workdir whose config.json names its one training run `train_run` resumes with the
+  # config that says `train_runs = (that run,)`.
+  configs.write_json(configs.load(spec), tmp_path / "config.json")
+  recorded = json.loads((tmp_path / "config.json").read_text())
+  recorded["train_run"] = recorded.pop("train_runs")[0]
+  (tmp_path / "config.json").write_text(json.dumps(recorded))
+  assert workdir_lib.config_differences(workdir_lib.read_config(tmp_path),
+                                        configs.load(spec)) == {}
+  assert workdir_lib.check_resume_config(tmp_path, configs.load(spec), 4) == {}
+
+
 @pytest.mark.parametrize("override,key,message", [
     ("beta=-1", "beta", "must be >= 0, got -1.0"),
     ("beta=1e999", "beta", "must be >= 0, got inf"),

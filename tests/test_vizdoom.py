@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import json
 import math
 import os
 import pathlib
+import shutil
 import signal
 import subprocess
 import sys
@@ -37,6 +39,17 @@ def clean_route(tmp_path_factory):
   out = tmp_path_factory.mktemp("doom") / "clean"
   return vizdoom.make_route(out, frames=30, size=SIZE, depth=False, seed=5,
                             query_conditions="clean", progress=False)
+
+
+@pytest.fixture(scope="module")
+def train_route(tmp_path_factory):
+  """8 mapping frames, the query run with `both`, and two training runs of random conditions."""
+  out = tmp_path_factory.mktemp("doom") / "train"
+  return vizdoom.make_route(out, **TRAIN_ROUTE)
+
+
+TRAIN_ROUTE = dict(frames=8, size=SIZE, seed=7, query_conditions="both", train_runs=2,
+                   progress=False)
 
 
 def _digest(root: pathlib.Path) -> dict[str, str]:
@@ -141,6 +154,135 @@ def test_same_seed_same_bytes(tmp_path):
   assert _digest(c.root) != da
 
 
+def test_training_runs_render_the_same_bytes_and_leave_the_other_runs_alone(train_route,
+                                                                             tmp_path):
+  again = vizdoom.make_route(tmp_path / "again", **TRAIN_ROUTE)
+  da = _digest(train_route.root)
+  assert len([k for k in da if k.startswith("train_run_2/rgb/")]) >= 5
+  assert _digest(again.root) == da
+  # Without training runs: the same mapping and query runs, byte for byte, and nothing of the
+  # training runs in route.json.
+  plain = vizdoom.make_route(tmp_path / "plain", **{**TRAIN_ROUTE, "train_runs": 0})
+  assert list(plain.traversals) == ["map_run", "query_run"] and plain.train_run_names == []
+  assert "train_runs" not in plain.meta["renderer"]
+  assert set(plain.meta["runs"]) == {"map_run", "query_run"}
+  dp = _digest(plain.root)
+  assert {k: v for k, v in da.items() if not k.startswith("train_run_")
+          and k != route_lib.ROUTE_JSON} == {k: v for k, v in dp.items()
+                                              if k != route_lib.ROUTE_JSON}
+
+
+def test_training_runs_are_recorded_in_route_json(train_route):
+  route = route_lib.Route.open(train_route.root, validate_images=True)
+  assert list(route.traversals) == ["map_run", "query_run", "train_run_1", "train_run_2"]
+  assert route.train_run_names == ["train_run_1", "train_run_2"]
+  renderer = route.meta["renderer"]
+  assert renderer["train_runs"] == 2 and renderer["train_conditions"] == "random"
+  seeds = set()
+  for k, name in enumerate(route.train_run_names, 1):
+    rec = route.meta["runs"][name]
+    seed, spec, cond = vizdoom.train_run_settings(7, k)
+    assert rec["seed"] == seed == vizdoom.train_run_seed(7, k)
+    assert rec["spec"] == dataclasses.asdict(spec)
+    assert vizdoom.Conditions(**{**rec["conditions"], "color": tuple(rec["conditions"]["color"]),
+                                 "fog_color": tuple(rec["conditions"]["fog_color"])}) == cond
+    assert rec["stats"]["frames"] == len(route[name])
+    seeds.add(seed)
+    # The run moves as its spec says: its mean frame spacing (m) and frame interval (s).
+    t = route[name]
+    steps = np.linalg.norm(np.diff(t.poses[:, :2], axis=0), axis=1)
+    assert steps.mean() == pytest.approx(spec.spacing_m, rel=0.3)
+    assert np.median(np.diff(t.trajectory.timestamps_s)) == pytest.approx(
+        spec.tics_per_frame / vizdoom.TICRATE, abs=1e-5)  # poses.csv keeps 6 digits
+  # Every run renders with a seed of its own (the mapping and query runs: 2 s and 2 s + 1).
+  assert len(seeds) == 2 and not seeds & {14, 15}
+
+
+def test_query_run_is_none_of_the_training_runs(train_route):
+  q = train_route.query_run.poses
+  for name in train_route.train_run_names:
+    t = train_route[name].poses
+    assert len(t) != len(q) or not np.allclose(t, q, atol=1e-3)
+    # Another walk of the same stretch: near the query run, not on it.
+    d = np.linalg.norm(q[:, None, :2] - t[None, :, :2], axis=-1).min(1)
+    assert d.max() < 2.0 and d.mean() > 0.02
+
+
+def test_random_training_settings_cover_the_mapping_and_query_runs():
+  draws = [vizdoom.train_run_settings(0, k) for k in range(1, 301)]
+  assert len({s for s, _, _ in draws}) == 300
+  specs = [spec for _, spec, _ in draws]
+  spacing = np.array([s.spacing_m for s in specs])
+  for values, (lo, hi), inside in (
+      (spacing, vizdoom.TRAIN_STEP_M, (vizdoom.MAP_RUN.spacing_m, vizdoom.QUERY_RUN.spacing_m)),
+      ([s.lateral_std_m for s in specs], vizdoom.TRAIN_LATERAL_STD_M, (0.0, 0.35)),
+      ([s.heading_std_deg for s in specs], vizdoom.TRAIN_HEADING_STD_DEG, (0.0, 6.0)),
+      ([s.speed_jitter for s in specs], vizdoom.TRAIN_SPEED_JITTER, (0.0, 0.15))):
+    values = np.asarray(values)
+    assert lo - 1e-3 <= values.min() and values.max() <= hi + 1e-3
+    assert values.min() < min(inside) + 0.1 * (hi - lo)  # spread over the whole range,
+    assert values.max() > max(inside)  # past both runs' values
+  assert {s.tics_per_frame for s in specs} == {5, 6}
+  conds = [c for _, _, c in draws]
+  dusk = vizdoom.CONDITIONS["both"]
+  assert 0.35 < np.mean([c.monsters for c in conds]) < 0.65
+  assert vizdoom.Conditions() in conds  # some runs are clean ...
+  bright = [c.brightness for c in conds if c.brightness != 1.0]
+  fog = [c.fog_m for c in conds if c.fog_m is not None]
+  noise = [c.noise_std for c in conds if c.noise_std > 0]
+  assert min(bright) < dusk.brightness < max(bright)  # ... others darker than dusk,
+  assert min(fog) < dusk.fog_m < max(fog)  # foggier, noisier
+  assert max(noise) > dusk.noise_std
+  assert any(c.monsters and c.fog_m and c.brightness < 1 and c.noise_std for c in conds)
+  # A named condition replaces the draw for every run and leaves the motion as drawn.
+  for name in ("clean", "light"):
+    fixed = [vizdoom.train_run_settings(0, k, name) for k in range(1, 6)]
+    assert all(c == vizdoom.CONDITIONS[name] for _, _, c in fixed)
+    assert [spec for _, spec, _ in fixed] == specs[:5]
+
+
+def test_bad_training_run_settings_are_refused_before_rendering(tmp_path):
+  with pytest.raises(ConfigError, match=r"unknown train conditions 'rain'; valid names: "
+                     r"random, clean, monsters, light, both") as e:
+    vizdoom.make_route(tmp_path / "r", train_runs=2, train_conditions="rain", progress=False)
+  assert e.value.key == "train_conditions"
+  for bad in (-1, 1.5, True, "2"):
+    with pytest.raises(ConfigError, match=r"must be a non-negative integer") as e:
+      vizdoom.make_route(tmp_path / "r", train_runs=bad, progress=False)
+    assert e.value.key == "train_runs"
+  assert not (tmp_path / "r").exists()
+
+
+def test_training_run_labels_come_from_their_true_poses(train_route, tmp_path):
+  """Places: each frame's label is its nearest key-frame, all key-frames from `map_run`; VO:
+  each pair's target is the true motion between its poses."""
+  from jtopo import geometry
+  from jtopo.data import tfds_builders
+
+  root = tmp_path / "route"
+  shutil.copytree(train_route.root, root)
+  ds = tfds_builders.build_datasets(root, tmp_path / "data")
+  route = route_lib.Route.open(root)
+  tm = ds.topomap
+  assert tm.params["map_run"] == "map_run"
+  np.testing.assert_array_equal(tm.node_poses, route.map_run.poses[tm.node_frames])
+  for name in route.train_run_names:
+    t = route[name]
+    dist = np.linalg.norm(t.poses[:, None, :2] - tm.node_poses[None, :, :2], axis=-1)
+    places = ds.places[name]
+    assert len(places) == len(t)
+    for i in range(len(t)):
+      ex = places[i]
+      assert ex["label"] == np.argmin(dist[i])
+      assert ex["node_distance_m"] == pytest.approx(dist[i].min(), abs=1e-5)
+      np.testing.assert_array_equal(ex["pose"], t.poses[i])
+    pairs = ds.vo[name]
+    assert len(pairs) == len(t) - 1
+    for i in range(len(pairs)):
+      want = geometry.euler6_encode(geometry.between(t.poses[i], t.poses[i + 1]))
+      np.testing.assert_allclose(pairs[i]["target"], np.asarray(want), atol=1e-5)
+
+
 def test_unknown_names_list_the_valid_ones(tmp_path):
   with pytest.raises(ConfigError, match=r"unknown map 'MAP99'.*MAP01.*MAP32"):
     vizdoom.make_route(tmp_path / "r", map_name="MAP99", progress=False)
@@ -174,6 +316,19 @@ def test_default_route_is_cached(tmp_path, monkeypatch):
   c = vizdoom.default_route(**{**kw, "seed": 2})
   assert len(renders) == 2 and renders[1]["seed"] == 2
   assert c.root != a.root  # the key names every setting
+  # Without training runs the key has only the settings it always had, so routes cached
+  # before training runs existed stay valid; with them, their settings join the key.
+  clean = vizdoom.CONDITIONS["clean"]
+  assert a.root.name == vizdoom.route_key(
+      wad=vizdoom.DEFAULT_MAP[0], map_name=vizdoom.DEFAULT_MAP[1], frames=8, length_m=None,
+      size=SIZE, depth=False, seed=1, query_conditions=clean, map_conditions=clean,
+      open_doors=True)
+  d = vizdoom.default_route(**kw, train_runs=1)
+  assert len(renders) == 3 and d.root not in (a.root, c.root)
+  assert d.train_run_names == ["train_run_1"]
+  np.testing.assert_array_equal(d.query_run.poses, a.query_run.poses)
+  e = vizdoom.default_route(**kw, train_runs=1, train_conditions="clean")
+  assert len(renders) == 4 and e.root != d.root
   assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".")] == []
 
 
@@ -193,6 +348,25 @@ def test_cli_end_to_end(tmp_path):
                        capture_output=True, text=True, timeout=120)
   assert bad.returncode != 0
   assert "unknown map 'MAP99'" in bad.stderr and "Traceback" not in bad.stderr
+
+
+def test_cli_training_runs(tmp_path):
+  out = tmp_path / "cli"
+  r = subprocess.run([sys.executable, "-m", "experiments.make_routes", "--out", str(out),
+                      "--frames", "6", "--size", "64x48", "--seed", "4", "--conditions",
+                      "clean", "--train-runs", "2", "--train-conditions", "light",
+                      "--no-progress"], cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO)},
+                     capture_output=True, text=True, timeout=180)
+  assert r.returncode == 0, r.stderr
+  route = route_lib.Route.open(out, validate_images=True)
+  assert route.train_run_names == ["train_run_1", "train_run_2"]
+  for name in route.train_run_names:
+    assert f"{name} {len(route[name])} frames" in r.stdout
+    assert route.meta["runs"][name]["conditions"] == json.loads(json.dumps(
+        vizdoom.CONDITIONS["light"].as_dict()))
+    # Dusk light and fog: the bright parts of the clean mapping run's frames are dimmed.
+    bright = lambda t: np.mean([np.percentile(t.load_rgb(i), 99) for i in range(len(t))])
+    assert bright(route[name]) < 0.8 * bright(route.map_run)
 
 
 def test_pose_error_names_what_is_wrong():
@@ -278,6 +452,11 @@ def test_cli_bad_out_and_seed_are_one_line(tmp_path, capsys):
        f"error: {a_file / 'r'}: cannot create the route folder: {a_file} is a file"),
       (["--out", str(tmp_path / "r"), "--seed", "-1"],
        "error: [seed]: seed=-1: must be a non-negative integer"),
+      (["--out", str(tmp_path / "r"), "--train-runs", "-1"],
+       "error: [train_runs]: train_runs=-1: must be a non-negative integer"),
+      (["--out", str(tmp_path / "r"), "--train-runs", "2", "--train-conditions", "rain"],
+       "error: [train_conditions]: unknown train conditions 'rain'; valid names: random, "
+       "clean, monsters, light, both"),
       (["--out", str(tmp_path / "stuff")],
        f"error: {tmp_path / 'stuff'}: exists and is not empty (pass --overwrite to replace it)"),
       (["--out", str(tmp_path / "stuff"), "--overwrite"],
