@@ -113,6 +113,55 @@ def test_locnet_evaluated_later_uses_the_places_it_trained_on(route, tmp_path):
   assert later["num_places"] == trained["num_places"]
 
 
+@pytest.fixture(scope="module")
+def train_route(tmp_path_factory):
+  """The smoke route with two training runs beside the mapping run."""
+  root = tmp_path_factory.mktemp("cli") / "train_route"
+  synthetic_routes.make_route(root, n_map=24, n_query=16, step_m=0.5, hw=(48, 64),
+                              n_train=(20, 18))
+  return root
+
+
+TRAIN_RUNS = "--config.train_runs=map_run,train_run_1,train_run_2"
+
+
+def test_vonet_smoke_on_three_training_runs(train_route, tmp_path):
+  wd = tmp_path / "vonet"
+  r = _run(_cmd("vonet", "experiments/configs/vonet.py:smoke", wd,
+                f"--config.route={train_route}", TRAIN_RUNS))
+  assert r.returncode == 0, r.stderr[-3000:]
+  # The pairs of all three runs (23 + 19 + 17), none from the query run.
+  assert "59 training examples of synth:map_run+train_run_1+train_run_2" in r.stdout
+  res = json.loads((wd / "results.json").read_text())
+  assert res["train_runs"] == ["map_run", "train_run_1", "train_run_2"]
+  assert res["eval_run"] == "query_run" and res["train_steps"] == 4
+  assert json.loads((wd / "config.json").read_text())["train_runs"] == res["train_runs"]
+  r = _run(_cmd("vonet", "experiments/configs/vonet.py:smoke", tmp_path / "bad",
+                f"--config.route={train_route}", "--config.train_runs=map_run,train_run_3"))
+  assert r.returncode == 2 and "Traceback" not in r.stderr
+  assert r.stderr.strip().splitlines() == [
+      "error: [train_runs]: the route has no run 'train_run_3' (has ['map_run', 'query_run', "
+      "'train_run_1', 'train_run_2'])"]
+
+
+def test_locnet_smoke_on_three_training_runs(train_route, tmp_path):
+  from jtopo.data import keyframes
+  from jtopo.data import route as route_lib
+
+  wd = tmp_path / "locnet"
+  r = _run(_cmd("locnet", "experiments/configs/locnet.py:smoke", wd,
+                f"--config.route={train_route}", TRAIN_RUNS))
+  assert r.returncode == 0, r.stderr[-3000:]
+  assert "62 training examples of synth:map_run+train_run_1+train_run_2" in r.stdout  # 24+20+18
+  res = json.loads((wd / "results.json").read_text())
+  # The classes are the mapping run's key-frames.
+  tm = keyframes.TopologicalMap.load(route_lib.Route.open(train_route))
+  assert res["num_places"] == tm.num_nodes and res["num_frames"] == 16
+  rec = json.loads((wd / "train_route.json").read_text())
+  np.testing.assert_array_equal(np.asarray(rec["node_poses"]),
+                                route_lib.Route.open(train_route).map_run.poses[tm.node_frames])
+
+
 def test_conditions_need_the_default_route(route, tmp_path):
   wd = tmp_path / "locnet"
   r = _run(_cmd("locnet", "experiments/configs/locnet.py:smoke", wd, f"--config.route={route}"))
