@@ -375,6 +375,7 @@ def test_train_runs_config(tmp_path):
   assert configs.load(spec, ["train_runs=('map_run', 'train_run_2')"]).train_runs == (
       "map_run", "train_run_2")
   for value, message in [(("map_run", "map_run"), "names a run twice"),
+                         (("map_run", "query_run"), "includes the evaluation run 'query_run'"),
                          ((), "expected run names"), ((1, 2), "expected run names")]:
     bad = configs.load(spec)
     with bad.unlocked():  # a config file of the user's own

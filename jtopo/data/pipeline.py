@@ -1,8 +1,9 @@
 """Grain input pipelines for VONet and LocNet over the TFDS sources of `tfds_builders`.
 
-Training:  `MapDataset.source` -> equal-size shard -> seeded shuffle (a new order each epoch)
--> repeat -> OpenCV decode + resize -> photometric augmentation (train only, seeded per
-example) -> fixed-shape batches (`drop_remainder=True`, so a jitted step compiles once).
+Training:  `MapDataset.source` (of one run, or of several: `concat_sources`) -> equal-size
+shard -> seeded shuffle (a new order each epoch) -> repeat -> OpenCV decode + resize ->
+photometric augmentation (train only, seeded per example) -> fixed-shape batches
+(`drop_remainder=True`, so a jitted step compiles once).
 Evaluation: the same decode, in order, every example once, the last batch padded and marked
 by a `valid` mask.
 

@@ -1,7 +1,8 @@
 """TFDS builders over route folders: VO pairs and places, stored as ArrayRecord.
 
-Two datasets are built from one route folder, one split per run (`map_run`, `query_run`), in
-sequence order (`disable_shuffling=True`), without TensorFlow and without the network:
+Two datasets are built from one route folder, one split per run (`map_run`, `query_run`, any
+`train_run_<k>`), in sequence order (`disable_shuffling=True`), without TensorFlow and without
+the network:
 
 * `jtopo_vo_pairs`: one example per consecutive pair (I_{t-1}, I_t) of a run:
   `img_prev`, `img_cur` (PNG bytes, exactly the route's files), `depth_prev`, `depth_cur`

@@ -737,8 +737,9 @@ def train_run_name(index: int) -> str:
 def train_run_seed(seed: int, index: int) -> int:
   """The seed of training run `index` of a route rendered with `seed` (31 bits).
 
-  Its own stream (`SeedSequence([seed, 3, index])`): the mapping and query runs draw theirs
-  from `[seed, 1]` and `[seed, 2]`, so no training run shares the query run's trajectory.
+  Its own stream (`SeedSequence([seed, 3, index])`), apart from the streams `[seed, 1]` and
+  `[seed, 2]` of the mapping and query runs' trajectories: no training run walks the query
+  run's path.
   """
   return int(np.random.SeedSequence([int(seed), 3, int(index)]).generate_state(1)[0] >> 1)
 

@@ -198,6 +198,9 @@ def check_train_runs(config) -> tuple[str, ...]:
                       key="train_runs")
   if len(set(runs)) != len(runs):
     raise ConfigError(None, f"names a run twice: {tuple(runs)}", key="train_runs")
+  if config.get("eval_run") in runs:
+    raise ConfigError(None, f"includes the evaluation run {config.eval_run!r}: the run a "
+                      "network is evaluated on is never trained on", key="train_runs")
   return tuple(runs)
 
 
