@@ -23,12 +23,7 @@ pull on one pose is spread over many increments), so heavy-ball gradient descent
 budget converges in a few steps whatever the window's length. Sliding the window only drops the
 first `stride` rows of z and appends zeros (pure VO prediction): the warm start keeps the poses.
 
-Paper mode (`mode="paper"`, Section 3.3 taken literally): every frame the pose is predicted by
-VO; at a confident match (probability >= delta) the pose is snapped onto the node (F), the
-correction is added to the earlier window poses with weights exp(-lambda_tr (t - tau)) and
-exp(-lambda_theta (t - tau)) (B), and the window's translations are blended with their LOESS fit,
-`(P + lambda H P) / (1 + lambda)` (S). The following VO increments propagate from the corrected
-pose. No filter, no calibration.
+Paper mode (`mode="paper"`): the paper's literal procedure, `jtopo.topometric.paper`.
 
 The solver runs in float32 in the frame of the first pose (`fuse_offline` moves the nodes there
 and the result back in float64), so georeferenced coordinates lose nothing; the fused
@@ -57,7 +52,7 @@ import optax
 
 from jtopo import geometry
 from jtopo.errors import FusionInputError, NumericalError
-from jtopo.topometric import cost, inputs, matching, placefilter
+from jtopo.topometric import cost, inputs, matching, paper, placefilter
 from jtopo.topometric.cost import FusionParams, Window
 
 Array = jax.Array
@@ -86,18 +81,6 @@ class SolverState:
   log_scale: Array
   yaw_rate: Array
   far_run_m: Array
-
-
-@flax.struct.dataclass
-class PaperState:
-  """The carried state of the paper-mode procedure.
-
-  Attributes:
-    poses: `[t_w + 1, 3]` x_{t-t_w} .. x_t, the poses still open to back-correction.
-    valid: `[t_w + 1]` 1 for real frames, 0 for slots before the first frame.
-  """
-  poses: Array
-  valid: Array
 
 
 @flax.struct.dataclass
@@ -386,48 +369,6 @@ def window_increments(state: SolverState, params: FusionParams):
   return state.window.increments + corrections(state.window, state.z, params)
 
 
-def init_paper_state(origin, params: FusionParams) -> PaperState:
-  origin = jnp.asarray(origin)
-  if not jnp.issubdtype(origin.dtype, jnp.floating):
-    origin = origin.astype(jnp.float32)
-  n = params.window + 1
-  valid = jnp.zeros((n,), origin.dtype).at[-1].set(1.0)
-  return PaperState(jnp.tile(origin[None], (n, 1)), valid)
-
-
-def paper_step(state: PaperState, increment, target, has_match, params: FusionParams, H):
-  """One frame of the paper's literal procedure (snap, decayed back-correction, LOESS blend).
-
-  Args:
-    increment: `[3]` VO increment of the new frame; target `[3]` its node; has_match: bool
-      (probability >= delta).
-    H: `[t_w + 1, t_w + 1]` LOESS matrix.
-
-  Returns:
-    `(state, out)`: out has `finalized` `[3]` (the pose leaving the window), `filtered` `[3]`.
-  """
-  finalized = state.poses[0]
-  predicted = geometry.compose(state.poses[-1], increment)
-  poses = jnp.concatenate([state.poses[1:], predicted[None]], axis=0)
-  valid = jnp.concatenate([state.valid[1:], jnp.ones((1,), state.valid.dtype)])
-
-  def correct(poses):
-    # Eq. F: snap x_t onto its node; the jump is the correction to propagate backwards.
-    delta_tr = target[:2] - poses[-1, :2]
-    delta_theta = geometry.angle_diff(target[2], poses[-1, 2])
-    # Eq. B: earlier poses move by the correction decayed with their age t - tau.
-    age = jnp.arange(poses.shape[0] - 1, -1, -1, dtype=poses.dtype)
-    moved_tr = poses[:, :2] + jnp.exp(-params.lambda_tr * age)[:, None] * delta_tr
-    moved_theta = geometry.wrap_angle(poses[:, 2] + jnp.exp(-params.lambda_theta * age)
-                                      * delta_theta)
-    # Eq. S: the per-point minimiser of ||p - p'||^2 + lambda ||p - H p'||^2 (LOESS blend).
-    blended = (moved_tr + params.lambda_smooth * (H @ moved_tr)) / (1.0 + params.lambda_smooth)
-    return jnp.concatenate([blended, moved_theta[:, None]], axis=1)
-
-  poses = jax.lax.cond(has_match, correct, lambda p: p, poses)
-  return PaperState(poses, valid), {"finalized": finalized, "filtered": poses[-1]}
-
-
 def _check_mode(mode: str):
   if mode not in MODES:
     raise ValueError(f"unknown fusion mode {mode!r}; known: {MODES}")
@@ -464,16 +405,7 @@ def fuse_matches(increments, targets, has_match, origin, params: FusionParams,
   m = increments.shape[0]
   H = cost.window_smoother(params, dtype)
   if mode == "paper":
-    def pstep(state, xs):
-      return paper_step(state, *xs, params, H)
-    has = weights > 0
-    state, out = jax.lax.scan(pstep, init_paper_state(origin, params),
-                              (increments, targets, has))
-    tail = state.poses
-    finalized = jnp.concatenate([out["finalized"], tail], axis=0)[params.window + 1:]
-    poses = jnp.concatenate([origin[None], finalized], axis=0)
-    filtered = jnp.concatenate([origin[None], out["filtered"]], axis=0)
-    accepted = jnp.concatenate([jnp.zeros((1,), bool), has])
+    poses, filtered, accepted = paper.fuse(increments, targets, weights > 0, origin, params, H)
     return FusionResult(poses, filtered, accepted, geometry.increments(poses),
                         jnp.ones((m + 1,), dtype))
 

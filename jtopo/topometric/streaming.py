@@ -1,7 +1,7 @@
 """The streaming topometric localizer: one frame in, the corrected current pose out.
 
 The state machine is the offline solver's (`placefilter.step`, `solver.block_update`,
-`solver.paper_step`), fed one frame at a time, so `StreamingLocalizer` and
+`paper.step`), fed one frame at a time, so `StreamingLocalizer` and
 `solver.fuse_offline` agree on the same inputs: the poses `step` returns are the offline
 result's `filtered` poses and `trajectory()` its `poses` (with the causal place filter, the
 default; `filter_smooth=True` is an offline-only smoother). In the default mode the window is
@@ -31,7 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jtopo import geometry
-from jtopo.topometric import cost, inputs, matching, placefilter, solver
+from jtopo.topometric import cost, inputs, matching, paper, placefilter, solver
 from jtopo.topometric.cost import FusionParams
 
 Array = jax.Array
@@ -42,7 +42,7 @@ class StreamState:
   """The localizer's state between two frames.
 
   Attributes:
-    core: `solver.SolverState` (default mode) or `solver.PaperState` (paper mode).
+    core: `solver.SolverState` (default mode) or `paper.PaperState` (paper mode).
     places: `placefilter.FilterState` (default mode; carried unused in the paper mode).
     pending_increments, pending_targets: `[stride, 3]` the frames since the last solve.
     pending_weights: `[stride]` their match weights; pending_certainty: `[stride]` their
@@ -50,7 +50,7 @@ class StreamState:
     count: int32, frames pending (0 .. stride - 1).
     pose: `[3]` the current corrected pose (what `step` returned last).
   """
-  core: solver.SolverState | solver.PaperState
+  core: solver.SolverState | paper.PaperState
   places: placefilter.FilterState
   pending_increments: Array
   pending_targets: Array
@@ -68,7 +68,7 @@ def init(origin, graph: placefilter.PlaceGraph, params: FusionParams,
   origin = jnp.asarray(origin, jnp.float32)
   s = params.stride if mode == "default" else 1
   core = (solver.init_state(origin, params) if mode == "default"
-          else solver.init_paper_state(origin, params))
+          else paper.init_state(origin, params))
   return StreamState(core, placefilter.init(graph, origin, params),
                      jnp.zeros((s, 3), origin.dtype), jnp.zeros((s, 3), origin.dtype),
                      jnp.zeros((s,), origin.dtype), jnp.zeros((s,), origin.dtype),
@@ -96,7 +96,7 @@ def step(state: StreamState, increment, obs_nodes, obs_probs, graph: placefilter
     ok = obs_nodes[0] >= 0
     p = jnp.where(ok, obs_probs[0], 0.0)
     target = graph.poses[jnp.where(ok, obs_nodes[0], 0)]
-    core, out = solver.paper_step(state.core, increment, target, ok & (p >= params.delta),
+    core, out = paper.step(state.core, increment, target, ok & (p >= params.delta),
                                   params, H)
     return (state.replace(core=core, pose=out["filtered"]), out["filtered"],
             out["finalized"][None])
