@@ -24,6 +24,22 @@ def inputs(tmp_path_factory):
   return out
 
 
+def test_oracle_places_are_the_nearest_nodes_and_localize(inputs, tmp_path):
+  rows = fusion_routes.evaluate_workload(inputs, tmp_path / "fused", odometry=("orb_rgbd",),
+                                         places=("oracle",), modes=("default",))
+  assert [(r["odometry"], r["places"]) for r in rows] == [("orb_rgbd", "oracle")]
+  gt = poses.read_route_csv(inputs / "gt.csv")
+  nodes = topometric.read_nodes_csv(inputs / "nodes.csv")
+  det = topometric.read_detections_csv(tmp_path / "fused" / "places_oracle.csv")
+  nearest = np.linalg.norm(gt.poses[:, None, :2] - nodes.poses[None, :, :2], axis=2).argmin(1)
+  assert list(det.frames) == list(gt.frames)
+  assert list(det.nodes) == list(nodes.ids[nearest])
+  assert np.all(det.probabilities == fusion_routes.ORACLE_PROBABILITY)
+  row = rows[0]
+  assert row["default_within_2m_percent"] >= row["vo_within_2m_percent"]
+  assert row["default_ate_m"] < row["vo_ate_m"]
+
+
 def test_rows_hold_the_metrics_of_the_files(inputs, tmp_path):
   rows = fusion_routes.evaluate_workload(inputs, tmp_path / "fused", places=("hog",))
   assert [(r["odometry"], r["places"]) for r in rows] == [("orb_rgbd", "hog"),

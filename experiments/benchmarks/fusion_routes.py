@@ -7,8 +7,9 @@ For every map and query condition it renders a route (128x96, depth, seed 0, one
 map; `--frames N` shortens the mapping run to N frames), writes its fusion inputs with
 `python -m experiments.classical --fuse-inputs` (`experiments.classical.write_fusion_inputs`),
 and fuses every odometry (ORB RGB-D, true steps x1.5 with yaw noise) with every place
-recogniser (HOG against the nodes' key-frames; as extras SeqSLAM and HOG against all mapping
-frames of a node's place) by `experiments.fuse.fuse_files` in the default and the
+recogniser (HOG against the nodes' key-frames; as extras SeqSLAM, HOG against all mapping
+frames of a node's place, and `oracle`, the node nearest the true position: the bound of any
+recogniser of these key-frames) by `experiments.fuse.fuse_files` in the default and the
 paper mode, with the default parameters (no per-route tuning). The table and the JSON give, per
 row: the odometry's KITTI errors, each mode's fused KITTI errors, the improvement (VO t % over
 fused t %), the share of frames within 1 m and 2 m of the truth, the ATE and the matches used.
@@ -45,7 +46,9 @@ HELD_OUT_MAPS = ("freedoom2:MAP02", "freedoom1:E1M5")
 CONDITIONS = ("clean", "both")
 ODOMETRY = {"orb_rgbd": "ORB RGB-D", "truth_scale1.5": "truth x1.5"}
 PLACES = {"hog": "HOG against the key-frames", "seqslam": "SeqSLAM",
-          "hog_frames": "HOG against all frames of a place"}
+          "hog_frames": "HOG against all frames of a place",
+          "oracle": "the node nearest the true position (a perfect recogniser)"}
+ORACLE_PROBABILITY = 0.9
 MODES = ("default", "paper")
 SIZE = (128, 96)
 # --quick: one map, a short stretch of it, the clean query run, HOG only.
@@ -121,6 +124,26 @@ def trajectory_metrics(gt: np.ndarray, est: np.ndarray, lengths) -> dict:
           "within_2m_percent": _within_percent(gt, est, 2.0)}
 
 
+def write_oracle_places(path: pathlib.Path, inputs_dir: pathlib.Path) -> pathlib.Path:
+  """Writes `path`: for every frame of `gt.csv`, the node nearest its true position with
+  probability `ORACLE_PROBABILITY`. The fusion of these detections bounds what any recogniser
+  of these key-frames can give (its node may still face the other way, and lies up to half a
+  spacing along the route and the query's lateral offset across it)."""
+  from scipy import spatial
+
+  from experiments import classical
+  from jtopo import poses, topometric
+
+  gt = poses.read_route_csv(inputs_dir / "gt.csv")
+  nodes = topometric.read_nodes_csv(inputs_dir / "nodes.csv")
+  nearest = spatial.cKDTree(nodes.poses[:, :2]).query(gt.poses[:, :2])[1]
+  node_ids = np.asarray(nodes.ids)[nearest]
+  path.parent.mkdir(parents=True, exist_ok=True)
+  classical.write_detections_csv(path, gt.frames, node_ids[:, None],
+                                 np.full((len(gt.frames), 1), ORACLE_PROBABILITY))
+  return path
+
+
 def evaluate_workload(inputs_dir, fused_dir, odometry=tuple(ODOMETRY), places=tuple(PLACES),
                       modes=MODES) -> list[dict]:
   """Fuses every odometry x places of one inputs folder in every mode; one row each.
@@ -153,7 +176,10 @@ def evaluate_workload(inputs_dir, fused_dir, odometry=tuple(ODOMETRY), places=tu
       continue  # no ORB RGB-D on a route without depth
     vo = trajectory_metrics(gt, poses.read_route_csv(vo_path).poses, lengths)
     for place in places:
-      if not (inputs_dir / f"places_{place}.csv").exists():
+      places_path = inputs_dir / f"places_{place}.csv"
+      if place == "oracle":
+        places_path = write_oracle_places(fused_dir / "places_oracle.csv", inputs_dir)
+      if not places_path.exists():
         continue  # an inputs folder without this recogniser's file
       row = {"odometry": odo, "places": place, "frames": len(gt), "nodes": len(nodes),
              "nodes_within_1m_percent": coverage, "path_length_m": path_length_m,
@@ -161,8 +187,8 @@ def evaluate_workload(inputs_dir, fused_dir, odometry=tuple(ODOMETRY), places=tu
       row.update({f"vo_{k}": v for k, v in vo.items()})
       for mode in modes:
         out = fused_dir / f"{odo}_{place}_{mode}.csv"
-        result = fuse.fuse_files(vo_path, inputs_dir / "nodes.csv",
-                                 inputs_dir / f"places_{place}.csv", out, mode=mode)
+        result = fuse.fuse_files(vo_path, inputs_dir / "nodes.csv", places_path, out,
+                                 mode=mode)
         fused = trajectory_metrics(gt, poses.read_route_csv(out).poses, lengths)
         row.update({f"{mode}_{k}": v for k, v in fused.items()})
         row[f"{mode}_improvement"] = _ratio(vo["t_err_percent"], fused["t_err_percent"])
@@ -185,7 +211,10 @@ def run(maps, conditions, workdir, frames=None, odometry=tuple(ODOMETRY),
       inputs[key] = summary
       for row in evaluate_workload(workdir / "fusion_workloads" / key, workdir / "fused" / key,
                                    odometry, places):
-        place_acc = summary["places"][row["places"]]["accuracy_1m_percent"]
+        if row["places"] == "oracle":
+          place_acc = row["nodes_within_1m_percent"]
+        else:
+          place_acc = summary["places"][row["places"]]["accuracy_1m_percent"]
         rows.append({"map": f"{wad}:{map_name}", "condition": cond,
                      "place_accuracy_1m_percent": place_acc, **row})
   return {"rows": rows, "inputs": inputs}
