@@ -124,23 +124,16 @@ def trajectory_metrics(gt: np.ndarray, est: np.ndarray, lengths) -> dict:
           "within_2m_percent": _within_percent(gt, est, 2.0)}
 
 
-def write_oracle_places(path: pathlib.Path, inputs_dir: pathlib.Path) -> pathlib.Path:
-  """Writes `path`: for every frame of `gt.csv`, the node nearest its true position with
-  probability `ORACLE_PROBABILITY`. The fusion of these detections bounds what any recogniser
-  of these key-frames can give (its node may still face the other way, and lies up to half a
-  spacing along the route and the query's lateral offset across it)."""
-  from scipy import spatial
-
+def write_oracle_places(path: pathlib.Path, frames, node_ids, nearest) -> pathlib.Path:
+  """Writes `path`: for every frame, its nearest node (`node_ids[nearest]`) with probability
+  `ORACLE_PROBABILITY`. The fusion of these detections bounds what any recogniser of these
+  key-frames can give (its node may still face the other way, and lies up to half a spacing
+  along the route and the query's lateral offset across it)."""
   from experiments import classical
-  from jtopo import poses, topometric
 
-  gt = poses.read_route_csv(inputs_dir / "gt.csv")
-  nodes = topometric.read_nodes_csv(inputs_dir / "nodes.csv")
-  nearest = spatial.cKDTree(nodes.poses[:, :2]).query(gt.poses[:, :2])[1]
-  node_ids = np.asarray(nodes.ids)[nearest]
   path.parent.mkdir(parents=True, exist_ok=True)
-  classical.write_detections_csv(path, gt.frames, node_ids[:, None],
-                                 np.full((len(gt.frames), 1), ORACLE_PROBABILITY))
+  classical.write_detections_csv(path, frames, np.asarray(node_ids)[nearest][:, None],
+                                 np.full((len(frames), 1), ORACLE_PROBABILITY))
   return path
 
 
@@ -162,13 +155,17 @@ def evaluate_workload(inputs_dir, fused_dir, odometry=tuple(ODOMETRY), places=tu
 
   inputs_dir, fused_dir = pathlib.Path(inputs_dir), pathlib.Path(fused_dir)
   fused_dir.mkdir(parents=True, exist_ok=True)
-  gt = poses.read_route_csv(inputs_dir / "gt.csv").poses
-  nodes = topometric.read_nodes_csv(inputs_dir / "nodes.csv").poses
+  gt_file = poses.read_route_csv(inputs_dir / "gt.csv")
+  nodes_file = topometric.read_nodes_csv(inputs_dir / "nodes.csv")
+  gt, nodes = gt_file.poses, nodes_file.poses
   path_length_m = float(metrics.trajectory_distances(gt)[-1])
   lengths = evaluation.segment_lengths(path_length_m)
   # What a perfect place recogniser reaches: the share of frames with a node within 1 m.
-  nearest_m = spatial.cKDTree(nodes[:, :2]).query(gt[:, :2])[0]
+  nearest_m, nearest = spatial.cKDTree(nodes[:, :2]).query(gt[:, :2])
   coverage = 100.0 * float(np.mean(nearest_m <= 1.0))
+  oracle_path = fused_dir / "places_oracle.csv"
+  if "oracle" in places:
+    write_oracle_places(oracle_path, gt_file.frames, nodes_file.ids, nearest)
   rows = []
   for odo in odometry:
     vo_path = inputs_dir / f"vo_{odo}.csv"
@@ -176,9 +173,7 @@ def evaluate_workload(inputs_dir, fused_dir, odometry=tuple(ODOMETRY), places=tu
       continue  # no ORB RGB-D on a route without depth
     vo = trajectory_metrics(gt, poses.read_route_csv(vo_path).poses, lengths)
     for place in places:
-      places_path = inputs_dir / f"places_{place}.csv"
-      if place == "oracle":
-        places_path = write_oracle_places(fused_dir / "places_oracle.csv", inputs_dir)
+      places_path = oracle_path if place == "oracle" else inputs_dir / f"places_{place}.csv"
       if not places_path.exists():
         continue  # an inputs folder without this recogniser's file
       row = {"odometry": odo, "places": place, "frames": len(gt), "nodes": len(nodes),
