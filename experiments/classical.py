@@ -290,8 +290,8 @@ def main(argv=None) -> int:
       route = route_lib.Route.open(args.route)
     else:
       from experiments.configs import vonet
-      from jtopo.data import vizdoom
-      route = vizdoom.default_route(**dict(vonet.get_config("quick").route_kwargs))
+      from jtopo import sim
+      route = sim.default_route(**dict(vonet.get_config("quick").route_kwargs))
     if args.fuse_inputs:
       out = write_fusion_inputs(route, args.fuse_inputs, args.run, vo=not args.no_vo,
                                 seed=args.seed)

@@ -55,11 +55,11 @@ def _restore(handlers: dict):
 
 
 def parse_args(argv=None) -> argparse.Namespace:
-  from jtopo.data import vizdoom
+  from jtopo import sim
 
   p = argparse.ArgumentParser(prog="python -m experiments.make_routes",
                               description=__doc__.split("\n")[0])
-  p.add_argument("--wad", default="freedoom2", help=f"one of {', '.join(vizdoom.WADS)}")
+  p.add_argument("--wad", default="freedoom2", help=f"one of {', '.join(sim.WADS)}")
   p.add_argument("--map", dest="map_name", default="MAP01", help="e.g. MAP01 or E1M1")
   p.add_argument("--out", required=True, help="the route folder to write")
   n = p.add_mutually_exclusive_group()
@@ -69,12 +69,12 @@ def parse_args(argv=None) -> argparse.Namespace:
   p.add_argument("--depth", action="store_true", help="also write depth/ (16-bit mm)")
   p.add_argument("--seed", type=int, default=0, help="a non-negative integer")
   p.add_argument("--conditions", default="both",
-                 help=f"query-run conditions: {', '.join(vizdoom.CONDITIONS)}")
+                 help=f"query-run conditions: {', '.join(sim.CONDITIONS)}")
   p.add_argument("--map-conditions", default="clean", help="mapping-run conditions")
   p.add_argument("--train-runs", type=int, default=0,
                  help="extra training runs train_run_1..N (default 0)")
   p.add_argument("--train-conditions", default="random",
-                 help=f"training-run conditions: {', '.join(vizdoom.TRAIN_CONDITIONS)} "
+                 help=f"training-run conditions: {', '.join(sim.TRAIN_CONDITIONS)} "
                       "(random: drawn per run)")
   p.add_argument("--closed-doors", action="store_true",
                  help="render the map as shipped (default: manual doors open for good)")
@@ -100,7 +100,7 @@ def main(argv=None) -> int:
   try:
     # jtopo is imported here, after the handlers are set: importing JAX takes seconds.
     from jtopo.data import route as route_lib
-    from jtopo.data import vizdoom
+    from jtopo import sim
     from jtopo.errors import JtopoError, RouteError
 
     args = parse_args(argv)
@@ -110,7 +110,7 @@ def main(argv=None) -> int:
         if not args.overwrite:
           raise RouteError(out, "exists and is not empty (pass --overwrite to replace it)")
         replacing = (out / route_lib.ROUTE_JSON).exists()
-      route = vizdoom.make_route(
+      route = sim.make_route(
           args.out, wad=args.wad, map_name=args.map_name, frames=args.frames,
           length_m=args.length_m, size=args.size, depth=args.depth, seed=args.seed,
           query_conditions=args.conditions, map_conditions=args.map_conditions,

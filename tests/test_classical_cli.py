@@ -8,12 +8,12 @@ import pytest
 
 from experiments import classical
 from experiments.configs import vonet
+from jtopo import sim
 
 
 @pytest.fixture(scope="module")
 def route():
-  from jtopo.data import vizdoom
-  return vizdoom.default_route(**dict(vonet.get_config("smoke").route_kwargs))
+  return sim.default_route(**dict(vonet.get_config("smoke").route_kwargs))
 
 
 def test_mapping_run_against_itself_is_placed_exactly(route):
@@ -44,10 +44,9 @@ def test_missing_route_is_one_line_error(tmp_path, capsys):
 
 @pytest.fixture(scope="module")
 def depth_route():
-  from jtopo.data import vizdoom
   # The smoke route with depth (cached like the default route): a `both` query run.
-  return vizdoom.default_route(**dict(vonet.get_config("smoke").route_kwargs), depth=True,
-                               progress=False)
+  return sim.default_route(**dict(vonet.get_config("smoke").route_kwargs), depth=True,
+                           progress=False)
 
 
 @pytest.fixture(scope="module")

@@ -10,15 +10,14 @@ import pytest
 from experiments import classical
 from experiments.benchmarks import fusion_routes
 from experiments.configs import vonet
-from jtopo import metrics, poses, topometric
+from jtopo import metrics, poses, sim, topometric
 from jtopo.train import evaluation
 
 
 @pytest.fixture(scope="module")
 def inputs(tmp_path_factory):
-  from jtopo.data import vizdoom
-  route = vizdoom.default_route(**dict(vonet.get_config("smoke").route_kwargs), depth=True,
-                                progress=False)
+  route = sim.default_route(**dict(vonet.get_config("smoke").route_kwargs), depth=True,
+                            progress=False)
   out = tmp_path_factory.mktemp("inputs") / "inputs"
   classical.write_fusion_inputs(route, out, say=lambda *a: None)
   return out

@@ -22,7 +22,7 @@ def _packages(include) -> set[str]:
 def test_the_package_ships_the_experiments_and_their_configs():
   find = tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"]
   found = _packages(find["find"]["include"])
-  assert {"jtopo", "jtopo.topometric", "experiments", "experiments.configs",
+  assert {"jtopo", "jtopo.sim", "jtopo.topometric", "experiments", "experiments.configs",
           "experiments.benchmarks"} <= found
   assert not any(p.startswith("tests") for p in found)
 

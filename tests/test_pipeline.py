@@ -11,10 +11,9 @@ import cv2
 import numpy as np
 import pytest
 
-from jtopo import configs
+from jtopo import configs, sim
 from jtopo.data import pipeline
 from jtopo.data import tfds_builders as tb
-from jtopo.data import vizdoom
 from jtopo.data.route import Route
 from jtopo.errors import ConfigError, ImageError
 from jtopo.train import loop
@@ -271,8 +270,8 @@ def test_vo_pairs_refuse_a_crop(data):
 @pytest.mark.slow
 def test_end_to_end_on_a_vizdoom_route(tmp_path):
   # The renderer's real output through key-frames, both TFDS builds and the pipelines.
-  route = vizdoom.make_route(tmp_path / "route", frames=40, size=(64, 48), depth=True,
-                             progress=False)
+  route = sim.make_route(tmp_path / "route", frames=40, size=(64, 48), depth=True,
+                         progress=False)
   ds = tb.build_datasets(route.root, tmp_path / "data")
   tm = ds.topomap
   if tm.num_nodes > 1:

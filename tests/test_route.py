@@ -9,8 +9,8 @@ import cv2
 import numpy as np
 import pytest
 
+from jtopo import sim
 from jtopo.data import route as route_lib
-from jtopo.data import vizdoom
 from jtopo.data.route import Route, RouteWriter
 from jtopo.errors import ConfigError, ImageError, PoseFileError, RouteError
 
@@ -144,10 +144,10 @@ def test_writer_refuses_a_nan_pose(tmp_path):
 def test_unknown_map_name():
   with pytest.raises(ConfigError, match=r"freedoom2.wad \[map\]: unknown map 'MAP77'; valid "
                      r"names: MAP01, MAP02"):
-    vizdoom.load_map("freedoom2", "MAP77")
+    sim.load_map("freedoom2", "MAP77")
   with pytest.raises(ConfigError, match=r"freedoom1.wad \[map\]: unknown map 'MAP01'; valid "
                      r"names: E1M1"):
-    vizdoom.load_map("freedoom1", "MAP01")
+    sim.load_map("freedoom1", "MAP01")
 
 
 def test_half_written_route_is_refused(tmp_path):
@@ -166,7 +166,7 @@ def test_half_written_route_is_refused(tmp_path):
 
 def test_interrupted_rendering_is_refused(tmp_path, monkeypatch):
   calls = {"n": 0}
-  capture = vizdoom.DoomCamera.capture
+  capture = sim.DoomCamera.capture
 
   def dying_capture(self, *a, **k):
     calls["n"] += 1
@@ -174,15 +174,14 @@ def test_interrupted_rendering_is_refused(tmp_path, monkeypatch):
       raise KeyboardInterrupt  # the user pressed Ctrl-C mid-render
     return capture(self, *a, **k)
 
-  monkeypatch.setattr(vizdoom.DoomCamera, "capture", dying_capture)
+  monkeypatch.setattr(sim.DoomCamera, "capture", dying_capture)
   with pytest.raises(KeyboardInterrupt):
-    vizdoom.make_route(tmp_path / "r", frames=20, size=(64, 48), progress=False)
+    sim.make_route(tmp_path / "r", frames=20, size=(64, 48), progress=False)
   with pytest.raises(RouteError, match=r"r/route.json \[complete\]: route is incomplete"):
     Route.open(tmp_path / "r")
   calls["n"] = 0
   with pytest.raises(KeyboardInterrupt):
-    vizdoom.default_route(frames=20, size=(64, 48), cache_dir=tmp_path / "cache",
-                          progress=False)
+    sim.default_route(frames=20, size=(64, 48), cache_dir=tmp_path / "cache", progress=False)
   assert list((tmp_path / "cache").iterdir()) == []  # nothing half-made under the key
 
 
@@ -215,7 +214,7 @@ def test_one_frame_route(tmp_path):
                      "at least 2 needed"):
     Route.open(root, min_frames=2)
   with pytest.raises(ConfigError, match=r"\[frames\]: frames=1: a route needs at least 2"):
-    vizdoom.make_route(tmp_path / "doom1", frames=1, progress=False)
+    sim.make_route(tmp_path / "doom1", frames=1, progress=False)
 
 
 def test_route_json_damaged(route_dir):

@@ -9,9 +9,9 @@ process and reports that process's peak RSS: `keyframes` (select + save the topo
 training batches plus a whole in-order eval pass over the places of the query run). Memory
 that stays flat as the route grows 50x is memory that does not hold the route.
 
-With `--render` the route is rendered by the ViZDoom engine instead (`jtopo.data.vizdoom.
-make_route` at `--render-size`, a `render` stage in its own process), so the whole path a
-user runs (render -> build -> stream) is measured:
+With `--render` the route is rendered by the ViZDoom engine instead (`jtopo.sim.make_route`
+at `--render-size`, a `render` stage in its own process), so the whole path a user runs
+(render -> build -> stream) is measured:
 
     python -m experiments.benchmarks.data_memory --frames 100000 --render --render-size 64x48
 """
@@ -62,9 +62,9 @@ def run_stage(stage: str, route: str, data_dir: str, batches: int, frames: int =
   t0 = time.perf_counter()
   info = {}
   if stage == "render":
-    from jtopo.data import vizdoom  # pylint: disable=g-import-not-at-top
-    r = vizdoom.make_route(route, frames=frames, size=size, query_conditions="clean",
-                           overwrite=True, progress=False)
+    from jtopo import sim  # pylint: disable=g-import-not-at-top
+    r = sim.make_route(route, frames=frames, size=size, query_conditions="clean",
+                       overwrite=True, progress=False)
     info["map_frames"], info["query_frames"] = len(r.map_run), len(r.query_run)
   elif stage == "keyframes":
     r = Route.open(route)

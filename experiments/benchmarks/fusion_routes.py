@@ -75,15 +75,15 @@ def ensure_route(path: pathlib.Path, wad: str, map_name: str, condition: str,
   """Opens the route at `path`, rendering it first (into a temporary folder renamed into
   place, so a crash never leaves half a route) when it is not there."""
   from jtopo.data import route as route_lib
-  from jtopo.data import vizdoom
+  from jtopo import sim
 
   if (path / route_lib.ROUTE_JSON).exists():
     return route_lib.Route.open(path)
   path.parent.mkdir(parents=True, exist_ok=True)
   tmp = pathlib.Path(tempfile.mkdtemp(prefix=f".{path.name}-", dir=path.parent))
   try:
-    vizdoom.make_route(tmp / "route", wad=wad, map_name=map_name, frames=frames, size=SIZE,
-                       depth=True, seed=0, query_conditions=condition, progress=False)
+    sim.make_route(tmp / "route", wad=wad, map_name=map_name, frames=frames, size=SIZE,
+                   depth=True, seed=0, query_conditions=condition, progress=False)
     os.rename(tmp / "route", path)
   finally:
     shutil.rmtree(tmp, ignore_errors=True)
@@ -252,11 +252,11 @@ def main(argv=None) -> int:
     args.frames, args.places = QUICK["frames"], list(QUICK["places"])
   try:
     maps = [parse_map(m) for m in args.maps]
-    from jtopo.data import vizdoom
+    from jtopo import sim
     for cond in args.conditions:
-      if cond not in vizdoom.CONDITIONS:
+      if cond not in sim.CONDITIONS:
         raise ConfigError(None, f"unknown condition {cond!r}; known: "
-                          f"{', '.join(vizdoom.CONDITIONS)}", key="--conditions")
+                          f"{', '.join(sim.CONDITIONS)}", key="--conditions")
     out = run(maps, args.conditions, args.workdir, args.frames, args.odometry, args.places)
   except JtopoError as e:
     print(f"error: {e}", file=sys.stderr)

@@ -20,15 +20,15 @@ def main(argv=None):
   p.add_argument("--frames", type=int, default=48)
   p.add_argument("--json", help="write the results here")
   args = p.parse_args(argv)
-  from jtopo.data import vizdoom
+  from jtopo import sim
   from jtopo.errors import JtopoError
 
   rows = []
   print(f"{'map':<18} {'loop m':>7} {'open m2':>8} {'brightness':>10} {'refused':>8}")
   for wad in args.wad:
-    for m in args.maps or vizdoom.map_names(wad):
+    for m in args.maps or sim.map_names(wad):
       try:
-        r = vizdoom.survey_map(wad, m, frames=args.frames)
+        r = sim.survey_map(wad, m, frames=args.frames)
       except JtopoError as e:
         r = {"wad": wad, "map": m, "error": str(e)}
         print(f"{wad + '/' + m:<18} error: {e}")

@@ -116,9 +116,9 @@ def main(argv=None) -> int:
     elif args.synthetic:
       route, made = synthetic_route(tmp / "route", args.frames), "synthetic"
     else:
-      from jtopo.data import vizdoom  # pylint: disable=g-import-not-at-top
-      route = vizdoom.make_route(tmp / "route", frames=args.frames, size=(128, 96),
-                                 progress=False)
+      from jtopo import sim  # pylint: disable=g-import-not-at-top
+      route = sim.make_route(tmp / "route", frames=args.frames, size=(128, 96),
+                             progress=False)
       made = "vizdoom"
     make_s = time.perf_counter() - t0
     t0 = time.perf_counter()

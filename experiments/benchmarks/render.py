@@ -39,7 +39,7 @@ def main(argv=None):
   p.add_argument("--wad", default="freedoom2")
   p.add_argument("--json", help="write the results here")
   args = p.parse_args(argv)
-  from jtopo.data import vizdoom
+  from jtopo import sim
 
   load = os.getloadavg()
   rows = []
@@ -49,9 +49,9 @@ def main(argv=None):
       out = os.path.join(tmp, "route")
       c0 = _cpu_s()
       t0 = time.perf_counter()
-      route = vizdoom.make_route(out, wad=args.wad, map_name=args.map_name,
-                                 frames=args.frames, size=args.size, seed=0, overwrite=True,
-                                 progress=False, **kw)
+      route = sim.make_route(out, wad=args.wad, map_name=args.map_name,
+                             frames=args.frames, size=args.size, seed=0, overwrite=True,
+                             progress=False, **kw)
       dt = time.perf_counter() - t0
       cpu = _cpu_s() - c0
       n = len(route.map_run) + len(route.query_run)

@@ -62,7 +62,7 @@ def base(model: str, method: str, variant: str) -> ml_collections.ConfigDict:
   c.pair_mirror = False
   c.seed = 0
   # Data: a route folder; empty -> the default ViZDoom route with `route_kwargs`
-  # (jtopo.data.vizdoom.default_route, rendered on first use).
+  # (jtopo.sim.default_route, rendered on first use).
   c.route = ""
   c.route_kwargs = ml_collections.ConfigDict({"size": (512, 384)})
   c.data_dir = ""              # TFDS data_dir; empty -> "<route>.tfds" beside the route

@@ -1,13 +1,13 @@
 """Routes on disk and the data that feeds training.
 
 * `route`: the route folder (`Route`, `RouteWriter`), the one format everything converts to;
-* `vizdoom`: the embedded route renderer (`make_route`, `default_route`);
 * `convert`: KITTI, TUM RGB-D, Cambridge Landmarks and FLOC-like layouts -> route folders;
 * `keyframes`: key-frame selection and the topological map (paper Section 3.2);
 * `tfds_builders`: TFDS (ArrayRecord) datasets of VO pairs and places over a route;
 * `pipeline`: the Grain loaders that feed training and evaluation.
 
-The renderer and converters are imported on first use (the engine and TFDS are slow imports).
+The converters and datasets are imported on first use (TFDS is a slow import). Routes are
+rendered by `jtopo.sim`.
 """
 
 import importlib
@@ -15,7 +15,6 @@ import importlib
 from jtopo.data.route import Route, RouteWriter, Traversal, read_depth_m, read_rgb
 
 _LAZY = {
-    "make_route": "jtopo.data.vizdoom", "default_route": "jtopo.data.vizdoom",
     "convert_kitti": "jtopo.data.convert", "convert_tum": "jtopo.data.convert",
     "convert_cambridge": "jtopo.data.convert", "convert_floc": "jtopo.data.convert",
     "TopologicalMap": "jtopo.data.keyframes", "select_keyframes": "jtopo.data.keyframes",

@@ -356,7 +356,7 @@ def resolve_route(config):
 
   if config.route:
     return route_lib.Route.open(config.route)
-  from jtopo.data import vizdoom
+  from jtopo import sim as vizdoom
 
   kw = dict(config.route_kwargs)
   kw.setdefault("progress", config.progress and is_main_process())
@@ -843,7 +843,7 @@ def evaluate_workdir(workdir, *, route=None, eval_run: str = "query_run",
   if route is not None:
     eval_route = route_lib.Route.open(route)
   elif query_conditions is not None:
-    from jtopo.data import vizdoom
+    from jtopo import sim as vizdoom
 
     if config.route:
       raise ConfigError(workdir / "config.json", f"query conditions render the default ViZDoom "

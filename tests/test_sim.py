@@ -1,4 +1,4 @@
-"""The ViZDoom route renderer: both runs, poses from the engine, determinism, the CLI."""
+"""The route simulator (`jtopo.sim`): both runs, poses from the engine, determinism, the CLI."""
 
 from __future__ import annotations
 
@@ -12,14 +12,17 @@ import shutil
 import signal
 import subprocess
 import sys
+import threading
 import time
 
 import numpy as np
 import pytest
 
+from jtopo import sim
 from jtopo.data import route as route_lib
-from jtopo.data import vizdoom
 from jtopo.errors import ConfigError, RouteError
+from jtopo.sim import render
+from jtopo.sim import wad as sim_wad
 
 REPO = pathlib.Path(__file__).resolve().parent.parent
 SIZE = (64, 48)
@@ -29,23 +32,23 @@ SIZE = (64, 48)
 def depth_route(tmp_path_factory):
   """40 mapping frames at 64x48 with depth; the query run with monsters and dusk light."""
   out = tmp_path_factory.mktemp("doom") / "depth"
-  return vizdoom.make_route(out, frames=40, size=SIZE, depth=True, seed=3,
-                            query_conditions="both", progress=False)
+  return sim.make_route(out, frames=40, size=SIZE, depth=True, seed=3,
+                        query_conditions="both", progress=False)
 
 
 @pytest.fixture(scope="module")
 def clean_route(tmp_path_factory):
   """No depth, a clean query run: frames can be compared with fresh renders."""
   out = tmp_path_factory.mktemp("doom") / "clean"
-  return vizdoom.make_route(out, frames=30, size=SIZE, depth=False, seed=5,
-                            query_conditions="clean", progress=False)
+  return sim.make_route(out, frames=30, size=SIZE, depth=False, seed=5,
+                        query_conditions="clean", progress=False)
 
 
 @pytest.fixture(scope="module")
 def train_route(tmp_path_factory):
   """8 mapping frames, the query run with `both`, and two training runs of random conditions."""
   out = tmp_path_factory.mktemp("doom") / "train"
-  return vizdoom.make_route(out, **TRAIN_ROUTE)
+  return sim.make_route(out, **TRAIN_ROUTE)
 
 
 TRAIN_ROUTE = dict(frames=8, size=SIZE, seed=7, query_conditions="both", train_runs=2,
@@ -88,14 +91,14 @@ def test_poses_match_the_engine(clean_route):
   mpu = clean_route.metres_per_unit
   renders = []
   assert clean_route.meta["renderer"]["open_doors"]
-  with vizdoom.DoomCamera("freedoom2", "MAP01", size=SIZE, open_doors=True) as cam:
+  with sim.DoomCamera("freedoom2", "MAP01", size=SIZE, open_doors=True) as cam:
     for i in range(len(t)):
       x, y, yaw = t.poses[i]
       target = (int(round(x / mpu)), int(round(y / mpu)), math.degrees(yaw))
       # Recorded positions are whole map units (warp truncates): exact in the CSV's 6 digits.
       assert abs(x / mpu - target[0]) < 1e-3 and abs(y / mpu - target[1]) < 1e-3
       cap = cam.capture(*target)
-      assert vizdoom.pose_error(cap, target) is None
+      assert sim.pose_error(cap, target) is None
       assert cap.pose_units[0] * mpu == pytest.approx(x, abs=1e-6)
       assert cap.pose_units[1] * mpu == pytest.approx(y, abs=1e-6)
       renders.append(cap.rgb.astype(np.int16))
@@ -124,9 +127,9 @@ def test_runs_cover_the_same_route(depth_route):
 
 def test_query_jitter_is_smooth():
   """Heading jitter and lateral offset are correlated over metres, not white per frame."""
-  plan = vizdoom.plan_route("freedoom2", "MAP01", seed=0)
-  poses, s = vizdoom.run_trajectory(plan, vizdoom.QUERY_RUN, 40 / vizdoom.METRES_PER_UNIT,
-                                    np.random.default_rng(0))
+  plan = sim.plan_route("freedoom2", "MAP01", seed=0)
+  poses, s = sim.run_trajectory(plan, sim.QUERY_RUN, 40 / sim.METRES_PER_UNIT,
+                                np.random.default_rng(0))
   ref_xy, ref_yaw, _ = plan.at(s)
   jitter = np.angle(np.exp(1j * (poses[:, 2] - ref_yaw)))
   # Robust spread (the few frames turning in place at a dead end would dominate a std).
@@ -137,7 +140,7 @@ def test_query_jitter_is_smooth():
   # correlation_m=0.02), a walker's correlated jitter under 1.
   assert np.median(turn) < np.deg2rad(2.0)
   normal = np.stack([-np.sin(ref_yaw), np.cos(ref_yaw)], -1)
-  lateral = np.sum((poses[:, :2] - ref_xy) * normal, axis=1) * vizdoom.METRES_PER_UNIT
+  lateral = np.sum((poses[:, :2] - ref_xy) * normal, axis=1) * sim.METRES_PER_UNIT
   assert np.std(lateral) > 0.2  # metres off the mapped line (white noise: 0.06 m)
   # White noise changes by ~1.1 std from frame to frame; a walker's offset barely moves.
   assert np.median(np.abs(np.diff(lateral))) < 0.1 * np.std(lateral)
@@ -146,9 +149,9 @@ def test_query_jitter_is_smooth():
 def test_same_seed_same_bytes(tmp_path):
   kw = dict(frames=12, size=SIZE, depth=True, seed=11, query_conditions="both",
             progress=False)
-  a = vizdoom.make_route(tmp_path / "a", **kw)
-  b = vizdoom.make_route(tmp_path / "b", **kw)
-  c = vizdoom.make_route(tmp_path / "c", **{**kw, "seed": 12})
+  a = sim.make_route(tmp_path / "a", **kw)
+  b = sim.make_route(tmp_path / "b", **kw)
+  c = sim.make_route(tmp_path / "c", **{**kw, "seed": 12})
   da, db = _digest(a.root), _digest(b.root)
   assert len(da) > 40 and da == db
   assert _digest(c.root) != da
@@ -156,13 +159,13 @@ def test_same_seed_same_bytes(tmp_path):
 
 def test_training_runs_render_the_same_bytes_and_leave_the_other_runs_alone(train_route,
                                                                              tmp_path):
-  again = vizdoom.make_route(tmp_path / "again", **TRAIN_ROUTE)
+  again = sim.make_route(tmp_path / "again", **TRAIN_ROUTE)
   da = _digest(train_route.root)
   assert len([k for k in da if k.startswith("train_run_2/rgb/")]) >= 5
   assert _digest(again.root) == da
   # Without training runs: the same mapping and query runs, byte for byte, and nothing of the
   # training runs in route.json.
-  plain = vizdoom.make_route(tmp_path / "plain", **{**TRAIN_ROUTE, "train_runs": 0})
+  plain = sim.make_route(tmp_path / "plain", **{**TRAIN_ROUTE, "train_runs": 0})
   assert list(plain.traversals) == ["map_run", "query_run"] and plain.train_run_names == []
   assert "train_runs" not in plain.meta["renderer"]
   assert set(plain.meta["runs"]) == {"map_run", "query_run"}
@@ -181,11 +184,11 @@ def test_training_runs_are_recorded_in_route_json(train_route):
   seeds = set()
   for k, name in enumerate(route.train_run_names, 1):
     rec = route.meta["runs"][name]
-    seed, spec, cond = vizdoom.train_run_settings(7, k)
-    assert rec["seed"] == seed == vizdoom.train_run_seed(7, k)
+    seed, spec, cond = sim.train_run_settings(7, k)
+    assert rec["seed"] == seed == sim.train_run_seed(7, k)
     assert rec["spec"] == dataclasses.asdict(spec)
-    assert vizdoom.Conditions(**{**rec["conditions"], "color": tuple(rec["conditions"]["color"]),
-                                 "fog_color": tuple(rec["conditions"]["fog_color"])}) == cond
+    assert sim.Conditions(**{**rec["conditions"], "color": tuple(rec["conditions"]["color"]),
+                             "fog_color": tuple(rec["conditions"]["fog_color"])}) == cond
     assert rec["stats"]["frames"] == len(route[name])
     seeds.add(seed)
     # The run moves as its spec says: its mean frame spacing (m) and frame interval (s).
@@ -193,7 +196,7 @@ def test_training_runs_are_recorded_in_route_json(train_route):
     steps = np.linalg.norm(np.diff(t.poses[:, :2], axis=0), axis=1)
     assert steps.mean() == pytest.approx(spec.spacing_m, rel=0.3)
     assert np.median(np.diff(t.trajectory.timestamps_s)) == pytest.approx(
-        spec.tics_per_frame / vizdoom.TICRATE, abs=1e-5)  # poses.csv keeps 6 digits
+        spec.tics_per_frame / sim.TICRATE, abs=1e-5)  # poses.csv keeps 6 digits
   # Every run renders with a seed of its own (the mapping and query runs: 2 s and 2 s + 1).
   assert len(seeds) == 2 and not seeds & {14, 15}
 
@@ -209,24 +212,24 @@ def test_query_run_is_none_of_the_training_runs(train_route):
 
 
 def test_random_training_settings_cover_the_mapping_and_query_runs():
-  draws = [vizdoom.train_run_settings(0, k) for k in range(1, 301)]
+  draws = [sim.train_run_settings(0, k) for k in range(1, 301)]
   assert len({s for s, _, _ in draws}) == 300
   specs = [spec for _, spec, _ in draws]
   spacing = np.array([s.spacing_m for s in specs])
   for values, (lo, hi), inside in (
-      (spacing, vizdoom.TRAIN_STEP_M, (vizdoom.MAP_RUN.spacing_m, vizdoom.QUERY_RUN.spacing_m)),
-      ([s.lateral_std_m for s in specs], vizdoom.TRAIN_LATERAL_STD_M, (0.0, 0.35)),
-      ([s.heading_std_deg for s in specs], vizdoom.TRAIN_HEADING_STD_DEG, (0.0, 6.0)),
-      ([s.speed_jitter for s in specs], vizdoom.TRAIN_SPEED_JITTER, (0.0, 0.15))):
+      (spacing, sim.TRAIN_STEP_M, (sim.MAP_RUN.spacing_m, sim.QUERY_RUN.spacing_m)),
+      ([s.lateral_std_m for s in specs], sim.TRAIN_LATERAL_STD_M, (0.0, 0.35)),
+      ([s.heading_std_deg for s in specs], sim.TRAIN_HEADING_STD_DEG, (0.0, 6.0)),
+      ([s.speed_jitter for s in specs], sim.TRAIN_SPEED_JITTER, (0.0, 0.15))):
     values = np.asarray(values)
     assert lo - 1e-3 <= values.min() and values.max() <= hi + 1e-3
     assert values.min() < min(inside) + 0.1 * (hi - lo)  # spread over the whole range,
     assert values.max() > max(inside)  # past both runs' values
   assert {s.tics_per_frame for s in specs} == {5, 6}
   conds = [c for _, _, c in draws]
-  dusk = vizdoom.CONDITIONS["both"]
+  dusk = sim.CONDITIONS["both"]
   assert 0.35 < np.mean([c.monsters for c in conds]) < 0.65
-  assert vizdoom.Conditions() in conds  # some runs are clean ...
+  assert sim.Conditions() in conds  # some runs are clean ...
   bright = [c.brightness for c in conds if c.brightness != 1.0]
   fog = [c.fog_m for c in conds if c.fog_m is not None]
   noise = [c.noise_std for c in conds if c.noise_std > 0]
@@ -236,19 +239,19 @@ def test_random_training_settings_cover_the_mapping_and_query_runs():
   assert any(c.monsters and c.fog_m and c.brightness < 1 and c.noise_std for c in conds)
   # A named condition replaces the draw for every run and leaves the motion as drawn.
   for name in ("clean", "light"):
-    fixed = [vizdoom.train_run_settings(0, k, name) for k in range(1, 6)]
-    assert all(c == vizdoom.CONDITIONS[name] for _, _, c in fixed)
+    fixed = [sim.train_run_settings(0, k, name) for k in range(1, 6)]
+    assert all(c == sim.CONDITIONS[name] for _, _, c in fixed)
     assert [spec for _, spec, _ in fixed] == specs[:5]
 
 
 def test_bad_training_run_settings_are_refused_before_rendering(tmp_path):
   with pytest.raises(ConfigError, match=r"unknown train conditions 'rain'; valid names: "
                      r"random, clean, monsters, light, both") as e:
-    vizdoom.make_route(tmp_path / "r", train_runs=2, train_conditions="rain", progress=False)
+    sim.make_route(tmp_path / "r", train_runs=2, train_conditions="rain", progress=False)
   assert e.value.key == "train_conditions"
   for bad in (-1, 1.5, True, "2"):
     with pytest.raises(ConfigError, match=r"must be a non-negative integer") as e:
-      vizdoom.make_route(tmp_path / "r", train_runs=bad, progress=False)
+      sim.make_route(tmp_path / "r", train_runs=bad, progress=False)
     assert e.value.key == "train_runs"
   assert not (tmp_path / "r").exists()
 
@@ -285,49 +288,49 @@ def test_training_run_labels_come_from_their_true_poses(train_route, tmp_path):
 
 def test_unknown_names_list_the_valid_ones(tmp_path):
   with pytest.raises(ConfigError, match=r"unknown map 'MAP99'.*MAP01.*MAP32"):
-    vizdoom.make_route(tmp_path / "r", map_name="MAP99", progress=False)
+    sim.make_route(tmp_path / "r", map_name="MAP99", progress=False)
   with pytest.raises(ConfigError, match=r"unknown wad 'doom3'.*freedoom1, freedoom2"):
-    vizdoom.make_route(tmp_path / "r", wad="doom3", progress=False)
+    sim.make_route(tmp_path / "r", wad="doom3", progress=False)
   with pytest.raises(ConfigError, match=r"unknown conditions 'rain'.*clean"):
-    vizdoom.make_route(tmp_path / "r", query_conditions="rain", progress=False)
+    sim.make_route(tmp_path / "r", query_conditions="rain", progress=False)
   with pytest.raises(ConfigError, match="4:3"):
-    vizdoom.make_route(tmp_path / "r", size="100x100", progress=False)
+    sim.make_route(tmp_path / "r", size="100x100", progress=False)
   assert not (tmp_path / "r").exists()
 
 
 def test_existing_route_is_not_overwritten(clean_route):
   with pytest.raises(RouteError, match="overwrite"):
-    vizdoom.make_route(clean_route.root, frames=5, size=SIZE, progress=False)
+    sim.make_route(clean_route.root, frames=5, size=SIZE, progress=False)
 
 
 def test_default_route_is_cached(tmp_path, monkeypatch):
   kw = dict(frames=8, size=SIZE, seed=1, query_conditions="clean", cache_dir=tmp_path,
             progress=False)
   renders = []
-  make_route = vizdoom.make_route
-  monkeypatch.setattr(vizdoom, "make_route", lambda *a, **k: renders.append(k) or
-                      make_route(*a, **k))
-  a = vizdoom.default_route(**kw)
+  make_route = render.make_route
+  monkeypatch.setattr(render, "make_route", lambda out, spec, **k: renders.append(spec) or
+                      make_route(out, spec, **k))
+  a = sim.default_route(**kw)
   stamp = (a.root / route_lib.ROUTE_JSON).stat().st_mtime_ns
-  b = vizdoom.default_route(**kw)
+  b = sim.default_route(**kw)
   assert len(renders) == 1  # opened, not rendered again
   assert (b.root / route_lib.ROUTE_JSON).stat().st_mtime_ns == stamp
   assert a.root == b.root and a.root.parent == tmp_path
-  c = vizdoom.default_route(**{**kw, "seed": 2})
-  assert len(renders) == 2 and renders[1]["seed"] == 2
+  c = sim.default_route(**{**kw, "seed": 2})
+  assert len(renders) == 2 and renders[1].seed == 2
   assert c.root != a.root  # the key names every setting
-  # Without training runs the key has only the settings it always had, so routes cached
-  # before training runs existed stay valid; with them, their settings join the key.
-  clean = vizdoom.CONDITIONS["clean"]
-  assert a.root.name == vizdoom.route_key(
-      wad=vizdoom.DEFAULT_MAP[0], map_name=vizdoom.DEFAULT_MAP[1], frames=8, length_m=None,
+  # Without training runs the key holds only the route's other settings; with them, their
+  # settings join the key.
+  clean = sim.CONDITIONS["clean"]
+  assert a.root.name == sim.route_key(
+      wad=sim.DEFAULT_MAP[0], map_name=sim.DEFAULT_MAP[1], frames=8, length_m=None,
       size=SIZE, depth=False, seed=1, query_conditions=clean, map_conditions=clean,
       open_doors=True)
-  d = vizdoom.default_route(**kw, train_runs=1)
+  d = sim.default_route(**kw, train_runs=1)
   assert len(renders) == 3 and d.root not in (a.root, c.root)
   assert d.train_run_names == ["train_run_1"]
   np.testing.assert_array_equal(d.query_run.poses, a.query_run.poses)
-  e = vizdoom.default_route(**kw, train_runs=1, train_conditions="clean")
+  e = sim.default_route(**kw, train_runs=1, train_conditions="clean")
   assert len(renders) == 4 and e.root != d.root
   assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".")] == []
 
@@ -378,17 +381,17 @@ def test_cli_training_runs(tmp_path):
   for name in route.train_run_names:
     assert f"{name} {len(route[name])} frames" in r.stdout
     assert route.meta["runs"][name]["conditions"] == json.loads(json.dumps(
-        vizdoom.CONDITIONS["light"].as_dict()))
+        sim.CONDITIONS["light"].as_dict()))
     # Dusk light and fog: the bright parts of the clean mapping run's frames are dimmed.
     bright = lambda t: np.mean([np.percentile(t.load_rgb(i), 99) for i in range(len(t))])
     assert bright(route[name]) < 0.8 * bright(route.map_run)
 
 
 def test_pose_error_names_what_is_wrong():
-  good = vizdoom.Capture(rgb=np.zeros((2, 2, 3), np.uint8), depth_m=None,
-                         pose_units=(10.0, 20.0, 90.0), z_units=0.0, view_height_units=41.0,
-                         camera_z_units=41.0, tic=3, monsters_visible=None)
-  assert vizdoom.pose_error(good, (10, 20, 90.01), [0.0, 16.0]) is None
+  good = sim.Capture(rgb=np.zeros((2, 2, 3), np.uint8), depth_m=None,
+                     pose_units=(10.0, 20.0, 90.0), z_units=0.0, view_height_units=41.0,
+                     camera_z_units=41.0, tic=3, monsters_visible=None)
+  assert sim.pose_error(good, (10, 20, 90.01), [0.0, 16.0]) is None
   cases = [
       (dict(pose_units=(11.0, 20.0, 90.0)), "camera at (11.00, 20.00) instead of (10, 20)"),
       (dict(pose_units=(10.0, 20.0, 91.0)), "heading 91.000 deg instead of 90.000"),
@@ -398,13 +401,83 @@ def test_pose_error_names_what_is_wrong():
   ]
   for change, msg in cases:
     bad = dataclasses.replace(good, **change)
-    assert msg in vizdoom.pose_error(bad, (10, 20, 90.0), [0.0, 16.0])
+    assert msg in sim.pose_error(bad, (10, 20, 90.0), [0.0, 16.0])
+
+
+class _ScriptedCamera:
+  """Stands in for `DoomCamera`: each capture or settle returns the next scripted change of a
+  good capture, and records which call it was."""
+
+  def __init__(self, good: sim.Capture, script):
+    self.good, self.script, self.calls = good, list(script), []
+
+  def capture(self, x, y, angle, tics=sim.SETTLE_TICS):
+    self.calls.append(("capture", tics))
+    return self._next()
+
+  def settle(self, tics=sim.SETTLE_TICS):
+    self.calls.append(("settle", tics))
+    return self._next()
+
+  def _next(self):
+    return dataclasses.replace(self.good, **self.script.pop(0))
+
+
+def test_capture_frames_retries_then_refuses():
+  """The capture loop rendering and `survey_map` share: a camera pushed away is sent again, one
+  still rising is given time, and a frame is refused after 4 more tries."""
+  geom = sim.load_map("freedoom2", "MAP01", open_doors=True)
+  fs = sim.free_space(geom)
+  x, y = (int(v) for v in geom.player_start[:2])
+  floor = sim.floors_under(geom, fs, x, y)[0]
+  good = sim.Capture(rgb=np.zeros((2, 2, 3), np.uint8), depth_m=None,
+                     pose_units=(float(x), float(y), 90.0), z_units=floor,
+                     view_height_units=41.0, camera_z_units=floor + 41.0, tic=0,
+                     monsters_visible=None)
+  poses = np.array([[x, y, math.pi / 2]] * 3, np.float64)
+  away = dict(pose_units=(x + 5.0, float(y), 90.0))
+  rising = dict(view_height_units=30.0)
+  cam = _ScriptedCamera(good, [{}, away, away, away, away, away, rising, {}])
+  got = [(k, reason) for k, _, reason in sim.capture_frames(cam, geom, fs, poses,
+                                                            tics_per_frame=6)]
+  assert [k for k, _ in got] == [0, 1, 2]
+  assert got[0][1] is None and got[2][1] is None
+  assert got[1][1].startswith(f"camera at ({x + 5}.00")
+  assert cam.calls == [("capture", 6),  # frame 0: right the first time
+                       ("capture", 6), *[("capture", sim.SETTLE_TICS)] * 4,  # sent again
+                       ("capture", 6), ("settle", sim.SETTLE_TICS)]  # given time
+  stop = threading.Event()
+  stop.set()
+  assert list(sim.capture_frames(cam, geom, fs, poses, stop=stop)) == []
+
+
+def test_route_spec_holds_the_defaults_of_both_entry_points(tmp_path):
+  # make_route renders `RouteSpec()`, default_route `DEFAULT_ROUTE`: the same but for the map.
+  assert dataclasses.replace(sim.DEFAULT_ROUTE, wad="freedoom2",
+                             map_name="MAP01") == sim.RouteSpec()
+  assert (sim.DEFAULT_ROUTE.wad, sim.DEFAULT_ROUTE.map_name) == sim.DEFAULT_MAP
+  checked = sim.RouteSpec(map_name="map01", size="64x48").checked()
+  assert checked.map_name == "MAP01" and checked.size == (64, 48)
+  assert checked.query_conditions == sim.CONDITIONS["both"] and checked.checked() == checked
+  assert checked.train_conditions == "random"
+  # Motion other than the standard runs' is part of the cache key; the standard runs are not.
+  spec = sim.RouteSpec(frames=8, size=SIZE)
+  slow = dataclasses.replace(sim.QUERY_RUN, speed_mps=1.0)
+  assert spec.replace(query_run=slow).cache_key() != spec.cache_key()
+  assert spec.replace(query_run=sim.QUERY_RUN).cache_key() == spec.cache_key()
+  with pytest.raises(TypeError, match="frame"):
+    sim.make_route(tmp_path / "r", frame=8, progress=False)  # not a RouteSpec field
+  fast = dataclasses.replace(sim.MAP_RUN, tics_per_frame=2)
+  with pytest.raises(ConfigError, match="tics_per_frame=2: at least 3") as e:
+    sim.make_route(tmp_path / "r", map_run=fast, progress=False)
+  assert e.value.key == "tics_per_frame"
+  assert not (tmp_path / "r").exists()
 
 
 def test_open_doors_wad(tmp_path):
   """The doors-open map differs from the shipped one only in door ceilings and specials."""
-  shipped = vizdoom.load_map("freedoom2", "MAP01")
-  opened = vizdoom.load_map("freedoom2", "MAP01", open_doors=True)
+  shipped = sim.load_map("freedoom2", "MAP01")
+  opened = sim.load_map("freedoom2", "MAP01", open_doors=True)
   changed = np.nonzero(shipped.ceiling != opened.ceiling)[0]
   assert len(changed) >= 3
   # Closed doors (ceiling on the floor) become passable; nothing else moves.
@@ -412,27 +485,27 @@ def test_open_doors_wad(tmp_path):
   assert np.all(opened.ceiling[changed] - opened.floor[changed] >= 56)
   np.testing.assert_array_equal(shipped.floor, opened.floor)
   np.testing.assert_array_equal(shipped.vertices, opened.vertices)
-  assert not np.isin(opened.line_special, list(vizdoom._MANUAL_DOORS)).any()
-  pwad = vizdoom.open_doors_wad("freedoom2", "MAP01")
+  assert not np.isin(opened.line_special, list(sim_wad._MANUAL_DOORS)).any()
+  pwad = sim.open_doors_wad("freedoom2", "MAP01")
   assert pwad.read_bytes()[:4] == b"PWAD"
   # The open area the planner can use grows (rooms behind doors join the route).
-  a0 = (vizdoom.free_space(shipped).clearance >= 40).sum()
-  a1 = (vizdoom.free_space(opened).clearance >= 40).sum()
+  a0 = (sim.free_space(shipped).clearance >= 40).sum()
+  a1 = (sim.free_space(opened).clearance >= 40).sum()
   assert a1 > a0
 
 
 def test_bright_and_dark_maps():
-  bright = vizdoom.survey_map(*vizdoom.BRIGHT_MAPS[0], frames=8)
-  dark = vizdoom.survey_map(*vizdoom.DARK_MAPS[-1], frames=8)
+  bright = sim.survey_map(*sim.BRIGHT_MAPS[0], frames=8)
+  dark = sim.survey_map(*sim.DARK_MAPS[-1], frames=8)
   assert bright["mean_brightness"] > 45 > 20 > dark["mean_brightness"]
   assert bright["refused_fraction"] == 0 and bright["loop_length_m"] > 100
 
 
 def test_interrupted_overwrite_keeps_the_old_route(tmp_path, monkeypatch):
   kw = dict(frames=8, size=SIZE, query_conditions="clean", progress=False)
-  old = vizdoom.make_route(tmp_path / "r", seed=1, **kw)
+  old = sim.make_route(tmp_path / "r", seed=1, **kw)
   before = _digest(old.root)
-  capture, calls = vizdoom.DoomCamera.capture, {"n": 0}
+  capture, calls = sim.DoomCamera.capture, {"n": 0}
 
   def dying_capture(self, *a, **k):
     calls["n"] += 1
@@ -440,13 +513,13 @@ def test_interrupted_overwrite_keeps_the_old_route(tmp_path, monkeypatch):
       raise KeyboardInterrupt  # Ctrl-C halfway through the new route
     return capture(self, *a, **k)
 
-  monkeypatch.setattr(vizdoom.DoomCamera, "capture", dying_capture)
+  monkeypatch.setattr(sim.DoomCamera, "capture", dying_capture)
   with pytest.raises(KeyboardInterrupt):
-    vizdoom.make_route(tmp_path / "r", seed=2, overwrite=True, **kw)
+    sim.make_route(tmp_path / "r", seed=2, overwrite=True, **kw)
   monkeypatch.undo()
   assert _digest(route_lib.Route.open(tmp_path / "r", validate_images=True).root) == before
   assert [p.name for p in tmp_path.iterdir()] == ["r"]  # no half route beside it
-  new = vizdoom.make_route(tmp_path / "r", seed=2, overwrite=True, **kw)
+  new = sim.make_route(tmp_path / "r", seed=2, overwrite=True, **kw)
   assert new.meta["renderer"]["seed"] == 2 and _digest(new.root) != before
   assert [p.name for p in tmp_path.iterdir()] == ["r"]
 
