@@ -425,6 +425,30 @@ def test_a_far_confident_match_relocalizes():
   assert _err(out.poses, kidnapped)[100:].min() > 25.0
 
 
+def test_a_tracking_failure_that_turns_the_estimate_is_undone():
+  """At frame 100 the odometry loses track: one step reports 6 m and a 2.5 rad turn. The
+  matches go on along the true path; the window moves onto them, turn included, fitted to
+  their positions. The same turn without a failed step is beyond what re-localization trusts
+  (a recogniser's half turn on a straight corridor fits the positions too): nothing moves."""
+  truth = _truth()
+  inc = geometry.increments_np(truth)
+  has = (np.arange(N) % 5) == 0
+  failed = inc.copy()
+  failed[100, :2] = [6.0, 0.0]
+  failed[100, 2] += 2.5
+  vo = geometry.accumulate_np(failed, truth[0])
+  assert _err(vo, truth)[150:].min() > 20.0
+  out = _fuse(failed, truth, has, truth[0])
+  err = _err(out.poses, truth)
+  assert err[150:].max() < 1.0, err[150:].max()
+  yaw = np.abs(np.asarray(geometry.angle_diff(out.poses[150:, 2], truth[150:, 2])))
+  assert yaw.max() < 0.1, yaw.max()
+  turned = inc.copy()
+  turned[100, 2] += 2.5
+  out = _fuse(turned, truth, has, truth[0])
+  assert _err(out.poses, truth)[150:].min() > 5.0
+
+
 def test_scale_estimate_converges():
   """A straight corridor (nodes 1.5 m apart, one detection a frame) driven with odometry 30 %
   too long: the online scale estimate approaches the true correction 1 / 1.3."""
