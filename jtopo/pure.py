@@ -26,10 +26,10 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
-TASKS = ("vo", "place")  # as `jtopo.models.MODEL_KINDS`
+TASKS = ("vo", "place")  # the tasks of `jtopo.models.ModelSpec`
 
 # Which batch fields feed a network, in call order, by task and by what it reads
-# (`jtopo.models.MODEL_INPUTS`: "image" or "depth").
+# (`jtopo.models.ModelSpec.inputs`: "image" or "depth").
 INPUT_KEYS = {("vo", "image"): ("img_prev", "img_cur"), ("vo", "depth"): ("depth_prev", "depth_cur"),
               ("place", "image"): ("image",), ("place", "depth"): ("depth",)}
 TARGET_KEYS = {"vo": "target", "place": "label"}

@@ -36,7 +36,7 @@ def _inputs(name, b=2, hw=(64, 96)):
 
 def _split(name, impl):
   net = models.build_model(name, impl=impl, seed=3, **TINY[name])
-  return pure.split_model(net, models.MODEL_KINDS[name])
+  return pure.split_model(net, models.MODELS[name].task)
 
 
 @pytest.mark.parametrize("name", ["vonet", "locnet121"])

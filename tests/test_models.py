@@ -56,8 +56,8 @@ def pure_apply(model):
 
 
 def test_model_kinds_cover_every_builder():
-  assert set(models.MODEL_KINDS) == set(TINY)
-  assert set(models.MODEL_KINDS.values()) == {"vo", "place"}
+  assert set(models.MODELS) == set(TINY)
+  assert {s.task for s in models.MODELS.values()} == {"vo", "place"}
   with pytest.raises(ValueError, match="unknown model"):
     models.build_model("alexnet")
 
@@ -69,9 +69,9 @@ def test_output_shapes_at_two_resolutions(name):
   model = models.build_model(name, rngs=nnx.Rngs(0), **TINY[name])
   apply, state = pure_apply(model)
   rng = np.random.default_rng(0)
-  channels = 1 if models.MODEL_INPUTS[name] == "depth" else 3
-  b, want = 2, (2, 4) if models.MODEL_KINDS[name] == "vo" else (2, 5)
-  n_inputs = 2 if models.MODEL_KINDS[name] == "vo" else 1
+  channels = 1 if models.MODELS[name].inputs == "depth" else 3
+  b, want = 2, (2, 4) if models.MODELS[name].task == "vo" else (2, 5)
+  n_inputs = 2 if models.MODELS[name].task == "vo" else 1
   for i, (h, w) in enumerate(RESOLUTIONS.get(name, DEFAULT_RESOLUTIONS)):
     xs = [rng.uniform(0, 1, (b, h, w, channels)).astype(np.float32) for _ in range(n_inputs)]
     if i == 0:
@@ -260,7 +260,7 @@ def test_float_images_outside_the_unit_range_warn():
 def test_an_unbatched_image_is_refused_by_name(name):
   net = models.build_model(name, rngs=nnx.Rngs(0), **TINY[name])
   img = jnp.zeros((64, 64, 3))
-  args = (img,) if models.MODEL_KINDS[name] == "place" else (img, img)
+  args = (img,) if models.MODELS[name].task == "place" else (img, img)
   with pytest.raises(ValueError, match=r"must be a batch \[B, H, W, C\], got shape "
                      r"\(64, 64, 3\) \(one image: add a batch axis"):
     net(*args)

@@ -453,7 +453,7 @@ def test_min_input_size_is_the_smallest_image_each_network_takes(name):
 
   def run(side):
     x = jnp.full((1, side, side + 5, channels), 0.5)
-    return np.asarray(net(x, x) if models.MODEL_KINDS[name] == "vo" else net(x))
+    return np.asarray(net(x, x) if models.MODELS[name].task == "vo" else net(x))
 
   assert np.all(np.isfinite(run(smallest)))
   try:

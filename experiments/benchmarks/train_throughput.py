@@ -76,7 +76,7 @@ def jtopo_side(name: str, hw, batch: int, kw: dict, cfg, impl: str | None = None
   import optax  # pylint: disable=g-import-not-at-top
   from jtopo import models, pure  # pylint: disable=g-import-not-at-top
   from jtopo.train import steps  # pylint: disable=g-import-not-at-top
-  task = models.MODEL_KINDS[name]
+  task = models.MODELS[name].task
   if task == "place":
     kw = dict(kw, num_places=NUM_PLACES)
   if impl:

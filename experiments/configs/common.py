@@ -27,7 +27,7 @@ def parse_arg(arg: str, default_variant: str = "quick") -> tuple[str, list[str]]
 
 def base(model: str, method: str, variant: str) -> ml_collections.ConfigDict:
   c = ml_collections.ConfigDict()
-  c.model = model              # a key of jtopo.models.MODEL_KINDS
+  c.model = model              # a key of jtopo.models.MODELS
   c.method = method            # the name in the paper's tables
   c.model_kwargs = ml_collections.ConfigDict()
   # Loss: "eq1" (Eq. 1, ||dx_hat - dx|| + beta ||dr_hat - dr||), "l2" (DeepVO), "xent" (places).

@@ -20,6 +20,10 @@ Conventions every model keeps:
 
 from __future__ import annotations
 
+import dataclasses
+import functools
+from typing import Callable
+
 import jax
 from flax import nnx
 
@@ -33,37 +37,47 @@ from jtopo.models.pretrained import load_torch_weights, read_state_dict, to_torc
 from jtopo.models.spp import SpatialPyramidPooling, adaptive_pool
 from jtopo.models.vonet import VONet, VONetStream
 
-# "vo": model(img_prev, img_cur) -> [B, 4]; "place": model(img) -> [B, num_places].
-MODEL_KINDS = {
-    "vonet": "vo",
-    "deepvo": "vo",
-    "cnnbspp": "vo",
-    "depthvo": "vo",
-    "locnet121": "place",
-    "locnet169": "place",
-    "locnet201": "place",
-    "resnet34": "place",
-    "resnet50": "place",
-    "resnet101": "place",
-    "resnet152": "place",
+@dataclasses.dataclass(frozen=True)
+class ModelSpec:
+  """A network jtopo trains: its task, what it reads and how it is built.
+
+  Attributes:
+    task: `"vo"` (`model(img_prev, img_cur) -> [B, 4]`) or `"place"`
+      (`model(img) -> [B, num_places]` logits).
+    inputs: `"image"` (`[B, H, W, C]` in [0, 1]) or `"depth"` (`[B, H, W, 1]` in metres).
+    build: `build(**kwargs) -> nnx.Module`, the constructor with the model's fixed arguments.
+  """
+  task: str
+  inputs: str
+  build: Callable[..., nnx.Module]
+
+
+def _resnet(depth: int) -> Callable[..., nnx.Module]:
+  return lambda **kw: ResNet(depth=depth, **_places_as_classes(kw))
+
+
+# The one table of the networks, by the name a config gives (`config.model`).
+MODELS = {
+    "vonet": ModelSpec("vo", "image", VONet),
+    "deepvo": ModelSpec("vo", "image", DeepVO),
+    "cnnbspp": ModelSpec("vo", "image", CnnBspp),
+    "depthvo": ModelSpec("vo", "depth", DepthVONet),
+    "locnet121": ModelSpec("place", "image", functools.partial(LocNet, depth=121)),
+    "locnet169": ModelSpec("place", "image", functools.partial(LocNet, depth=169)),
+    "locnet201": ModelSpec("place", "image", functools.partial(LocNet, depth=201)),
+    "resnet34": ModelSpec("place", "image", _resnet(34)),
+    "resnet50": ModelSpec("place", "image", _resnet(50)),
+    "resnet101": ModelSpec("place", "image", _resnet(101)),
+    "resnet152": ModelSpec("place", "image", _resnet(152)),
 }
 
-# What the model reads: "image" ([B, H, W, C] in [0, 1]) or "depth" ([B, H, W, 1] in metres).
-MODEL_INPUTS = {name: ("depth" if name == "depthvo" else "image") for name in MODEL_KINDS}
 
-_BUILDERS = {
-    "vonet": lambda kw: VONet(**kw),
-    "deepvo": lambda kw: DeepVO(**kw),
-    "cnnbspp": lambda kw: CnnBspp(**kw),
-    "depthvo": lambda kw: DepthVONet(**kw),
-    "locnet121": lambda kw: LocNet(depth=121, **kw),
-    "locnet169": lambda kw: LocNet(depth=169, **kw),
-    "locnet201": lambda kw: LocNet(depth=201, **kw),
-    "resnet34": lambda kw: ResNet(depth=34, **_places_as_classes(kw)),
-    "resnet50": lambda kw: ResNet(depth=50, **_places_as_classes(kw)),
-    "resnet101": lambda kw: ResNet(depth=101, **_places_as_classes(kw)),
-    "resnet152": lambda kw: ResNet(depth=152, **_places_as_classes(kw)),
-}
+def spec(name: str) -> ModelSpec:
+  """The `ModelSpec` of the model called `name` (any case); `ValueError` for an unknown one."""
+  key = name.lower()
+  if key not in MODELS:
+    raise ValueError(f"unknown model {name!r}; known: {sorted(MODELS)}")
+  return MODELS[key]
 
 
 def _places_as_classes(kw):
@@ -74,18 +88,16 @@ def _places_as_classes(kw):
 
 
 def build_model(name: str, *, rngs: nnx.Rngs | None = None, seed: int = 0, **kwargs):
-  """Builds the model called `name` (a key of `MODEL_KINDS`) with constructor `kwargs`.
+  """Builds the model called `name` (a key of `MODELS`) with constructor `kwargs`.
 
   Place models take `num_places` (ResNets accept it for `num_classes`). `rngs` defaults to
   `nnx.Rngs(seed)`. An argument the model does not take or a value out of its range raises
   `checks.ModelArgError` (a `ValueError`) naming the argument.
   """
-  key = name.lower()
-  if key not in _BUILDERS:
-    raise ValueError(f"unknown model {name!r}; known: {sorted(_BUILDERS)}")
-  checks.check_kwargs(key, kwargs)  # ModelArgError (a ValueError) naming the argument
+  model = spec(name)
+  checks.check_kwargs(name.lower(), kwargs)  # ModelArgError (a ValueError) naming the argument
   kwargs["rngs"] = rngs if rngs is not None else nnx.Rngs(seed)
-  return _BUILDERS[key](kwargs)
+  return model.build(**kwargs)
 
 
 def init_model(name: str, *, key=None, seed: int = 0, **kwargs):
@@ -97,7 +109,7 @@ def init_model(name: str, *, key=None, seed: int = 0, **kwargs):
   The values equal the eager build's (the same keys drive the same random functions).
 
   Args:
-    name: a key of `MODEL_KINDS`.
+    name: a key of `MODELS`.
     key: the `jax.random` key of `nnx.Rngs(key)`; default `jax.random.key(seed)`.
     **kwargs: constructor arguments, as for `build_model`.
   """
@@ -116,7 +128,7 @@ def abstract_model(name: str, **kwargs):
 
 
 __all__ = [
-    "MODEL_KINDS", "MODEL_INPUTS", "build_model", "init_model", "abstract_model",
+    "MODELS", "ModelSpec", "spec", "build_model", "init_model", "abstract_model",
     "VONet", "VONetStream", "LocNet", "DeepVO", "CnnBspp", "DepthVONet", "ResNet",
     "DenseNet", "DenseBlock", "DenseLayer", "TransitionLayer", "SpatialPyramidPooling",
     "AlexNetStream", "BasicBlock", "Bottleneck", "Conv1x1", "adaptive_pool", "normalize_image",

@@ -93,7 +93,7 @@ def _choice(options) -> Callable[[Any], str | None]:
   return check
 
 
-# The ranges of every constructor argument of the models in `jtopo.models.MODEL_KINDS`.
+# The ranges of every constructor argument of the models in `jtopo.models.MODELS`.
 RULES: dict[str, Callable[[Any], str | None]] = {
     "dropout": _rate, "dense_dropout": _rate, "growth_rate": _positive_int,
     "block_layers": _positive_ints, "fusion_layers": _non_negative_int,
@@ -127,7 +127,7 @@ def check_kwargs(name: str, kwargs: dict) -> None:
   """Raises `ModelArgError` for an argument model `name` does not take or a value out of range.
 
   Args:
-    name: a key of `jtopo.models.MODEL_KINDS`.
+    name: a key of `jtopo.models.MODELS`.
     kwargs: constructor arguments as `build_model` takes them (place models may leave out
       `num_places`, which the training loop sets from the route).
   """

@@ -97,10 +97,10 @@ def check_config(config: ml_collections.ConfigDict) -> None:
       ok = False
     if not ok:
       raise ConfigError(None, f"expected {typ.__name__}, got {type(v).__name__} {v!r}", key=key)
-  if config.model not in models.MODEL_KINDS:
+  if config.model not in models.MODELS:
     raise ConfigError(None, f"unknown model {config.model!r}; known: "
-                      f"{', '.join(sorted(models.MODEL_KINDS))}", key="model")
-  task = models.MODEL_KINDS[config.model]
+                      f"{', '.join(sorted(models.MODELS))}", key="model")
+  task = models.MODELS[config.model].task
   try:
     steps.make_loss_fn(task, config.loss, config.beta)
   except ValueError as e:
@@ -395,12 +395,12 @@ def open_data(config, route):
 
 def _task(config) -> str:
   from jtopo import models
-  return models.MODEL_KINDS[config.model]
+  return models.MODELS[config.model].task
 
 
 def _inputs(config) -> str:
   from jtopo import models
-  return models.MODEL_INPUTS[config.model]
+  return models.MODELS[config.model].inputs
 
 
 def _source(ds, task: str, run: str, key: str):
