@@ -21,14 +21,14 @@ def main(_):
   if not FLAGS["verbosity"].present:
     logging.set_verbosity(logging.WARNING)
   import jtopo
-  from jtopo.train import evaluation, loop
+  from jtopo.train import evaluation, reevaluation
 
   jtopo.enable_compilation_cache()
   rows = []
   try:
     for wd in FLAGS.workdir:
       for cond in (FLAGS.conditions or [None]):
-        r = loop.evaluate_workdir(wd, route=FLAGS.route, eval_run=FLAGS.run,
+        r = reevaluation.evaluate_workdir(wd, route=FLAGS.route, eval_run=FLAGS.run,
                                   query_conditions=cond)
         r["overrides"] = {"condition": cond or "-"}
         rows.append(r)

@@ -225,10 +225,11 @@ def run_topometric(config: ml_collections.ConfigDict, workdir, say=print) -> dic
   """Trains or loads the networks, fuses, writes `results.json` and figures; returns results."""
   from jtopo import topometric
   from jtopo.data import keyframes
-  from jtopo.train import loop
+  from jtopo.train import input_pipeline
+  from jtopo.train import workdir as workdir_lib
 
   t0 = time.time()
-  workdir = loop.prepare_workdir(workdir)
+  workdir = workdir_lib.prepare(workdir)
   if not config.networks_dir:
     config.networks_dir = os.fspath(workdir.parent / "networks")
   configs.write_json(config, workdir / "config.json")
@@ -241,7 +242,7 @@ def run_topometric(config: ml_collections.ConfigDict, workdir, say=print) -> dic
       raise ConfigError(None, f"no config for the VO baseline {name!r}", key="vo_baselines")
     nets[name] = config.baseline_configs[name]
   # Every network sees the same route.
-  route = loop.resolve_route(config.vonet)
+  route = input_pipeline.resolve_route(config.vonet)
   for net in nets.values():
     net.route = os.fspath(route.root)
 

@@ -36,7 +36,7 @@ from jtopo.errors import CheckpointError
 from jtopo.models import layers
 
 # Written by training beside the checkpoints: the route trained on and, for place networks,
-# the poses of the classes (`jtopo.train.loop`).
+# the poses of the classes (`jtopo.train.workdir`).
 TRAIN_ROUTE_JSON = "train_route.json"
 
 

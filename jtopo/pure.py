@@ -29,10 +29,11 @@ from flax import nnx
 TASKS = ("vo", "place")  # the tasks of `jtopo.models.ModelSpec`
 
 # Which batch fields feed a network, in call order, by task and by what it reads
-# (`jtopo.models.ModelSpec.inputs`: "image" or "depth").
-INPUT_KEYS = {("vo", "image"): ("img_prev", "img_cur"), ("vo", "depth"): ("depth_prev", "depth_cur"),
+# (`jtopo.models.ModelSpec.inputs`: "image" or "depth"). Inference and checkpoints read them
+# here, without the training code; the targets are the training tasks' (`jtopo.train.tasks`).
+INPUT_KEYS = {("vo", "image"): ("img_prev", "img_cur"),
+              ("vo", "depth"): ("depth_prev", "depth_cur"),
               ("place", "image"): ("image",), ("place", "depth"): ("depth",)}
-TARGET_KEYS = {"vo": "target", "place": "label"}
 
 
 @dataclasses.dataclass(frozen=True, eq=False)

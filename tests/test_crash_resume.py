@@ -65,8 +65,8 @@ if kind == "commit":
       return finalize
     cls.finalize = wrap(cls.finalize)
 else:
-  from jtopo.train import loop
-  orig = loop.MetricsLog.write
+  from jtopo.train import hooks
+  orig = hooks.MetricsLog.write
   def burst():
     for _ in range(3):
       os.kill(os.getpid(), signal.SIGINT)
@@ -77,7 +77,7 @@ else:
       threading.Thread(target=burst).start()
     elif int(s) == step:
       os.kill(os.getpid(), getattr(signal, sig[0]))
-  loop.MetricsLog.write = write
+  hooks.MetricsLog.write = write
 sys.argv = ["experiments.vonet"] + sys.argv[1:]
 runpy.run_module("experiments.vonet", run_name="__main__", alter_sys=True)
 """

@@ -17,7 +17,7 @@ from jtopo.data import tfds_builders as tb
 from jtopo.data import vizdoom
 from jtopo.data.route import Route
 from jtopo.errors import ConfigError, ImageError
-from jtopo.train import loop
+from jtopo.train import checks, input_pipeline, tasks
 from tests import synthetic_routes
 
 HW = (12, 16)  # half the synthetic frames' 24x32: the pipeline resizes
@@ -248,7 +248,7 @@ def test_vo_pairs_refuse_a_crop(data):
     pipeline.vo_dataset(ds.vo["map_run"], batch_size=2, image_hw=HW, seed=0, train=True,
                         augmentation=pipeline.Augmentation(scale=0.1))
   # The "conditions" preset is the places jitter without the crop: VO pairs take it.
-  cond = loop.make_augmentation({"augmentation": {"preset": "conditions", "noise_std": 0.05}})
+  cond = checks.make_augmentation({"augmentation": {"preset": "conditions", "noise_std": 0.05}})
   assert cond == pipeline.Augmentation.places(scale=0.0, noise_std=0.05) and not cond.geometric
   b = next(pipeline.make_iterator(pipeline.vo_dataset(
       ds.vo["map_run"], batch_size=2, image_hw=HW, seed=0, train=True, augmentation=cond)))
@@ -258,9 +258,9 @@ def test_vo_pairs_refuse_a_crop(data):
                    ["augmentation.preset=conditions", "augmentation.haze=0.3"])
   assert set(c.augmentation) == {"preset"} | {f.name for f in dataclasses.fields(
       pipeline.Augmentation)}
-  assert loop.make_augmentation(c) == pipeline.Augmentation.conditions(haze=0.3)
+  assert checks.make_augmentation(c) == pipeline.Augmentation.conditions(haze=0.3)
   with pytest.raises(ConfigError, match="augmentation.haze"):
-    loop.make_augmentation(configs.load("experiments/configs/locnet.py:smoke",
+    checks.make_augmentation(configs.load("experiments/configs/locnet.py:smoke",
                                         ["augmentation.haze=lots"]))
   # Places take it, and keep fixed shapes.
   b = next(pipeline.make_iterator(pipeline.place_dataset(
@@ -403,12 +403,12 @@ def test_several_training_runs_are_one_source_of_all_their_examples(train_data):
 def test_training_source_follows_the_config(train_data):
   route, ds = train_data
   runs = "map_run,train_run_1,train_run_2"
-  assert len(loop.training_source(ds, _config(), "vo")) == 13  # the paper's: map_run only
-  assert len(loop.training_source(ds, _config(train_runs=runs), "vo")) == 31
-  assert len(loop.training_source(ds, _config(train_runs=runs), "place")) == 14 + 11 + 9
+  source = input_pipeline.training_source
+  assert len(source(ds, _config(), tasks.VO)) == 13  # the paper's: map_run only
+  assert len(source(ds, _config(train_runs=runs), tasks.VO)) == 31
+  assert len(source(ds, _config(train_runs=runs), tasks.PLACES)) == 14 + 11 + 9
   # Gap and reversed pairs are made within each run, never from two runs' frames.
-  src = loop.training_source(ds, _config(train_runs=runs, pair_gaps=(0, 1, 2),
-                                         pair_reverse=True), "vo")
+  src = source(ds, _config(train_runs=runs, pair_gaps=(0, 1, 2), pair_reverse=True), tasks.VO)
   per_run = {r: len(pipeline.VOPairs(ds.vo[r], (0, 1, 2), True)) for r in runs.split(",")}
   assert len(src) == sum(per_run.values())
   poses = {r: route[r].poses for r in runs.split(",")}
@@ -418,4 +418,4 @@ def test_training_source_follows_the_config(train_data):
     assert len(home) == 1 and (poses[home[0]] == ex["pose_cur"]).all(1).any()
   with pytest.raises(ConfigError, match=r"\[train_runs\]: the route has no run 'train_run_3' "
                      r"\(has \['map_run', 'query_run', 'train_run_1', 'train_run_2'\]\)"):
-    loop.training_source(ds, _config(train_runs="map_run,train_run_3"), "vo")
+    source(ds, _config(train_runs="map_run,train_run_3"), tasks.VO)

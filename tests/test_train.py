@@ -18,7 +18,7 @@ from flax import nnx
 
 from jtopo import checkpoints, configs, models, pure
 from jtopo.errors import CheckpointError, ConfigError, NumericalError
-from jtopo.train import loop, steps
+from jtopo.train import checks, hooks, input_pipeline, loop, optim, steps
 from jtopo.train import workdir as workdir_lib
 from tests import synthetic_routes
 
@@ -125,19 +125,45 @@ def test_nan_stops_the_run_naming_the_step_and_keeps_the_last_good_checkpoint(tm
   meta = checkpoints.checkpoint_meta("vonet", TINY_VONET, "vo", params)
   ckpts = checkpoints.Checkpoints(tmp_path / "ckpt", meta=meta, max_to_keep=5)
   batches = [make_batch(i, nan=(i == 4)) for i in range(8)]  # step 5 sees a NaN target
-  box = [trainer.init_state(params, model_state)]
-  log = loop.MetricsLog(tmp_path, enabled=True)
+  log = hooks.MetricsLog(tmp_path, enabled=True)
   with pytest.raises(NumericalError, match=r"step 5: non-finite loss.*last good checkpoint is "
                      r"step 4"):
-    loop.train_loop(_loop_config(), trainer, box, ListIterator(batches), ckpts, log,
-                    lambda *a: None, total_steps=8, steps_per_epoch=4)
+    loop.train_loop(_loop_config(), trainer, trainer.init_state(params, model_state),
+                    ListIterator(batches), ckpts=ckpts, log=log, total_steps=8,
+                    steps_per_epoch=4)
   assert ckpts.all_steps() == [2, 4]
   restored = ckpts.restore(trainer.abstract_state(params, model_state))
   assert int(restored.step) == 4
   assert all(np.all(np.isfinite(x)) for x in jax.tree.leaves(restored.params))
-  assert _equal(jax.device_get(restored.params), jax.device_get(box[0].params))
+  good = trainer.init_state(params, model_state)
+  for b in batches[:4]:
+    good, _ = trainer.train_step(good, trainer.shard_batch(b))
+  assert _equal(jax.device_get(restored.params), jax.device_get(good.params))
   rows = [json.loads(l) for l in (tmp_path / "metrics.jsonl").read_text().splitlines()]
   assert [r["step"] for r in rows] == [1, 2, 3, 4]
+
+
+def test_metrics_are_fetched_at_log_steps_and_a_nan_between_them_is_named(tmp_path):
+  """Logging every 3 steps and saving every 2: the NaN of step 5 is found at the save of step
+  6, before it is written, and named; the rows are the means of steps 1-3 only."""
+  trainer, params, model_state = make_trainer()
+  meta = checkpoints.checkpoint_meta("vonet", TINY_VONET, "vo", params)
+  ckpts = checkpoints.Checkpoints(tmp_path / "ckpt", meta=meta, max_to_keep=5)
+  batches = [make_batch(i, nan=(i == 4)) for i in range(8)]
+  log = hooks.MetricsLog(tmp_path, enabled=True)
+  with pytest.raises(NumericalError, match=r"step 5: non-finite loss.*last good checkpoint is "
+                     r"step 4"):
+    loop.train_loop(_loop_config(log_every_steps=3), trainer,
+                    trainer.init_state(params, model_state), ListIterator(batches),
+                    ckpts=ckpts, log=log, total_steps=8, steps_per_epoch=4)
+  assert ckpts.all_steps() == [2, 4]
+  rows = [json.loads(l) for l in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+  assert [r["step"] for r in rows] == [3]
+  state, losses_seen = trainer.init_state(params, model_state), []
+  for b in batches[:3]:
+    state, m = trainer.train_step(state, trainer.shard_batch(b))
+    losses_seen.append(float(m["loss"]))
+  assert rows[0]["loss"] == pytest.approx(np.mean(losses_seen), rel=1e-12)
 
 
 def _grain_iterator(n=32):
@@ -316,34 +342,32 @@ def test_cosine_schedule_decays_to_zero_over_the_run():
   from experiments.configs import locnet
 
   from jtopo.errors import ConfigError
-  from jtopo.train import loop
 
   c = locnet.get_config("quick")
   assert c.lr_schedule == "cosine" and c.learning_rate == pytest.approx(0.02)
-  _, schedule = loop.make_optimizer(c, steps_per_epoch=10, total_steps=100)
+  _, schedule = optim.make_optimizer(c, steps_per_epoch=10, total_steps=100)
   assert float(schedule(0)) == pytest.approx(0.02)
   assert float(schedule(50)) == pytest.approx(0.01, rel=1e-5)
   assert float(schedule(100)) == pytest.approx(0.0, abs=1e-9)
   with pytest.raises(ConfigError, match="lr_schedule"):
-    loop.make_optimizer(c, steps_per_epoch=10, total_steps=0)
+    optim.make_optimizer(c, steps_per_epoch=10, total_steps=0)
   with c.unlocked():
     c.lr_schedule = "linear"
   with pytest.raises(ConfigError, match="unknown schedule 'linear'"):
-    loop.make_optimizer(c, steps_per_epoch=10, total_steps=100)
+    optim.make_optimizer(c, steps_per_epoch=10, total_steps=100)
 
 
 def test_pair_sampling_config_is_checked():
   from experiments.configs import locnet, vonet
 
   from jtopo.errors import ConfigError
-  from jtopo.train import loop
 
   c = vonet.get_config("smoke")
-  assert loop.pair_sampling(c) == ((1,), False, False)  # the paper's consecutive pairs
+  assert checks.pair_sampling(c) == ((1,), False, False)  # the paper's consecutive pairs
   with c.unlocked():
     c.pair_gaps, c.pair_reverse, c.pair_mirror = (0, 1, 2), True, True
-  loop.check_config(c)
-  assert loop.pair_sampling(c) == ((0, 1, 2), True, True)
+  checks.check_config(c)
+  assert checks.pair_sampling(c) == ((0, 1, 2), True, True)
   for field, value, match in [("pair_gaps", (1, -2), "non-negative"),
                               ("pair_gaps", (), "non-negative"),
                               ("pair_reverse", "yes", "expected a bool"),
@@ -353,13 +377,13 @@ def test_pair_sampling_config_is_checked():
       del bad[field]
       bad[field] = value
     with pytest.raises(ConfigError, match=match) as e:
-      loop.check_config(bad)
+      checks.check_config(bad)
     assert e.value.key == field
   places = locnet.get_config("smoke")
   with places.unlocked():
     places.pair_reverse = True
   with pytest.raises(ConfigError, match="pair sampling is for VO models") as e:
-    loop.check_config(places)
+    checks.check_config(places)
   assert e.value.key == "pair_gaps"
 
 
@@ -368,10 +392,10 @@ def test_train_runs_config(tmp_path):
   refused naming the key; the default route renders the training runs a config names."""
   spec = str(REPO / "experiments/configs/vonet.py") + ":smoke"
   c = configs.load(spec)
-  assert c.train_runs == ("map_run",) and loop.default_route_train_runs(c) == 0
+  assert c.train_runs == ("map_run",) and input_pipeline.default_route_train_runs(c) == 0
   c = configs.load(spec, ["train_runs=map_run,train_run_1,train_run_3"])
   assert c.train_runs == ("map_run", "train_run_1", "train_run_3")
-  assert loop.check_train_runs(c) == c.train_runs and loop.default_route_train_runs(c) == 3
+  assert checks.check_train_runs(c) == c.train_runs and input_pipeline.default_route_train_runs(c) == 3
   assert configs.load(spec, ["train_runs=('map_run', 'train_run_2')"]).train_runs == (
       "map_run", "train_run_2")
   for value, message in [(("map_run", "map_run"), "names a run twice"),
@@ -381,7 +405,7 @@ def test_train_runs_config(tmp_path):
     with bad.unlocked():  # a config file of the user's own
       bad.train_runs = value
     with pytest.raises(ConfigError, match=message) as e:
-      loop.check_config(bad)
+      checks.check_config(bad)
     assert e.value.key == "train_runs" and "\n" not in str(e.value)
   # A workdir whose config.json names its one training run `train_run` resumes with the
   # config that says `train_runs = (that run,)`.
@@ -415,7 +439,7 @@ def test_train_runs_config(tmp_path):
 def test_out_of_range_hyperparameters_are_refused_naming_the_key(override, key, message):
   c = configs.load(str(REPO / "experiments/configs/vonet.py") + ":smoke", [override])
   with pytest.raises(ConfigError, match=message) as e:
-    loop.check_config(c)
+    checks.check_config(c)
   assert e.value.key == key
   assert "\n" not in str(e.value)
 
@@ -425,12 +449,12 @@ def test_in_range_hyperparameters_pass_the_checks():
   c = configs.load(str(REPO / "experiments/configs/vonet.py") + ":smoke",
                    ["beta=0", "lr_decay=1", "momentum=0", "model_kwargs.dropout=0",
                     "image_hw=13,13"])
-  loop.check_config(c)
+  checks.check_config(c)
   places = configs.load(str(REPO / "experiments/configs/locnet.py") + ":smoke",
                         ["model_kwargs.dropout=0.99"])
-  loop.check_config(places)
+  checks.check_config(places)
   with pytest.raises(ConfigError, match="at least 29 pixels") as e:
-    loop.check_config(configs.load(str(REPO / "experiments/configs/locnet.py") + ":smoke",
+    checks.check_config(configs.load(str(REPO / "experiments/configs/locnet.py") + ":smoke",
                                    ["image_hw=28,28"]))
   assert e.value.key == "image_hw"
 

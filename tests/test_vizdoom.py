@@ -334,16 +334,16 @@ def test_default_route_is_cached(tmp_path, monkeypatch):
 
 def test_default_route_renders_the_training_runs_a_config_names(tmp_path, monkeypatch):
   from jtopo import configs
-  from jtopo.train import loop
+  from jtopo.train import input_pipeline
 
   monkeypatch.setenv("JTOPO_ROUTES", str(tmp_path))
   spec = str(REPO / "experiments/configs/vonet.py") + ":smoke"
   config = configs.load(spec, ["route_kwargs.frames=6", "train_runs=map_run,train_run_2"])
-  route = loop.resolve_route(config)
+  route = input_pipeline.resolve_route(config)
   assert route.root.parent == tmp_path
   assert route.train_run_names == ["train_run_1", "train_run_2"]
   assert route.meta["renderer"]["train_conditions"] == "random"
-  plain = loop.resolve_route(configs.load(spec, ["route_kwargs.frames=6"]))
+  plain = input_pipeline.resolve_route(configs.load(spec, ["route_kwargs.frames=6"]))
   assert plain.train_run_names == [] and plain.root != route.root
 
 

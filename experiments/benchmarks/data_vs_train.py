@@ -42,7 +42,7 @@ def main(argv=None) -> int:
   import jtopo  # pylint: disable=g-import-not-at-top
   from jtopo.data import pipeline, tfds_builders  # pylint: disable=g-import-not-at-top
   from jtopo.data.route import Route  # pylint: disable=g-import-not-at-top
-  from jtopo.train import loop  # pylint: disable=g-import-not-at-top
+  from jtopo.train import input_pipeline, tasks  # pylint: disable=g-import-not-at-top
   from experiments.benchmarks import pipeline as pipe_bench  # pylint: disable=g-import-not-at-top
   from experiments.benchmarks import train_throughput as tt  # pylint: disable=g-import-not-at-top
   jtopo.enable_compilation_cache()
@@ -61,10 +61,10 @@ def main(argv=None) -> int:
     hw, batch = tuple(cfg.image_hw), cfg.batch_size
     step, _ = tt.jtopo_side(name, hw, batch, kw, cfg)
     step()
-    make = pipeline.vo_dataset if kind == "vo" else pipeline.place_dataset
-    source = loop.training_source(data, cfg, kind, pairs=False)
+    task = tasks.get(kind)
+    source = input_pipeline.training_source(data, cfg, task, pairs=False)
     for workers in (int(v) for v in args.workers.split(",")):
-      ds = make(source, batch_size=batch, image_hw=hw, seed=0, train=True, num_epochs=None,
+      ds = task.train_dataset(source, batch_size=batch, image_hw=hw, seed=0, train=True, num_epochs=None,
                 augmentation=pipeline.Augmentation() if cfg.augment else None)
       data_rates, train_times = [], []
       for _ in range(repeats):  # alternate so that both see the same load

@@ -1,4 +1,4 @@
-"""Fields every training config shares, with their defaults (see `jtopo.train.loop`).
+"""Fields every training config shares, with their defaults (checked by `jtopo.train.checks`).
 
 Variants (the `arg` of `get_config`): `smoke` (tests: seconds, a tiny network, a few steps; the
 tests pass a tiny route with `--config.route=...`), `quick` (the CPU demo: minutes on the

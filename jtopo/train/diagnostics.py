@@ -18,9 +18,10 @@ import pathlib
 import jax.numpy as jnp
 import numpy as np
 
-from jtopo import models, pure
+from jtopo import models
+from jtopo.data import pipeline
 from jtopo.errors import ConfigError
-from jtopo.train import loop, steps
+from jtopo.train import checks, input_pipeline, optim, steps, tasks
 
 
 def _pick(n_total: int, num: int, spread: bool) -> list[int]:
@@ -34,42 +35,34 @@ def overfit_check(config, num_pairs: int = 32, iterations: int = 60, every: int 
   """Returns one row a report: `{"pass", "train_loss", "eval_loss", "constant_loss", ...}`,
   with `"prediction_std"` and `"target_std"` (of the sin dθ component) for VO and the
   eval-mode `"accuracy"` for places."""
-  loop.check_config(config)
-  task = loop._task(config)
+  checks.check_config(config)
+  task = tasks.for_model(config.model)
   if num_pairs < config.batch_size or num_pairs % config.batch_size:
     raise ConfigError(None, f"num_pairs must be a positive multiple of batch_size "
                       f"{config.batch_size}, got {num_pairs}", key="num_pairs")
-  from jtopo.data import pipeline
-
-  hw = tuple(config.image_hw)
-  route = loop.resolve_route(config)
-  ds = loop.open_data(config, route)
-  src = loop.training_source(ds, config, task, pairs=False)
+  route = input_pipeline.resolve_route(config)
+  ds = input_pipeline.open_data(config, route)
+  src = input_pipeline.training_source(ds, config, task, pairs=False)
   if len(src) < num_pairs:
     raise ConfigError(None, f"the training run has only {len(src)} examples", key="num_pairs")
   sub = [src[i] for i in _pick(len(src), num_pairs, spread)]
-  depth = loop._inputs(config) == "depth"
-  make_eval = pipeline.vo_eval_dataset if task == "vo" else pipeline.place_eval_dataset
-  batches = list(pipeline.make_iterator(make_eval(sub, batch_size=config.batch_size,
-                                                  image_hw=hw, depth=depth)))
-  kwargs = {k: (tuple(v) if isinstance(v, list) else v) for k, v in config.model_kwargs.items()}
-  if task == "place":
-    kwargs["num_places"] = int(ds.topomap.num_nodes)
-  model = models.init_model(config.model, key=loop.model_key(config.seed), **kwargs)
-  model_def, params, model_state = pure.split_model(model, task, loop._inputs(config))
-  loss_fn = steps.make_loss_fn(task, config.loss, config.beta)
-  tx = loop.OPTIMIZERS[config.optimizer](config, config.learning_rate)
+  depth = models.spec(config.model).inputs == "depth"
+  batches = list(pipeline.make_iterator(task.eval_dataset(
+      sub, batch_size=config.batch_size, image_hw=tuple(config.image_hw), depth=depth)))
+  model_def, params, model_state, _ = task.init_network(config, ds)
+  loss_fn = task.loss_fn(config.loss, config.beta)
+  tx = optim.OPTIMIZERS[config.optimizer](config, config.learning_rate)
   trainer = steps.Trainer(model_def, tx, loss_fn, learning_rate=config.learning_rate)
+  predict = trainer.predictor(task.predict_fn(model_def))
   state = trainer.init_state(params, model_state)
-  key = pure.TARGET_KEYS[task]
-  target = np.concatenate([b[key] for b in batches])
+  target = np.concatenate([b[task.target_key] for b in batches])
 
-  if task == "vo":
+  if task.takes_pairs:  # VO: the per-component median motion
     const = np.broadcast_to(np.median(target, axis=0), target.shape)
     loss_of = lambda pred: float(loss_fn(jnp.asarray(pred), jnp.asarray(target))[0])
     constant_loss = loss_of(const)
   else:
-    # Cross-entropy of the probabilities `eval_step` gives (its softmax), and of the best
+    # Cross-entropy of the probabilities the prediction gives (its softmax), and of the best
     # constant distribution, the labels' frequencies.
     loss_of = lambda probs: float(-np.mean(np.log(np.maximum(
         np.asarray(probs, np.float64)[np.arange(len(target)), target], 1e-30))))
@@ -81,11 +74,10 @@ def overfit_check(config, num_pairs: int = 32, iterations: int = 60, every: int 
     for b in batches:
       state, metrics = trainer.train_step(state, trainer.shard_batch(b))
     if it % every == 0 or it == iterations:
-      pred = np.concatenate([np.asarray(trainer.eval_step(state, trainer.shard_inputs(b)))
-                             for b in batches])
+      pred = np.concatenate([np.asarray(predict(state.variables, b)) for b in batches])
       row = {"pass": it, "train_loss": float(metrics["loss"]), "eval_loss": loss_of(pred),
              "constant_loss": constant_loss}
-      if task == "vo":
+      if task.takes_pairs:
         row.update(prediction_std=float(pred[:, 2].std()), target_std=float(target[:, 2].std()))
         detail = (f"sin std {row['prediction_std']:.4f} (target {row['target_std']:.4f})")
       else:
@@ -113,7 +105,7 @@ def main(config, workdir, num_pairs: int = 32, iterations: int = 60,
       {"model": config.model, "loss": config.loss, "learning_rate": config.learning_rate,
        "num_pairs": num_pairs, "spread": spread, "fits": fits(last), "rows": rows},
       indent=2) + "\n")
-  what = "pairs" if loop._task(config) == "vo" else "examples"
+  what = tasks.for_model(config.model).example_noun
   verdict = "fits" if fits(last) else "does NOT fit"
   print(f"{config.method}: {verdict} {num_pairs} {what} after {last['pass']} passes (eval-mode "
         f"loss {last['eval_loss']:.4f}, best constant {last['constant_loss']:.4f}); "

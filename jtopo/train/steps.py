@@ -1,13 +1,13 @@
-"""The pure, jitted train and eval steps, data-parallel over a device mesh.
+"""The pure, jitted train step, and the prediction functions, data-parallel over a device mesh.
 
-`Trainer` builds, for one run, the two compiled functions
+* `Trainer.train_step(state, batch) -> (state, metrics)`: one optimiser update; `metrics` is a
+  dict of scalars (`loss`, the loss terms, `grad_norm`, `learning_rate`, `finite`), left on
+  the device (the loop fetches them at log steps);
+* `sharded_predict(predict)`: a prediction function of `jtopo.inference` (`[B, 4]` Euler6
+  predictions or `[B, K]` place probabilities, in eval mode) jitted for the mesh, so that
+  evaluation after training and inference from a loaded workdir run the same function;
 
-* `train_step(state, batch) -> (state, metrics)`: one optimiser update; `metrics` is a dict of
-  scalars (`loss`, the loss terms, `grad_norm`, `learning_rate`, `finite`),
-* `eval_step(state, batch) -> outputs`: `[B, 4]` Euler6 predictions (VO) or `[B, K]` place
-  probabilities (classifiers), in eval mode,
-
-as plain `jax.jit` functions of pytrees (`TrainState` and a dict of arrays). They are designed
+plain `jax.jit` functions of pytrees (`TrainState` and a dict of arrays). They are designed
 for `jax.sharding` from the start: a 1-D `Mesh` with a `"data"` axis over all devices, the batch
 sharded along it, the state replicated. The same step serves 1 or N devices (and N hosts, each
 passing its own share of the global batch to `shard_batch`); under `jit` XLA inserts the
@@ -34,7 +34,7 @@ import optax
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 from jtopo import pure
-from jtopo.train import losses
+from jtopo.train import losses, tasks
 
 DATA_AXIS = "data"
 
@@ -54,6 +54,11 @@ class TrainState:
   model_state: Any
   opt_state: Any
 
+  @property
+  def variables(self) -> dict:
+    """`{"params", "model_state"}`: the network's state as `jtopo.inference` takes it."""
+    return {"params": self.params, "model_state": self.model_state}
+
 
 def make_mesh(devices=None) -> Mesh:
   """A 1-D mesh over `devices` (all devices of all processes by default) with axis `"data"`."""
@@ -63,19 +68,31 @@ def make_mesh(devices=None) -> Mesh:
 
 def make_loss_fn(task: str, loss: str = "eq1", beta: float = losses.DEFAULT_BETA
                  ) -> Callable[[jax.Array, jax.Array], tuple[jax.Array, dict]]:
-  """`(outputs, targets) -> (loss, terms)` for a task and a loss name (see `losses.LOSSES`)."""
-  if loss not in losses.LOSSES:
-    raise ValueError(f"unknown loss {loss!r}; known: {sorted(losses.LOSSES)}")
-  if (task == "place") != (loss == "xent"):
-    raise ValueError(f"loss {loss!r} does not fit task {task!r} (places use 'xent', VO 'eq1' "
-                     f"or 'l2')")
-  if loss == "eq1":
-    return lambda out, tgt: losses.vo_loss(out, tgt, beta=beta)
-  return losses.LOSSES[loss]
+  """`(outputs, targets) -> (loss, terms)` for a task and a loss name (`tasks.Task.loss_fn`)."""
+  return tasks.get(task).loss_fn(loss, beta)
+
+
+def sharded_predict(predict: Callable, input_keys, mesh: Mesh | None = None) -> Callable:
+  """`predict(variables, *inputs)` jitted for `mesh`, as `(variables, batch) -> outputs`.
+
+  `variables` (`{"params", "model_state"}`) are replicated; the batch's `input_keys` fields
+  (host arrays, each process its own part) are sharded along `"data"`, as are the outputs.
+  """
+  mesh = mesh if mesh is not None else make_mesh()
+  replicated, sharded = NamedSharding(mesh, P()), NamedSharding(mesh, P(DATA_AXIS))
+  jitted = jax.jit(predict, in_shardings=(replicated, *[sharded] * len(input_keys)),
+                   out_shardings=sharded)
+
+  def run(variables, batch: dict):
+    return jitted(variables, *(jax.make_array_from_process_local_data(sharded,
+                                                                       np.asarray(batch[k]))
+                               for k in input_keys))
+
+  return run
 
 
 class Trainer:
-  """The compiled train and eval steps of one run.
+  """The compiled train step of one run.
 
   Args:
     model_def: from `jtopo.pure.split_model`.
@@ -109,16 +126,13 @@ class Trainer:
     self.mesh = mesh if mesh is not None else make_mesh()
     self.learning_rate = learning_rate
     self.input_keys = model_def.input_keys
-    self.target_key = pure.TARGET_KEYS[model_def.task]
+    self.target_key = tasks.get(model_def.task).target_key
     self.replicated = NamedSharding(self.mesh, P())
     self.batch_sharding = NamedSharding(self.mesh, P(DATA_AXIS))
     self.num_traces: collections.Counter = collections.Counter()
     self.train_step = jax.jit(self._train_step,
                               in_shardings=(self.replicated, self.batch_sharding),
                               out_shardings=self.replicated, donate_argnums=(0,))
-    self.eval_step = jax.jit(self._eval_step,
-                             in_shardings=(self.replicated, self.batch_sharding),
-                             out_shardings=self.batch_sharding)
 
   @property
   def num_devices(self) -> int:
@@ -153,11 +167,6 @@ class Trainer:
       out[k] = jax.make_array_from_process_local_data(self.batch_sharding, np.asarray(batch[k]))
     return out
 
-  def shard_inputs(self, batch: dict) -> dict:
-    """Like `shard_batch`, only the network inputs (for `eval_step`)."""
-    return {k: jax.make_array_from_process_local_data(self.batch_sharding, np.asarray(batch[k]))
-            for k in self.input_keys}
-
   def _lr(self, step):
     if self.learning_rate is None:
       return jnp.float32(jnp.nan)
@@ -190,11 +199,6 @@ class Trainer:
                "learning_rate": self._lr(state.step), "finite": finite}
     return new, metrics
 
-  def _eval_step(self, state: TrainState, batch: dict):
-    self.num_traces["eval_step"] += 1
-    inputs = tuple(batch[k] for k in self.input_keys)
-    out, _ = pure.apply_model(self.model_def, state.params, state.model_state, inputs,
-                              train=False)
-    if self.model_def.task == "place":
-      out = jax.nn.softmax(out, axis=-1)
-    return out
+  def predictor(self, predict: Callable) -> Callable:
+    """`sharded_predict(predict, ...)` on this trainer's mesh and network inputs."""
+    return sharded_predict(predict, self.input_keys, self.mesh)

@@ -25,7 +25,19 @@ import os
 import signal
 import threading
 
+import jax
 import numpy as np
+from jax.experimental import multihost_utils
+
+from jtopo.errors import JtopoError
+
+
+class Interrupted(JtopoError):
+  """The run was stopped by SIGTERM or Ctrl-C after saving a checkpoint."""
+
+  def __init__(self, message: str, signum: int):
+    super().__init__(message)
+    self.signum = signum
 
 
 class StopRequest:
@@ -66,8 +78,6 @@ class StopRequest:
 
 def _preemption_service_agreement(manager):
   """`(step, requested) -> bool` through JAX's preemption service, or None without one."""
-  from jax.experimental import multihost_utils
-
   try:
     multihost_utils.reached_preemption_sync_point(-1)
   except RuntimeError:  # the service is off (jax_enable_preemption_service)
@@ -76,8 +86,6 @@ def _preemption_service_agreement(manager):
 
 
 def _all_gather_agreement(step: int, requested: bool) -> bool:
-  from jax.experimental import multihost_utils
-
   return bool(np.any(multihost_utils.process_allgather(np.int32(requested))))
 
 
@@ -89,8 +97,6 @@ def stop_signals(manager=None):
     manager: the Orbax `CheckpointManager` of the run, whose `reached_preemption` tells a
       multi-process run where to stop.
   """
-  import jax
-
   multihost = jax.process_count() > 1
   agree, service = None, False
   if multihost:

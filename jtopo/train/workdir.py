@@ -1,5 +1,8 @@
-"""The records of a training workdir: its lock, its config and its metrics log.
+"""The records of a training workdir: its lock, its config, its metrics log, the route it
+trained on and its results.
 
+* `prepare(workdir)`: the absolute workdir, created, or `ConfigError [workdir]` when it cannot
+  be written.
 * `lock(workdir)`: one run a workdir. Two runs on one workdir would interleave `metrics.jsonl`
   and both write checkpoint steps; the second is refused with a `ConfigError` naming the pid
   that holds the lock. The lock is an `flock` on `<workdir>/.lock` (which holds the pid and
@@ -13,6 +16,9 @@
   config in force: `config.json` with the recorded changes applied.
 * `trim_metrics(workdir, step)`: a run killed after its last checkpoint logged steps that its
   resumed run trains again; they are cut from `metrics.jsonl` before it does.
+* `write_train_route(workdir, route, node_poses)` / `read_train_route(workdir)`:
+  `train_route.json`, the route a run trained on and, for places, its classes' poses, which a
+  later evaluation (`jtopo.train.reevaluation`) and `jtopo.inference.load` use.
 """
 
 from __future__ import annotations
@@ -25,15 +31,20 @@ import pathlib
 import socket
 import time
 
+import jax
 import ml_collections
+import numpy as np
+from jax.experimental import multihost_utils
 
-from jtopo import configs
+from jtopo import configs, inference
 from jtopo.errors import ConfigError
 
 LOCK_FILE = ".lock"
 CONFIG_JSON = "config.json"
 CONFIG_CHANGES = "config_changes.jsonl"
 METRICS = "metrics.jsonl"
+RESULTS_JSON = "results.json"
+TRAIN_ROUTE_JSON = inference.TRAIN_ROUTE_JSON  # read by `inference.load`
 
 # Fields that do not change what is trained or measured (how often to log and save, how many
 # checkpoints to keep, the progress bar, Grain's worker processes): they may differ on every
@@ -45,6 +56,30 @@ BOOKKEEPING = ("progress", "worker_count", "log_every_steps", "checkpoint_every_
 # rate of the remaining steps.)
 CHANGEABLE = ("num_steps", "num_epochs", "eval_batch_size", "eval_run", "eval_lengths_m",
               "data_dir")
+
+
+# ----------------------------------------------------------------------------- the folder
+
+def prepare(workdir) -> pathlib.Path:
+  """The absolute workdir, created; `ConfigError` if it cannot be written."""
+  if not workdir:
+    raise ConfigError(None, "no workdir given", key="workdir")
+  path = pathlib.Path(workdir).expanduser().absolute()
+  try:
+    path.mkdir(parents=True, exist_ok=True)
+    probe = path / f".write-test-{os.getpid()}"
+    probe.write_text("")
+    probe.unlink()
+  except OSError as e:
+    raise ConfigError(path, f"workdir is not writable: {e.strerror or e}", key="workdir") from None
+  return path
+
+
+def write_json(path: pathlib.Path, obj, **kwargs) -> None:
+  """`obj` as JSON in `path`, written to a temporary name and renamed."""
+  tmp = path.with_name(f".tmp-{path.name}")
+  tmp.write_text(json.dumps(obj, **kwargs) + "\n")
+  os.replace(tmp, path)
 
 
 # ----------------------------------------------------------------------------- the lock
@@ -72,6 +107,27 @@ def lock(workdir: pathlib.Path, enabled: bool = True):
     yield path
   finally:
     os.close(fd)  # releases the flock
+
+
+@contextlib.contextmanager
+def exclusive(workdir: pathlib.Path):
+  """`lock(workdir)` held by process 0 for the block; every process learns its outcome, so a
+  refused run stops on all of them."""
+  error = None
+  with contextlib.ExitStack() as stack:
+    if jax.process_index() == 0:
+      try:
+        stack.enter_context(lock(workdir))
+      except ConfigError as e:
+        error = e
+    if jax.process_count() > 1:
+      refused = bool(multihost_utils.broadcast_one_to_all(np.int32(error is not None)))
+      if refused and error is None:
+        error = ConfigError(workdir / LOCK_FILE, "process 0 found the workdir in use by "
+                            "another run", key="workdir")
+    if error is not None:
+      raise error
+    yield
 
 
 def _read_holder(path: pathlib.Path) -> str:
@@ -231,3 +287,32 @@ def trim_metrics(workdir: pathlib.Path, step: int | None) -> int:
     tmp.write_text("".join(line + "\n" for line in keep))
     os.replace(tmp, path)
   return dropped
+
+
+# ----------------------------------------------------------------------------- the route
+
+def write_train_route(workdir: pathlib.Path, route, node_poses=None) -> None:
+  """Records the route a run trains on and, for places, its classes' poses `[K, 3]`.
+
+  `config.route` may be empty (the default ViZDoom route), and the default changes with the
+  renderer's version: evaluating later must use the route and key-frames trained on.
+  """
+  rec = {"route": os.fspath(route.root), "route_name": route.name}
+  if node_poses is not None:
+    rec["node_poses"] = np.asarray(node_poses, np.float64).tolist()
+  write_json(pathlib.Path(workdir) / TRAIN_ROUTE_JSON, rec)
+
+
+def read_train_route(workdir: pathlib.Path) -> dict:
+  """`train_route.json`, else the route named by `results.json`, else `{}`."""
+  for name in (TRAIN_ROUTE_JSON, RESULTS_JSON):
+    path = pathlib.Path(workdir) / name
+    if not path.exists():
+      continue
+    try:
+      rec = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as e:
+      raise ConfigError(path, f"cannot read the run's training route: {e}") from None
+    if rec.get("route"):
+      return rec
+  return {}

@@ -1,0 +1,93 @@
+"""`evaluate_workdir(workdir, ...)`: a finished training workdir evaluated on another run, route
+or ViZDoom condition, as training evaluates it.
+
+The network is loaded as a user loads it (`jtopo.inference.load`) and its task's prediction
+function runs on the evaluation data (`jtopo.train.tasks.Task.evaluate`): the same function
+and the same scores as the evaluation at the end of training. Place predictions are looked up
+in the classes the network learned, the training route's key-frames recorded in
+`train_route.json`.
+"""
+
+from __future__ import annotations
+
+import os
+import pathlib
+
+import jax
+import ml_collections
+
+from jtopo import inference
+from jtopo.data import vizdoom
+from jtopo.data import route as route_lib
+from jtopo.errors import ConfigError
+from jtopo.train import input_pipeline, steps, tasks
+from jtopo.train import workdir as workdir_lib
+
+
+def evaluate_workdir(workdir, *, route=None, eval_run: str = "query_run",
+                     query_conditions: str | None = None) -> dict:
+  """Evaluates a trained workdir's latest checkpoint on another run, route or condition.
+
+  Args:
+    workdir: a finished (or checkpointed) training workdir.
+    route: a route folder; default: the training route, or with `query_conditions` the default
+      ViZDoom route of the run's `route_kwargs` rendered with that query condition
+      (`"clean"`, `"monsters"`, `"light"`, `"both"`).
+    eval_run: the traversal to evaluate on.
+    query_conditions: see `route`.
+
+  Writes `results_<route>_<run>.json` and the predictions beside the training results; returns
+  the results.
+  """
+  workdir = pathlib.Path(workdir).absolute()
+  recorded = workdir_lib.read_config(workdir)  # config.json with the recorded changes
+  if not recorded:
+    raise ConfigError(workdir / workdir_lib.CONFIG_JSON, "missing: not a training workdir")
+  config = ml_collections.ConfigDict(recorded)
+  config.image_hw = tuple(config.image_hw)
+  net = inference.load(workdir)
+  task, depth = tasks.get(net.task), net.meta.get("inputs", "image") == "depth"
+  trained_on = workdir_lib.read_train_route(workdir)
+  if trained_on:
+    train_route = route_lib.Route.open(trained_on["route"])
+  else:
+    train_route = input_pipeline.resolve_route(config)
+  eval_route = _eval_route(config, workdir, train_route, route, query_conditions)
+  with config.unlocked():
+    config.eval_run = eval_run
+    config.data_dir = ""
+  ds = input_pipeline.open_data(config, eval_route)
+  source = task.source(ds, eval_run, "eval_run")
+  node_poses = task.learned_node_poses(trained_on, train_route)
+  predict = steps.sharded_predict(task.predict_fn(net.model_def), net.model_def.input_keys)
+  mesh = steps.make_mesh()
+  variables = jax.device_put(net.state, jax.sharding.NamedSharding(
+      mesh, jax.sharding.PartitionSpec()))
+  name = "".join(c if c.isalnum() or c in "-_" else "_" for c in eval_route.name)
+  tag = f"{name}_{eval_run}" + (f"_{query_conditions}" if query_conditions else "")
+  out = task.evaluate(predict, variables, source, eval_route[eval_run], config=config,
+                      workdir=workdir, tag=tag, depth=depth, node_poses=node_poses)
+  out.update(method=config.method, model=config.model, task=task.name,
+             route=os.fspath(eval_route.root), route_name=eval_route.name, eval_run=eval_run,
+             query_conditions=query_conditions or eval_route.meta.get("query_conditions"),
+             train_steps=net.step, num_params=net.meta.get("num_params", 0))
+  if jax.process_index() == 0:
+    workdir_lib.write_json(workdir / f"results_{tag}.json", out, indent=2, sort_keys=True,
+                           default=str)
+  return out
+
+
+def _eval_route(config, workdir: pathlib.Path, train_route, route, query_conditions):
+  """The route to evaluate on: `route`, the default route with `query_conditions`, or the
+  training route."""
+  if route is not None:
+    return route_lib.Route.open(route)
+  if query_conditions is None:
+    return train_route
+  if config.route:
+    raise ConfigError(workdir / workdir_lib.CONFIG_JSON, f"query conditions render the default "
+                      f"ViZDoom route, but this run trained on {config.route}; render that "
+                      f"route's conditions with experiments.make_routes and pass it as the route",
+                      key="route")
+  kw = dict(config.route_kwargs, query_conditions=query_conditions, progress=False)
+  return vizdoom.default_route(**kw)
