@@ -11,7 +11,10 @@
 
 Orbax writes each step into a temporary folder and renames it when complete, so a run killed
 at any moment (even during a save) leaves only complete checkpoints; `latest_step()` sees only
-those. The manager keeps the last `max_to_keep` steps and, besides them, the best one (lowest
+those. With `async_save=True` (Orbax's asynchronous checkpointer) `save`
+returns once the arrays are copied to the host and the files are written in the background; the
+manifest below is written when the write completes (at the next `save`, `wait()` or `close()`),
+so a run killed in between leaves its latest step complete but without a manifest. The manager keeps the last `max_to_keep` steps and, besides them, the best one (lowest
 `best_metric`, e.g. the training loss since the previous save).
 
 Orbax does not notice most damaged array files (flipped bytes restore as other numbers), and
@@ -170,12 +173,17 @@ class Checkpoints:
     max_to_keep: how many of the latest steps to keep.
     keep_best: also keep the step with the lowest `best_metric` among the saved metrics.
     best_metric: the metrics key that ranks checkpoints (lower is better).
+    async_save: write in the background (see the module's docstring); a write error is then
+      raised by the next `save`, `wait()` or `close()`.
   """
 
   def __init__(self, directory, *, meta: dict | None = None, max_to_keep: int = 3,
-               keep_best: bool = True, best_metric: str = "loss", read_only: bool = False):
+               keep_best: bool = True, best_metric: str = "loss", read_only: bool = False,
+               async_save: bool = False):
     self.directory = pathlib.Path(directory).absolute()
     self.meta = meta
+    self.async_save = async_save
+    self._in_flight: int | None = None  # the step an asynchronous save is writing
     policies = [ocm.LatestN(n=max_to_keep)]
     if keep_best:
       # BestN sorts by the metric (descending with reverse=True) and keeps the tail: the lowest.
@@ -183,7 +191,7 @@ class Checkpoints:
                                 n=1, keep_checkpoints_without_metrics=False))
     options = ocp.CheckpointManagerOptions(
         preservation_policy=ocm.AnyPreservationPolicy(policies), create=not read_only,
-        enable_async_checkpointing=False, read_only=read_only,
+        enable_async_checkpointing=async_save, read_only=read_only,
         cleanup_tmp_directories=not read_only)
     try:
       if not read_only:
@@ -219,24 +227,50 @@ class Checkpoints:
       items["data"] = self._data_save(data_iter)
     if metrics is not None:
       metrics = {k: float(v) for k, v in metrics.items()}
-    _remove_partial_steps(self.directory, int(step))
+    self.wait()
+    step = int(step)
+    _remove_partial_steps(self.directory, step)
     before = set(threading.enumerate())
     try:
-      saved = self.manager.save(int(step), args=ocp.args.Composite(**items), metrics=metrics,
+      saved = self.manager.save(step, args=ocp.args.Composite(**items), metrics=metrics,
                                 force=True)
-      self.manager.wait_until_finished()
-      if saved and jax.process_index() == 0:
-        write_manifest(self.directory / str(int(step)))
+      if saved and self.async_save:
+        self._in_flight = step
+      else:
+        self._finish(step if saved else None)
     except OSError as e:
-      # The first failing item raises while Orbax's threads still write the others: let them
-      # end before deleting what they wrote, else they recreate the half-written step.
-      for t in set(threading.enumerate()) - before:
-        t.join(timeout=30)
-      _remove_partial_steps(self.directory, int(step))
-      raise CheckpointError(self.directory / str(step), f"writing the checkpoint failed: "
-                            f"{e.strerror or e}; the earlier checkpoints "
-                            f"{self.all_steps()} are intact") from None
+      self._failed(step, e, before)
     return saved
+
+  def wait(self) -> None:
+    """Waits for an asynchronous save in progress and writes its manifest (no-op otherwise).
+
+    Raises:
+      CheckpointError: the save failed (e.g. a full disk); the earlier checkpoints are intact.
+    """
+    if self._in_flight is None:
+      return
+    step, self._in_flight = self._in_flight, None
+    before = set(threading.enumerate())
+    try:
+      self._finish(step)
+    except OSError as e:
+      self._failed(step, e, before)
+
+  def _finish(self, step: int | None) -> None:
+    self.manager.wait_until_finished()
+    if step is not None and jax.process_index() == 0:
+      write_manifest(self.directory / str(step))
+
+  def _failed(self, step: int, e: OSError, before: set) -> None:
+    # The first failing item raises while Orbax's threads still write the others: let them
+    # end before deleting what they wrote, else they recreate the half-written step.
+    for t in set(threading.enumerate()) - before:
+      t.join(timeout=30)
+    _remove_partial_steps(self.directory, step)
+    raise CheckpointError(self.directory / str(step), f"writing the checkpoint failed: "
+                          f"{e.strerror or e}; the earlier checkpoints "
+                          f"{self.all_steps()} are intact") from None
 
   @staticmethod
   def _data_save(it):
@@ -378,6 +412,7 @@ class Checkpoints:
     return out["model"]["params"], out["model"]["model_state"]
 
   def close(self):
+    self.wait()
     self.manager.wait_until_finished()
     self.manager.close()
 

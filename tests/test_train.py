@@ -166,6 +166,27 @@ def test_metrics_are_fetched_at_log_steps_and_a_nan_between_them_is_named(tmp_pa
   assert rows[0]["loss"] == pytest.approx(np.mean(losses_seen), rel=1e-12)
 
 
+def test_async_checkpoints_are_complete_with_their_manifest(tmp_path):
+  trainer, params, model_state = make_trainer()
+  meta = checkpoints.checkpoint_meta("vonet", TINY_VONET, "vo", params)
+  ckpts = checkpoints.Checkpoints(tmp_path / "ckpt", meta=meta, max_to_keep=5, async_save=True)
+  batches = [make_batch(i) for i in range(4)]
+  state, seconds = loop.train_loop(_loop_config(), trainer,
+                                   trainer.init_state(params, model_state),
+                                   ListIterator(batches), ckpts=ckpts,
+                                   log=hooks.MetricsLog(tmp_path, enabled=True), total_steps=4,
+                                   steps_per_epoch=4)
+  assert int(state.step) == 4 and seconds > 0
+  assert ckpts.all_steps() == [2, 4]
+  for step in (2, 4):
+    assert (tmp_path / "ckpt" / str(step) / checkpoints.MANIFEST).exists()
+    assert checkpoints.verify_step(tmp_path / "ckpt" / str(step)) is None
+  restored = ckpts.restore(trainer.abstract_state(params, model_state))
+  assert int(restored.step) == 4 and _equal(jax.device_get(restored.params),
+                                            jax.device_get(state.params))
+  ckpts.close()
+
+
 def _grain_iterator(n=32):
   ds = grain.MapDataset.range(n).map(lambda i: make_batch(int(i)))
   return iter(ds.to_iter_dataset())

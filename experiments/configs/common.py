@@ -78,6 +78,10 @@ def base(model: str, method: str, variant: str) -> ml_collections.ConfigDict:
   c.log_every_steps = 50
   c.checkpoint_every_steps = 1000
   c.keep_checkpoints = 3
+  # Orbax's asynchronous checkpointer: a save returns once the arrays are copied to the host
+  # and is written while training goes on. Off by default: a synchronous save is complete, with
+  # its SHA-256 manifest, before the next step trains (docs/reliability.md).
+  c.async_checkpointing = False
   c.worker_count = 0           # Grain worker processes (0: threads only)
   c.progress = True
   if variant == "smoke":

@@ -29,7 +29,7 @@ REQUIRED_FIELDS = {
     "route_kwargs": ml_collections.ConfigDict, "data_dir": str, "train_runs": tuple,
     "eval_run": str, "eval_lengths_m": tuple, "keyframe_kwargs": ml_collections.ConfigDict,
     "log_every_steps": int, "checkpoint_every_steps": int, "keep_checkpoints": int,
-    "worker_count": int, "progress": bool, "lr_schedule": str,
+    "worker_count": int, "progress": bool, "lr_schedule": str, "async_checkpointing": bool,
 }
 
 

@@ -110,7 +110,8 @@ def _train_and_evaluate(config, workdir: pathlib.Path, t_start: float,
       "inputs": "depth" if depth else "image", "image_hw": list(config.image_hw),
       "method": config.method})
   ckpts = ckpt_lib.Checkpoints(workdir / ckpt_lib.CHECKPOINT_DIR, meta=meta,
-                               max_to_keep=config.keep_checkpoints)
+                               max_to_keep=config.keep_checkpoints,
+                               async_save=config.async_checkpointing)
   state = trainer.init_state(params, model_state)
   if start is not None:
     fallback = (f"rerun with --resume_step={{step}} to resume from step {{step}} (the later "
@@ -281,5 +282,9 @@ def train_loop(config, trainer: steps.Trainer, state: steps.TrainState, train_it
       raise Interrupted(f"interrupted at step {step_done}; checkpoint saved in "
                         f"{ckpts.directory}; rerun the same command to resume",
                         signal.SIGINT) from None
+    finally:
+      # An asynchronous save still being written completes (with its manifest) before the
+      # loop returns or raises; a synchronous one already has.
+      ckpts.wait()
   bar.close()
   return state, time.time() - t0

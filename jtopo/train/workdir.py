@@ -47,10 +47,10 @@ RESULTS_JSON = "results.json"
 TRAIN_ROUTE_JSON = inference.TRAIN_ROUTE_JSON  # read by `inference.load`
 
 # Fields that do not change what is trained or measured (how often to log and save, how many
-# checkpoints to keep, the progress bar, Grain's worker processes): they may differ on every
-# rerun.
+# checkpoints to keep and how they are written, the progress bar, Grain's worker processes):
+# they may differ on every rerun.
 BOOKKEEPING = ("progress", "worker_count", "log_every_steps", "checkpoint_every_steps",
-               "keep_checkpoints")
+               "keep_checkpoints", "async_checkpointing")
 # Fields that a resumed run may change when it allows it: the length of the run, and what the
 # finished network is evaluated on. (With a cosine schedule the length also sets the learning
 # rate of the remaining steps.)
