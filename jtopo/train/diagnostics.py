@@ -24,6 +24,37 @@ from jtopo.errors import ConfigError
 from jtopo.train import checks, input_pipeline, optim, steps, tasks
 
 
+def _vo_scores(loss_fn, target):
+  """VO: the loss of the predictions, of the per-component median motion, and the spread of
+  the sin dθ component (a collapsed network predicts one motion)."""
+  loss_of = lambda pred: float(loss_fn(jnp.asarray(pred), jnp.asarray(target))[0])
+  constant = np.broadcast_to(np.median(target, axis=0), target.shape)
+
+  def detail(pred):
+    row = {"prediction_std": float(pred[:, 2].std()), "target_std": float(target[:, 2].std())}
+    return row, f"sin std {row['prediction_std']:.4f} (target {row['target_std']:.4f})"
+
+  return loss_of, loss_of(constant), detail
+
+
+def _place_scores(loss_fn, target):
+  """Places: the cross-entropy of the predicted probabilities and of the best constant
+  distribution, the labels' frequencies; and the accuracy."""
+  loss_of = lambda probs: float(-np.mean(np.log(np.maximum(
+      np.asarray(probs, np.float64)[np.arange(len(target)), target], 1e-30))))
+  freq = np.bincount(target) / len(target)
+
+  def detail(probs):
+    row = {"accuracy": float(np.mean(np.argmax(probs, axis=-1) == target))}
+    return row, f"accuracy {row['accuracy']:.2f}"
+
+  return loss_of, float(-np.mean(np.log(freq[target]))), detail
+
+
+# What a report row holds beside the losses, by task.
+_SCORES = {tasks.VO.name: _vo_scores, tasks.PLACES.name: _place_scores}
+
+
 def _pick(n_total: int, num: int, spread: bool) -> list[int]:
   if not spread:
     return list(range(num))
@@ -57,17 +88,7 @@ def overfit_check(config, num_pairs: int = 32, iterations: int = 60, every: int 
   state = trainer.init_state(params, model_state)
   target = np.concatenate([b[task.target_key] for b in batches])
 
-  if task.takes_pairs:  # VO: the per-component median motion
-    const = np.broadcast_to(np.median(target, axis=0), target.shape)
-    loss_of = lambda pred: float(loss_fn(jnp.asarray(pred), jnp.asarray(target))[0])
-    constant_loss = loss_of(const)
-  else:
-    # Cross-entropy of the probabilities the prediction gives (its softmax), and of the best
-    # constant distribution, the labels' frequencies.
-    loss_of = lambda probs: float(-np.mean(np.log(np.maximum(
-        np.asarray(probs, np.float64)[np.arange(len(target)), target], 1e-30))))
-    freq = np.bincount(target) / len(target)
-    constant_loss = float(-np.mean(np.log(freq[target])))
+  loss_of, constant_loss, detail_of = _SCORES[task.name](loss_fn, target)
 
   rows = []
   for it in range(1, iterations + 1):
@@ -75,14 +96,9 @@ def overfit_check(config, num_pairs: int = 32, iterations: int = 60, every: int 
       state, metrics = trainer.train_step(state, trainer.shard_batch(b))
     if it % every == 0 or it == iterations:
       pred = np.concatenate([np.asarray(predict(state.variables, b)) for b in batches])
+      extra, detail = detail_of(pred)
       row = {"pass": it, "train_loss": float(metrics["loss"]), "eval_loss": loss_of(pred),
-             "constant_loss": constant_loss}
-      if task.takes_pairs:
-        row.update(prediction_std=float(pred[:, 2].std()), target_std=float(target[:, 2].std()))
-        detail = (f"sin std {row['prediction_std']:.4f} (target {row['target_std']:.4f})")
-      else:
-        row["accuracy"] = float(np.mean(np.argmax(pred, axis=-1) == target))
-        detail = f"accuracy {row['accuracy']:.2f}"
+             "constant_loss": constant_loss, **extra}
       rows.append(row)
       say(f"pass {it:4d}  train {row['train_loss']:.4f}  eval {row['eval_loss']:.4f}  "
           f"constant {row['constant_loss']:.4f}  {detail}")

@@ -5,8 +5,8 @@
 ...     lr_decay_epochs=1.0, momentum=0.9, nesterov=True, grad_clip_norm=0.0,
 ...     lr_schedule="staircase"))
 >>> tx, schedule = make_optimizer(config, steps_per_epoch=10)
->>> float(schedule(0)), float(schedule(10))
-(0.001, 0.0005)
+>>> [round(float(schedule(step)), 6) for step in (0, 9, 10, 25)]
+[0.001, 0.001, 0.0005, 0.00025]
 """
 
 from __future__ import annotations

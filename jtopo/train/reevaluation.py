@@ -59,8 +59,9 @@ def evaluate_workdir(workdir, *, route=None, eval_run: str = "query_run",
   ds = input_pipeline.open_data(config, eval_route)
   source = task.source(ds, eval_run, "eval_run")
   node_poses = task.learned_node_poses(trained_on, train_route)
-  predict = steps.sharded_predict(task.predict_fn(net.model_def), net.model_def.input_keys)
   mesh = steps.make_mesh()
+  predict = steps.sharded_predict(task.predict_fn(net.model_def), net.model_def.input_keys,
+                                  mesh)
   variables = jax.device_put(net.state, jax.sharding.NamedSharding(
       mesh, jax.sharding.PartitionSpec()))
   name = "".join(c if c.isalnum() or c in "-_" else "_" for c in eval_route.name)

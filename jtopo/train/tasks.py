@@ -14,8 +14,9 @@ evaluation, the prediction function of `jtopo.inference`, and its evaluation on 
 
 from __future__ import annotations
 
+import operator
 import pathlib
-from typing import Callable
+from typing import Any, Callable
 
 import jax
 import numpy as np
@@ -38,6 +39,13 @@ class Task:
     takes_pairs: whether the config's VO pair sampling (`pair_gaps`, ...) applies.
     example_noun: what one training example is called in messages.
     eval_keys: the batch fields kept beside the outputs in evaluation.
+    sources: `RouteDatasets -> {run: source}`, the runs' random-access sources of this task.
+    train_dataset: `(source, **kwargs) -> grain.MapDataset`, shuffled, batched training
+      examples (`pipeline.vo_dataset` / `place_dataset`).
+    eval_dataset: the same for every example once, in order (`pipeline.vo_eval_dataset` /
+      `place_eval_dataset`).
+    predict_fn: `model_def -> predict(state, *inputs)`, the task's pure prediction function
+      of `jtopo.inference`.
   """
   name: str
   target_key: str
@@ -45,14 +53,14 @@ class Task:
   takes_pairs: bool = False
   example_noun: str = "examples"
   eval_keys: tuple[str, ...] = ("frame",)
+  sources: Callable[[Any], dict]
+  train_dataset: Callable[..., Any]
+  eval_dataset: Callable[..., Any]
+  predict_fn: Callable[[pure.ModelDef], Callable]
 
   def input_keys(self, inputs: str) -> tuple[str, ...]:
     """The batch fields a network of this task reading `inputs` ("image"/"depth") takes."""
     return pure.INPUT_KEYS[self.name, inputs]
-
-  def sources(self, ds) -> dict:
-    """The runs' random-access sources of this task in a `RouteDatasets`."""
-    raise NotImplementedError
 
   def source(self, ds, run: str, key: str):
     """Run `run`'s source, else `ConfigError [key]` naming the runs the route has."""
@@ -72,18 +80,6 @@ class Task:
     if loss == "eq1":
       return lambda out, tgt: losses.vo_loss(out, tgt, beta=beta)
     return losses.LOSSES[loss]
-
-  def train_dataset(self, source, **kwargs):
-    """Shuffled, batched training examples (`pipeline.vo_dataset` / `place_dataset`)."""
-    raise NotImplementedError
-
-  def eval_dataset(self, source, **kwargs):
-    """Every example once, in order (`pipeline.vo_eval_dataset` / `place_eval_dataset`)."""
-    raise NotImplementedError
-
-  def predict_fn(self, model_def: pure.ModelDef) -> Callable:
-    """The task's pure prediction function of `jtopo.inference`, `(state, *inputs) -> out`."""
-    raise NotImplementedError
 
   def model_kwargs(self, kwargs: dict, ds) -> dict:
     """The constructor arguments of a network trained on `ds` (places: their number)."""
@@ -138,18 +134,10 @@ class Task:
 class _VisualOdometry(Task):
   name, target_key, data_kind = "vo", "target", "vo"
   takes_pairs, example_noun = True, "pairs"
-
-  def sources(self, ds) -> dict:
-    return ds.vo
-
-  def train_dataset(self, source, **kwargs):
-    return pipeline.vo_dataset(source, **kwargs)
-
-  def eval_dataset(self, source, **kwargs):
-    return pipeline.vo_eval_dataset(source, **kwargs)
-
-  def predict_fn(self, model_def):
-    return inference.make_predict_vo(model_def)
+  sources = operator.attrgetter("vo")
+  train_dataset = staticmethod(pipeline.vo_dataset)
+  eval_dataset = staticmethod(pipeline.vo_eval_dataset)
+  predict_fn = staticmethod(inference.make_predict_vo)
 
   def _score(self, pred, extra, run, *, config, workdir, tag, node_poses) -> dict:
     frames, fr = np.asarray(run.frames), extra["frame"]
@@ -170,18 +158,10 @@ class _VisualOdometry(Task):
 class _PlaceRecognition(Task):
   name, target_key, data_kind = "place", "label", "places"
   eval_keys = ("frame", "pose", "label")
-
-  def sources(self, ds) -> dict:
-    return ds.places
-
-  def train_dataset(self, source, **kwargs):
-    return pipeline.place_dataset(source, **kwargs)
-
-  def eval_dataset(self, source, **kwargs):
-    return pipeline.place_eval_dataset(source, **kwargs)
-
-  def predict_fn(self, model_def):
-    return inference.make_predict_places(model_def)
+  sources = operator.attrgetter("places")
+  train_dataset = staticmethod(pipeline.place_dataset)
+  eval_dataset = staticmethod(pipeline.place_eval_dataset)
+  predict_fn = staticmethod(inference.make_predict_places)
 
   def model_kwargs(self, kwargs: dict, ds) -> dict:
     return {**kwargs, "num_places": int(ds.topomap.num_nodes)}
