@@ -36,6 +36,7 @@ class Task:
     name: `"vo"` or `"place"`, as `jtopo.models.ModelSpec.task` and the checkpoints' `task`.
     target_key: the batch field the loss compares the network's output with.
     data_kind: the route's TFDS datasets it reads (`tfds_builders.build_datasets(kinds=...)`).
+    loss_names: the losses of `losses.LOSSES` that fit the task's outputs.
     takes_pairs: whether the config's VO pair sampling (`pair_gaps`, ...) applies.
     example_noun: what one training example is called in messages.
     eval_keys: the batch fields kept beside the outputs in evaluation.
@@ -50,6 +51,7 @@ class Task:
   name: str
   target_key: str
   data_kind: str
+  loss_names: tuple[str, ...]
   takes_pairs: bool = False
   example_noun: str = "examples"
   eval_keys: tuple[str, ...] = ("frame",)
@@ -74,7 +76,7 @@ class Task:
     """`(outputs, targets) -> (loss, terms)` for a loss name (see `losses.LOSSES`)."""
     if loss not in losses.LOSSES:
       raise ValueError(f"unknown loss {loss!r}; known: {sorted(losses.LOSSES)}")
-    if (self.name == "place") != (loss == "xent"):
+    if loss not in self.loss_names:
       raise ValueError(f"loss {loss!r} does not fit task {self.name!r} (places use 'xent', VO "
                        f"'eq1' or 'l2')")
     if loss == "eq1":
@@ -133,6 +135,7 @@ class Task:
 
 class _VisualOdometry(Task):
   name, target_key, data_kind = "vo", "target", "vo"
+  loss_names = ("eq1", "l2")
   takes_pairs, example_noun = True, "pairs"
   sources = operator.attrgetter("vo")
   train_dataset = staticmethod(pipeline.vo_dataset)
@@ -157,6 +160,7 @@ class _VisualOdometry(Task):
 
 class _PlaceRecognition(Task):
   name, target_key, data_kind = "place", "label", "places"
+  loss_names = ("xent",)
   eval_keys = ("frame", "pose", "label")
   sources = operator.attrgetter("places")
   train_dataset = staticmethod(pipeline.place_dataset)
