@@ -1,4 +1,4 @@
-"""Fields every training config shares, with their defaults (see `jtopo.train.loop`).
+"""Fields every training config shares, with their defaults (checked by `jtopo.train.checks`).
 
 Variants (the `arg` of `get_config`): `smoke` (tests: seconds, a tiny network, a few steps; the
 tests pass a tiny route with `--config.route=...`), `quick` (the CPU demo: minutes on the
@@ -27,7 +27,7 @@ def parse_arg(arg: str, default_variant: str = "quick") -> tuple[str, list[str]]
 
 def base(model: str, method: str, variant: str) -> ml_collections.ConfigDict:
   c = ml_collections.ConfigDict()
-  c.model = model              # a key of jtopo.models.MODEL_KINDS
+  c.model = model              # a key of jtopo.models.MODELS
   c.method = method            # the name in the paper's tables
   c.model_kwargs = ml_collections.ConfigDict()
   # Loss: "eq1" (Eq. 1, ||dx_hat - dx|| + beta ||dr_hat - dr||), "l2" (DeepVO), "xent" (places).
@@ -78,6 +78,10 @@ def base(model: str, method: str, variant: str) -> ml_collections.ConfigDict:
   c.log_every_steps = 50
   c.checkpoint_every_steps = 1000
   c.keep_checkpoints = 3
+  # Orbax's asynchronous checkpointer: a save returns once the arrays are copied to the host
+  # and is written while training goes on. Off by default: a synchronous save is complete, with
+  # its SHA-256 manifest, before the next step trains (docs/reliability.md).
+  c.async_checkpointing = False
   c.worker_count = 0           # Grain worker processes (0: threads only)
   c.progress = True
   if variant == "smoke":
