@@ -428,8 +428,8 @@ def test_a_far_confident_match_relocalizes():
 def test_a_tracking_failure_that_turns_the_estimate_is_undone():
   """At frame 100 the odometry loses track: one step reports 6 m and a 2.5 rad turn. The
   matches go on along the true path; the window moves onto them, turn included, fitted to
-  their positions. The same turn without a failed step is not trusted (the odometry keeps
-  the heading far better than a recogniser's matches do): nothing moves."""
+  their positions. The same turn without a failed step is beyond what re-localization trusts
+  (a recogniser's half turn on a straight corridor fits the positions too): nothing moves."""
   truth = _truth()
   inc = geometry.increments_np(truth)
   has = (np.arange(N) % 5) == 0

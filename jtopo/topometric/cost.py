@@ -114,9 +114,9 @@ class FusionParams:
                                  "window solve (0: off)", lo=0.0, hi=1.0)
   reset_m: float = _param(8.0, "a confident match this far from the estimate re-localizes "
                           "the window [m]", lo=0.0, open_lo=True, allow_inf=True)
-  reset_yaw_rad: float = _param(1.0, "a re-localizing match agrees with the estimate's "
-                                "heading within this; after an odometry tracking failure a "
-                                "match beyond it re-localizes too [rad]", lo=0.0)
+  reset_yaw_rad: float = _param(1.0, "a near-certain match farther than this from the "
+                                "estimate's heading disagrees with it, as one beyond reset_m "
+                                "does [rad]", lo=0.0)
   reset_confidence: float = _param(0.9, "belief mass a re-localizing match needs", lo=0.0,
                                    hi=1.0)
   reset_persist_m: float = _param(5.0, "far near-certain matches must go on for this travel "

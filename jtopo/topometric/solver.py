@@ -7,10 +7,10 @@ Default mode (`mode="default"`):
 2. Every `stride` frames the window slides by `stride` poses; the poses leaving it are final.
    The new VO increments are calibrated by the online estimate of the odometry's scale and yaw
    bias. Matches with belief mass >= `reset_confidence` farther than `reset_m` from the
-   prediction (or, after a tracking failure of the odometry, `reset_yaw_rad` from its
-   heading), going on for `reset_persist_m` of travel, re-localize the window (a rigid move
-   of its free poses onto the matches: after a kidnapping, a long drift or a tracking failure
-   that turned the odometry no small correction can reach the truth).
+   prediction or `reset_yaw_rad` from its heading, going on for `reset_persist_m` of travel,
+   re-localize the window (a rigid move of its free poses onto the matches: after a
+   kidnapping, a long drift or a tracking failure that turned the odometry no small correction
+   can reach the truth).
 3. `iterations` steps of optax minimise C = F + B + lambda * S + O (`jtopo.topometric.cost`)
    over the window, warm-started from the previous window's solution.
 4. The solution updates the calibration: the log of the ratio of the solved to the VO path
@@ -60,6 +60,7 @@ Array = jax.Array
 MODES = ("default", "paper")
 _MAX_LOG_SCALE = float(np.log(2.0))
 _MAX_YAW_RATE = 0.05  # rad per metre
+_MAX_RELOCALIZE_TURN = 2.0  # rad, without a tracking failure
 
 
 @flax.struct.dataclass
@@ -280,38 +281,30 @@ def _relocalize(window: Window, z, poses, predicted, targets, weights, step_m, f
                 params: FusionParams):
   """Moves the window rigidly onto far, near-certain matches that have persisted, if any.
 
-  Returns `(window, z, poses, predicted, reset, far_run_m)`. A new frame's match with weight
-  >= `reset_confidence` is far when its target is farther than `reset_m` from its prediction,
-  and near otherwise. Where the window holds a tracking failure of the odometry (a step four
-  times the window's median), a match off the prediction's heading by more than
-  `reset_yaw_rad` is far too: visual odometry that stops tracking can turn the estimate
-  around. Elsewhere such a match is the recogniser's (or the filter's direction) error, since
-  the odometry keeps the heading far better than the position, and it is neither. Far matches
-  must go on for `reset_persist_m` of travel (`step_m` `[s]`, the new frames' steps), with no
-  near match between them: a recogniser that is wrong with confidence for a few metres then
-  moves nothing.
-
-  Then, with a tracking failure in the window, the free poses and predictions are moved by the
-  rigid `T` that best fits the window's matches in position (`rigid_fit`, by their weights,
-  the newer matches weighing more), the first window increment taking the jump: the heading
-  of the move comes from the matches' path, not from one node's yaw (the mapping run's
-  heading there). The fit is used only when it explains the matches' positions far better
-  than the estimate and agrees with most of their headings after the move. Otherwise a far
-  match whose heading agrees moves the window onto itself (`target ⊖ prediction`), and
-  anything else moves nothing.
+  Returns `(window, z, poses, predicted, reset, far_run_m)`. A new frame's match is near when
+  its weight is >= `reset_confidence`, its target is within `reset_m` of its prediction and
+  within `reset_yaw_rad` of its heading; a near-certain match that is not near is far (the
+  odometry lost the position, or the heading, as where visual odometry stops tracking and
+  turns the estimate around). Far matches must go on for `reset_persist_m` of travel
+  (`step_m` `[s]`, the new frames' steps), with no near match between them: a recogniser that
+  is wrong with confidence for a few metres then moves nothing. Then the free poses and
+  predictions are moved by the rigid `T` that best fits the window's matches in position
+  (`rigid_fit`, by their weights, the newer matches weighing more), the first window
+  increment taking the jump: the heading of the move comes from the matches' path, not from
+  one node's yaw (the mapping run's heading there). The fit is used only when it explains the
+  matches' positions far better than the estimate, agrees with most of their headings after
+  the move, and turns by at most `_MAX_RELOCALIZE_TURN` unless the window holds a tracking
+  failure (a step four times its median). Otherwise a far match whose heading agrees moves
+  the window onto itself (`target ⊖ prediction`), and anything else moves nothing.
   """
   s = predicted.shape[0]
   err = jnp.linalg.norm(predicted[:, :2] - targets[:, :2], axis=-1)
   turn = jnp.abs(geometry.angle_diff(targets[:, 2], predicted[:, 2]))
   sure = weights >= params.reset_confidence
-  turned = turn > params.reset_yaw_rad
-  # A tracking failure of the odometry in the window: a step four times its median or more.
-  steps = jnp.linalg.norm(window.increments[:, :2], axis=-1)
-  median = jnp.nanmedian(jnp.where(window.valid > 0, steps, jnp.nan))
-  failed = jnp.max(jnp.where(window.valid > 0, steps, 0.0)) > 4.0 * median
-  near = sure & (err <= params.reset_m) & ~(turned & failed)
-  far = sure & ~near & (failed | ~turned)
-  lone = far & (err > params.reset_m) & ~turned
+  near = sure & (err <= params.reset_m) & (turn <= params.reset_yaw_rad)
+  far = sure & ~near
+  # A far match whose heading agrees may also move the window alone (onto itself).
+  lone = far & (err > params.reset_m) & (turn <= params.reset_yaw_rad)
 
   def count(run, xs):
     f, n, d = xs
@@ -321,7 +314,8 @@ def _relocalize(window: Window, z, poses, predicted, targets, weights, step_m, f
   far_run_m, fire = jax.lax.scan(count, far_run_m, (far, near, step_m.astype(far_run_m.dtype)))
   reset = jnp.any(fire)
   far_run_m = jnp.where(reset, 0.0, far_run_m)
-  k_lone = jnp.max(jnp.where(fire & lone, jnp.arange(s), -1))
+  frames = jnp.arange(s)
+  k_lone = jnp.max(jnp.where(fire & lone, frames, -1))
 
   def move(args):
     window, z, poses, predicted = args
@@ -329,12 +323,20 @@ def _relocalize(window: Window, z, poses, predicted, targets, weights, step_m, f
     both = jnp.concatenate([poses, predicted])
     fit_w = window.weights * window.valid * jnp.exp(-(t_w - 1 - jnp.arange(t_w)) / (0.5 * t_w))
     T = rigid_fit(both[:, :2], window.targets[:, :2], fit_w)
+    # On a straight corridor a half turn fits the positions nearly as well as none: the
+    # recogniser cannot tell the two apart, so large turns need an odometry failure too.
     moved = geometry.compose(T, both)
     misfit = lambda a: jnp.sum(
         fit_w * jnp.log1p(jnp.sum(jnp.square(a[:, :2] - window.targets[:, :2]), -1) / 4.0))
     agree = jnp.abs(geometry.angle_diff(window.targets[:, 2], moved[:, 2])) <= params.reset_yaw_rad
     agree_share = jnp.sum(fit_w * agree) / jnp.maximum(jnp.sum(fit_w), 1e-9)
-    fit_ok = failed & (misfit(moved) < 0.5 * misfit(both)) & (agree_share >= 0.7)
+    # A turn beyond _MAX_RELOCALIZE_TURN needs a tracking failure of the odometry in the
+    # window: a step four times its median or more.
+    steps = jnp.linalg.norm(window.increments[:, :2], axis=-1)
+    median = jnp.nanmedian(jnp.where(window.valid > 0, steps, jnp.nan))
+    failed = jnp.max(jnp.where(window.valid > 0, steps, 0.0)) > 4.0 * median
+    fit_ok = ((misfit(moved) < 0.5 * misfit(both)) & (agree_share >= 0.7)
+              & (failed | (jnp.abs(T[2]) <= _MAX_RELOCALIZE_TURN)))
     kk = jnp.maximum(k_lone, 0)
     T_lone = geometry.compose(targets[kk], geometry.inverse(predicted[kk]))
     T = jnp.where(fit_ok, T, T_lone)
