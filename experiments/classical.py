@@ -35,7 +35,7 @@ import time
 
 import numpy as np
 
-from jtopo import geometry, metrics
+from jtopo import atomic, geometry, metrics
 from jtopo.errors import JtopoError
 
 
@@ -113,19 +113,11 @@ def _absolute(gt: np.ndarray, inc: np.ndarray) -> np.ndarray:
   return np.array(geometry.compose(gt[0], geometry.accumulate(inc)), np.float64)
 
 
-def _write_text(path, text: str):
-  """Writes via a temporary file and a rename: a crash never leaves a half-written file."""
-  tmp = f"{path}.tmp-{os.getpid()}"
-  with open(tmp, "w", encoding="utf-8") as f:
-    f.write(text)
-  os.replace(tmp, path)
-
-
 def write_nodes_csv(path, node_poses):
   """`node,x_m,y_m,yaw_rad` with ids 0..K-1 (the format of `topometric.read_nodes_csv`)."""
   lines = ["node,x_m,y_m,yaw_rad"]
   lines += [f"{k},{x:.6f},{y:.6f},{yaw:.9f}" for k, (x, y, yaw) in enumerate(node_poses)]
-  _write_text(path, "\n".join(lines) + "\n")
+  atomic.write_text(path, "\n".join(lines) + "\n")
 
 
 def write_detections_csv(path, frames, nodes, probabilities):
@@ -133,7 +125,7 @@ def write_detections_csv(path, frames, nodes, probabilities):
   lines = ["frame,node,probability"]
   for f, ns, ps in zip(frames, nodes, probabilities):
     lines += [f"{int(f)},{int(n)},{float(p):.6g}" for n, p in zip(ns, ps)]
-  _write_text(path, "\n".join(lines) + "\n")
+  atomic.write_text(path, "\n".join(lines) + "\n")
 
 
 def _place_distances(name, map_frames, query_frames, topomap):
@@ -265,7 +257,7 @@ def write_fusion_inputs(route, out_dir, run_name: str = "query_run", vo: bool = 
       "place_accuracy": "best node within 1 m of the true position",
       "rows": rows,
   }
-  put(INPUTS_JSON, _write_text, json.dumps(summary, indent=2) + "\n")
+  put(INPUTS_JSON, atomic.write_text, json.dumps(summary, indent=2) + "\n")
   return summary
 
 

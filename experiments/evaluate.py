@@ -21,11 +21,10 @@ import json
 import math
 import os
 import sys
-import tempfile
 
 import numpy as np
 
-from jtopo import geometry, metrics, poses
+from jtopo import atomic, geometry, metrics, poses
 from jtopo.errors import JtopoError, LocatedError, PoseFileError
 
 
@@ -166,21 +165,15 @@ def check_json_path(path, inputs) -> None:
 
 def write_json(path, obj) -> None:
   """Writes `obj` as standard JSON via a temporary file and a rename (no half-written file)."""
-  folder = os.path.dirname(os.path.abspath(path))
+  text = json.dumps(_json_safe(obj), indent=2, allow_nan=False)
   try:
-    os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{os.path.basename(path)}.", suffix=".tmp", dir=folder)
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
   except OSError as e:
     raise LocatedError(path, f"cannot create the file: {e.strerror or e}", key="--json") from None
   try:
-    with os.fdopen(fd, "w") as f:
-      json.dump(_json_safe(obj), f, indent=2, allow_nan=False)
-    os.replace(tmp, path)
-  except BaseException as e:
-    os.unlink(tmp)
-    if isinstance(e, OSError):
-      raise LocatedError(path, f"cannot write: {e.strerror or e}", key="--json") from None
-    raise
+    atomic.write_text(path, text, mode=0o600)
+  except OSError as e:
+    raise LocatedError(path, f"cannot write: {e.strerror or e}", key="--json") from None
 
 
 def main(argv=None) -> int:

@@ -48,7 +48,7 @@ import numpy as np
 import orbax.checkpoint as ocp
 from orbax.checkpoint import checkpoint_managers as ocm
 
-from jtopo import pure
+from jtopo import atomic, pure
 from jtopo.errors import CheckpointError
 
 FORMAT_VERSION = 1
@@ -84,9 +84,8 @@ def _file_digests(step_dir: pathlib.Path) -> dict[str, str]:
 def write_manifest(step_dir) -> None:
   """Records the SHA-256 of every file of a complete step (`MANIFEST`, written atomically)."""
   step_dir = pathlib.Path(step_dir)
-  tmp = step_dir / f".tmp-{MANIFEST}"
-  tmp.write_text(json.dumps(_file_digests(step_dir), indent=1, sort_keys=True) + "\n")
-  os.replace(tmp, step_dir / MANIFEST)
+  atomic.write_text(step_dir / MANIFEST,
+                    json.dumps(_file_digests(step_dir), indent=1, sort_keys=True) + "\n")
 
 
 def verify_step(step_dir) -> str | None:

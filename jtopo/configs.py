@@ -22,12 +22,12 @@ from __future__ import annotations
 import ast
 import importlib.util
 import json
-import os
 import pathlib
 from typing import Iterable, Sequence
 
 import ml_collections
 
+from jtopo import atomic
 from jtopo.errors import ConfigError
 
 
@@ -171,9 +171,7 @@ def to_dict(config) -> dict:
 def write_json(config, path) -> pathlib.Path:
   """Writes the resolved config as JSON, atomically."""
   path = pathlib.Path(path)
-  tmp = path.with_name(f".tmp-{os.getpid()}-{path.name}")
-  tmp.write_text(json.dumps(to_dict(config), indent=2, sort_keys=True) + "\n")
-  os.replace(tmp, path)
+  atomic.write_text(path, json.dumps(to_dict(config), indent=2, sort_keys=True) + "\n")
   return path
 
 

@@ -32,7 +32,7 @@ import time
 import ml_collections
 import numpy as np
 
-from jtopo import configs, geometry, metrics, plots
+from jtopo import atomic, configs, geometry, metrics, plots
 from jtopo.errors import ConfigError, RouteError
 
 VO_PREDICTIONS = "vo_predictions_{run}.csv"
@@ -178,9 +178,7 @@ def write_fuse_inputs(folder, run, vo_poses: dict, node_poses, place_probs: dict
   names = []
 
   def put(name, text):
-    tmp = folder / f".tmp-{name}"
-    tmp.write_text(text)
-    os.replace(tmp, folder / name)
+    atomic.write_text(folder / name, text)
     names.append(name)
 
   put("nodes.csv", "node,x_m,y_m,yaw_rad\n" + "".join(
@@ -321,9 +319,8 @@ def run_topometric(config: ml_collections.ConfigDict, workdir, say=print) -> dic
       r_err_deg_per_m_topometric=head["topometric"]["r_err_deg_per_m"],
       t_err_percent_paper_mode=head["paper_mode"]["t_err_percent"],
       improvement_t=head["improvement_t"], accepted_matches=head["accepted_matches"])
-  tmp = workdir / ".tmp-results.json"
-  tmp.write_text(json.dumps(results, indent=2, sort_keys=True, default=float) + "\n")
-  os.replace(tmp, workdir / "results.json")
+  atomic.write_text(workdir / "results.json",
+                    json.dumps(results, indent=2, sort_keys=True, default=float) + "\n")
   say(f"\nTable 5 ({route.name}, {run.name}, {results['path_length_m']:.0f} m, lengths "
       f"{', '.join(f'{x:g}' for x in lengths)} m; LocNet accuracy within 1 m: "
       f"{place.get('accuracy_1m_percent', float('nan')):.1f} %)")

@@ -19,13 +19,11 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import os
-import tempfile
 from typing import Iterator, Sequence
 
 import numpy as np
 
-from jtopo import geometry
+from jtopo import atomic, geometry
 from jtopo.errors import PoseFileError
 
 ROUTE_CSV_HEADER = ("frame", "timestamp_s", "x_m", "y_m", "yaw_rad")
@@ -194,21 +192,6 @@ def read_kitti(path, *, rotation_tol: float = ROTATION_TOL):
   return poses, stamps
 
 
-def _atomic_write(path, text: str):
-  """Writes `text` to `path` via a temporary file and a rename: never a half-written file."""
-  path = os.fspath(path)
-  directory = os.path.dirname(os.path.abspath(path))
-  fd, tmp = tempfile.mkstemp(prefix=".tmp-", dir=directory)
-  try:
-    with os.fdopen(fd, "w", encoding="utf-8") as f:
-      f.write(text)
-    os.replace(tmp, path)
-  except BaseException:
-    if os.path.exists(tmp):
-      os.unlink(tmp)
-    raise
-
-
 def write_kitti(path, poses, timestamps_s=None):
   """Writes `[N, 4, 4]` or `[N, 3, 4]` poses as KITTI lines (13 columns with timestamps)."""
   poses = np.asarray(poses, np.float64)
@@ -219,7 +202,7 @@ def write_kitti(path, poses, timestamps_s=None):
   for i, row in enumerate(flat):
     vals = ([float(timestamps_s[i])] if timestamps_s is not None else []) + row.tolist()
     lines.append(" ".join(f"{v:.9e}" for v in vals))
-  _atomic_write(path, "\n".join(lines) + "\n")
+  atomic.write_text(path, "\n".join(lines) + "\n", mode=0o600)
 
 
 TUM_COLUMNS = ("timestamp", "tx", "ty", "tz", "qx", "qy", "qz", "qw")
@@ -259,7 +242,7 @@ def write_tum(path, timestamps_s, poses):
   for t, T, qq in zip(timestamps_s, poses, q):
     vals = [float(t)] + T[:3, 3].tolist() + qq.tolist()
     lines.append(" ".join(f"{v:.9f}" for v in vals))
-  _atomic_write(path, "\n".join(lines) + "\n")
+  atomic.write_text(path, "\n".join(lines) + "\n", mode=0o600)
 
 
 def read_route_csv(path) -> RouteTrajectory:
@@ -309,7 +292,7 @@ def write_route_csv(path, traj: RouteTrajectory):
   lines = [",".join(ROUTE_CSV_HEADER)]
   for f, t, (x, y, yaw) in zip(traj.frames, traj.timestamps_s, poses):
     lines.append(f"{int(f)},{float(t):.6f},{x:.6f},{y:.6f},{yaw:.9f}")
-  _atomic_write(path, "\n".join(lines) + "\n")
+  atomic.write_text(path, "\n".join(lines) + "\n", mode=0o600)
 
 
 # The SE(3) embedding of SE(2) poses that each export format gets by default: KITTI's camera

@@ -26,7 +26,7 @@ import re
 import time
 from typing import Callable, Sequence
 
-from jtopo import configs
+from jtopo import atomic, configs
 from jtopo.errors import ConfigError, JtopoError
 
 
@@ -122,9 +122,8 @@ def run_sweep(config_spec: str, sweeps: Sequence[str], workdir, *,
     runs.append(row)
   out = {"config": config_spec, "base_overrides": list(base_overrides),
          "sweep": {k: v for k, v in parsed}, "runs": runs}
-  tmp = workdir / ".tmp-sweep.json"
-  tmp.write_text(json.dumps(out, indent=2, sort_keys=True, default=str) + "\n")
-  os.replace(tmp, workdir / "sweep.json")
+  atomic.write_text(workdir / "sweep.json",
+                    json.dumps(out, indent=2, sort_keys=True, default=str) + "\n")
   say("\n" + format_sweep(out))
   return out
 

@@ -40,6 +40,7 @@ import cv2
 import numpy as np
 from scipy import spatial
 
+from jtopo import atomic
 from jtopo.data import route as route_lib
 from jtopo.errors import ConfigError, RouteError
 
@@ -131,9 +132,7 @@ class TopologicalMap:
   def save(self, route_dir) -> pathlib.Path:
     """Writes `<route_dir>/topomap.json` atomically (a crash never leaves half a map)."""
     path = pathlib.Path(route_dir) / TOPOMAP_JSON
-    tmp = path.with_name(f".tmp-{os.getpid()}-{path.name}")
-    tmp.write_text(json.dumps(self.to_json()) + "\n")
-    os.replace(tmp, path)
+    atomic.write_text(path, json.dumps(self.to_json()) + "\n")
     return path
 
   @staticmethod

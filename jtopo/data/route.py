@@ -36,6 +36,7 @@ from typing import Any, Iterator
 import cv2
 import numpy as np
 
+from jtopo import atomic
 from jtopo import poses as poses_lib
 from jtopo.errors import ImageError, PoseFileError, RouteError
 
@@ -317,9 +318,7 @@ def read_route_json(root) -> dict:
 
 
 def _write_json_atomic(path: pathlib.Path, obj: Any):
-  tmp = path.with_name(f".tmp-{path.name}")
-  tmp.write_text(json.dumps(obj, indent=2, sort_keys=True) + "\n")
-  os.replace(tmp, path)
+  atomic.write_text(path, json.dumps(obj, indent=2, sort_keys=True) + "\n")
 
 
 class TraversalWriter:

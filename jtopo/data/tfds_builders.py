@@ -52,7 +52,7 @@ import numpy as np
 import tensorflow_datasets as tfds
 from tensorflow_datasets.core import shuffle as tfds_shuffle
 
-from jtopo import geometry
+from jtopo import atomic, geometry
 from jtopo.data import keyframes as keyframes_lib
 from jtopo.data import route as route_lib
 from jtopo.errors import DataDirError, ImageError, RouteError
@@ -445,7 +445,6 @@ def build_datasets(route_dir, data_dir, *, kinds=("vo", "places"), keyframe_kwar
       raise DataDirError(data_dir, f"cannot write the {BUILDERS[kind].name} build: "
                          f"{e.strerror or e}") from None
     stamp = dict(expected, files=_file_sizes(vdir))
-    tmp = vdir / f".tmp-{STAMP}"
-    tmp.write_text(json.dumps(stamp, indent=2) + "\n")
-    os.replace(tmp, vdir / STAMP)  # written last: its presence means the build is complete
+    # Written last: its presence means the build is complete.
+    atomic.write_text(vdir / STAMP, json.dumps(stamp, indent=2) + "\n")
   return _open(route, data_dir, kinds, route_fp)

@@ -18,6 +18,7 @@ import tempfile
 import numpy as np
 import vizdoom
 
+from jtopo import atomic
 from jtopo.errors import ConfigError
 
 METRES_PER_UNIT = 1.0 / 32.0
@@ -178,10 +179,8 @@ def open_doors_wad(wad: str, map_name: str) -> pathlib.Path:
                                  name.encode("ascii")))
     payload.append(data)
     offset += len(data)
-  tmp = out.with_name(f".{out.name}.{os.getpid()}")
-  tmp.write_bytes(struct.pack("<4sii", b"PWAD", len(body), offset) + b"".join(payload)
-                  + b"".join(directory))
-  os.replace(tmp, out)
+  atomic.write_bytes(out, struct.pack("<4sii", b"PWAD", len(body), offset) + b"".join(payload)
+                     + b"".join(directory))
   return out
 
 

@@ -36,7 +36,7 @@ import ml_collections
 import numpy as np
 from jax.experimental import multihost_utils
 
-from jtopo import configs, inference
+from jtopo import atomic, configs, inference
 from jtopo.errors import ConfigError
 
 LOCK_FILE = ".lock"
@@ -77,9 +77,7 @@ def prepare(workdir) -> pathlib.Path:
 
 def write_json(path: pathlib.Path, obj, **kwargs) -> None:
   """`obj` as JSON in `path`, written to a temporary name and renamed."""
-  tmp = path.with_name(f".tmp-{path.name}")
-  tmp.write_text(json.dumps(obj, **kwargs) + "\n")
-  os.replace(tmp, path)
+  atomic.write_text(path, json.dumps(obj, **kwargs) + "\n")
 
 
 # ----------------------------------------------------------------------------- the lock
@@ -283,9 +281,7 @@ def trim_metrics(workdir: pathlib.Path, step: int | None) -> int:
     elif line.strip():
       dropped += 1
   if dropped:
-    tmp = path.with_name(f".tmp-{os.getpid()}-{METRICS}")
-    tmp.write_text("".join(line + "\n" for line in keep))
-    os.replace(tmp, path)
+    atomic.write_text(path, "".join(line + "\n" for line in keep))
   return dropped
 
 
