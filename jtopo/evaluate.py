@@ -32,7 +32,7 @@ import time
 import ml_collections
 import numpy as np
 
-from jtopo import atomic, configs, geometry, metrics, plots
+from jtopo import atomic, configs, geometry, metrics, plots, tables
 from jtopo.errors import ConfigError, RouteError
 
 VO_PREDICTIONS = "vo_predictions_{run}.csv"
@@ -127,18 +127,18 @@ def _row(name: str, gt, est, lengths) -> dict:
 
 def format_table5(rows: list[dict]) -> str:
   """The paper's Table 5: metric (VO) vs topometric, with the localization shares and ATE."""
-  head = (f"{'inputs':<22} {'metric t %':>10} {'r deg/m':>8} {'topo t %':>9} {'r deg/m':>8} "
-          f"{'improv. x':>9} {'<=1 m %':>8} {'<=2 m %':>8} {'ATE m':>7} {'matches':>8} "
-          f"{'paper t %':>9}")
-  lines = [head, "-" * len(head)]
+  header = ["inputs", "metric t %", "r deg/m", "topo t %", "r deg/m", "improv. x", "<=1 m %",
+            "<=2 m %", "ATE m", "matches", "paper t %"]
+  cells = []
   for r in rows:
     m, t = r["metric"], r["topometric"]
-    lines.append(f"{r['method']:<22} {m['t_err_percent']:>10.2f} {m['r_err_deg_per_m']:>8.3f} "
-                 f"{t['t_err_percent']:>9.2f} {t['r_err_deg_per_m']:>8.3f} "
-                 f"{r['improvement_t']:>9.2f} {t['within_1m_percent']:>8.1f} "
-                 f"{t['within_2m_percent']:>8.1f} {t['ate_m']:>7.2f} "
-                 f"{r['accepted_matches']:>8d} {r['paper_mode']['t_err_percent']:>9.2f}")
-  return "\n".join(lines)
+    cells.append([r["method"], f"{m['t_err_percent']:.2f}", f"{m['r_err_deg_per_m']:.3f}",
+                  f"{t['t_err_percent']:.2f}", f"{t['r_err_deg_per_m']:.3f}",
+                  f"{r['improvement_t']:.2f}", f"{t['within_1m_percent']:.1f}",
+                  f"{t['within_2m_percent']:.1f}", f"{t['ate_m']:.2f}", r["accepted_matches"],
+                  f"{r['paper_mode']['t_err_percent']:.2f}"])
+  return tables.format_table(header, cells, align="<" + ">" * 10, sep=" ", rule=True,
+                             min_widths=(22, 10, 8, 9, 8, 9, 8, 8, 7, 8, 9))
 
 
 def _fuse_row(label, gt, origin, inc, nodes, params, lengths, *, place_probs=None,

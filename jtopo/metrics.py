@@ -27,7 +27,7 @@ from typing import Sequence
 
 import numpy as np
 
-from jtopo import geometry
+from jtopo import geometry, tables
 
 KITTI_LENGTHS_M = (100, 200, 300, 400, 500, 600, 700, 800)
 SHORT_LENGTHS_M = (10, 20, 30, 40, 50, 60, 70, 80)
@@ -196,15 +196,12 @@ def place_accuracy(pred_xy, gt_xy, radius_m: float = 1.0) -> float:
 
 def format_kitti_table(result: KittiResult, ate_m: float | None = None, title: str = "") -> str:
   """The overall and per-length errors as a plain-text table with units in the headers."""
-  lines = []
-  if title:
-    lines.append(title)
-  lines.append(f"{'length_m':>10} {'segments':>9} {'t_err_percent':>14} {'r_err_deg_per_m':>16}")
-  for p in result.per_length:
-    lines.append(f"{p.length_m:>10.0f} {p.num_segments:>9d} {p.t_err_percent:>14.4f} "
-                 f"{p.r_err_deg_per_m:>16.6f}")
-  lines.append(f"{'all':>10} {result.num_segments:>9d} {result.t_err_percent:>14.4f} "
-               f"{result.r_err_deg_per_m:>16.6f}")
+  rows = [[f"{p.length_m:.0f}", p.num_segments, f"{p.t_err_percent:.4f}",
+           f"{p.r_err_deg_per_m:.6f}"] for p in result.per_length]
+  rows.append(["all", result.num_segments, f"{result.t_err_percent:.4f}",
+               f"{result.r_err_deg_per_m:.6f}"])
+  text = tables.format_table(["length_m", "segments", "t_err_percent", "r_err_deg_per_m"], rows,
+                             align=">", sep=" ", min_widths=(10, 9, 14, 16), title=title)
   if ate_m is not None and math.isfinite(ate_m):
-    lines.append(f"ate_m = {ate_m:.4f}")
-  return "\n".join(lines)
+    text += f"\nate_m = {ate_m:.4f}"
+  return text

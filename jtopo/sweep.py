@@ -26,7 +26,7 @@ import re
 import time
 from typing import Callable, Sequence
 
-from jtopo import atomic, configs
+from jtopo import atomic, configs, tables
 from jtopo.errors import ConfigError, JtopoError
 
 
@@ -141,7 +141,7 @@ def format_sweep(sweep: dict) -> str:
     numeric = [k for k in ok[0] if k != "overrides" and isinstance(ok[0][k], (int, float))
                and not isinstance(ok[0][k], bool) and all(k in r for r in ok)]
     rows = [[r["overrides"][k] for k in keys] + [f"{r[k]:.4g}" for k in numeric] for r in ok]
-    text = evaluation._table(keys + numeric, rows)
+    text = tables.format_table(keys + numeric, rows, rule=True)
   else:
     text = "no run finished"
   for r in failed:

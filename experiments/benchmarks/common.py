@@ -24,6 +24,8 @@ from typing import Callable, Sequence
 
 import numpy as np
 
+from jtopo import tables
+
 DEFAULT_DIR = pathlib.Path("runs") / "benchmarks"
 REPO = pathlib.Path(__file__).resolve().parents[2]
 
@@ -86,21 +88,10 @@ def _jsonable(x):
 def print_table(rows: Sequence[dict], columns: Sequence[tuple[str, str, str]],
                 title: str = "") -> None:
   """Prints `rows` as an aligned table; `columns` are `(key, header, format)` triples."""
-  cells = [[h for _, h, _ in columns]]
-  for r in rows:
-    line = []
-    for key, _, fmt in columns:
-      v = r.get(key)
-      line.append("-" if v is None or (isinstance(v, float) and np.isnan(v))
-                  else format(v, fmt))
-    cells.append(line)
-  widths = [max(len(c[i]) for c in cells) for i in range(len(columns))]
-  if title:
-    print(title)
-  for j, line in enumerate(cells):
-    print("  ".join(c.rjust(w) if j or i else c.ljust(w)
-                    for i, (c, w) in enumerate(zip(line, widths))))
-  sys.stdout.flush()
+  cells = [["-" if v is None or (isinstance(v, float) and np.isnan(v)) else format(v, fmt)
+            for v, fmt in ((r.get(key), fmt) for key, _, fmt in columns)] for r in rows]
+  print(tables.format_table([h for _, h, _ in columns], cells,
+                            align=">", title=title), flush=True)
 
 
 # ----------------------------------------------------------------------------- timing

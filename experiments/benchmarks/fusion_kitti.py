@@ -25,7 +25,7 @@ import time
 
 import numpy as np
 
-from jtopo import geometry, metrics, poses, topometric
+from jtopo import geometry, metrics, poses, tables, topometric
 
 REPO = pathlib.Path(__file__).resolve().parents[2]
 DEFAULT_GT = pathlib.Path(os.environ.get("JTOPO_SHARED", REPO.parent / "shared")) / "data" / \
@@ -158,16 +158,15 @@ def run(gt, seed: int = 0, variants=VARIANTS, lengths=metrics.KITTI_LENGTHS_M) -
 
 
 def format_table(results: dict) -> str:
-  lines = [f"{'variant':<10} {'method':<9} {'t_err_percent':>13} {'r_err_deg_per_m':>15} "
-           f"{'ate_m':>8} {'accepted':>9} {'wrong_used':>10}"]
+  cells = []
   for variant, rows in results.items():
     for method in ("odometry", "default", "paper"):
       r = rows[method]
-      acc = f"{r['accepted']:>9d} {r['accepted_wrong']:>10d}" if "accepted" in r else \
-          f"{'':>9} {'':>10}"
-      lines.append(f"{variant:<10} {method:<9} {r['t_err_percent']:>13.3f} "
-                   f"{r['r_err_deg_per_m']:>15.5f} {r['ate_m']:>8.2f} {acc}")
-  return "\n".join(lines)
+      cells.append([variant, method, f"{r['t_err_percent']:.3f}", f"{r['r_err_deg_per_m']:.5f}",
+                    f"{r['ate_m']:.2f}", r.get("accepted", ""), r.get("accepted_wrong", "")])
+  return tables.format_table(["variant", "method", "t_err_percent", "r_err_deg_per_m", "ate_m",
+                              "accepted", "wrong_used"], cells, align="<<>>>>>", sep=" ",
+                             min_widths=(10, 9, 13, 15, 8, 9, 10))
 
 
 def main(argv=None):

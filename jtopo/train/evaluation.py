@@ -18,7 +18,7 @@ from typing import Sequence
 import jax
 import numpy as np
 
-from jtopo import geometry, metrics
+from jtopo import geometry, metrics, tables
 
 
 def segment_lengths(path_length_m: float, count: int = 8) -> tuple[float, ...]:
@@ -148,13 +148,6 @@ def format_params(n: int) -> str:
   return f"{n / 1e6:.1f}M" if n >= 1e5 else f"{n / 1e3:.1f}k"
 
 
-def _table(headers, rows) -> str:
-  cells = [list(map(str, headers))] + [[str(c) for c in r] for r in rows]
-  widths = [max(len(r[i]) for r in cells) for i in range(len(headers))]
-  line = lambda r: "  ".join(c.ljust(w) for c, w in zip(r, widths)).rstrip()
-  return "\n".join([line(cells[0]), line(["-" * w for w in widths])] + [line(r) for r in cells[1:]])
-
-
 def format_tables(results: Sequence[dict], extra_columns: Sequence[str] = ()) -> str:
   """The paper's tables for a list of `results.json` objects.
 
@@ -173,20 +166,19 @@ def format_tables(results: Sequence[dict], extra_columns: Sequence[str] = ()) ->
     span = ", ".join(f"{a:g}..{b:g} m" for a, b in lengths)
     out.append(f"Tables 1-2: visual odometry on {_runs(vo)} (KITTI metric, segments {span})")
     r2 = lambda r, k: (f"{r['motion_r2'][k]:.2f}" if "motion_r2" in r else "-")
-    out.append(_table(ex + ["method", "t_err_percent", "r_err_deg_per_m", "ate_m", "r2_dx",
-                            "r2_dtheta", "segments", "train_s"],
-                      [exv(r) + [r["method"], f"{r['t_err_percent']:.2f}",
-                                 f"{r['r_err_deg_per_m']:.4f}", f"{r['ate_m']:.2f}",
-                                 r2(r, "dx"), r2(r, "dtheta"), r["num_segments"],
-                                 f"{r.get('train_time_s', 0):.0f}"]
-                       for r in vo]))
+    header = ex + ["method", "t_err_percent", "r_err_deg_per_m", "ate_m", "r2_dx", "r2_dtheta",
+                   "segments", "train_s"]
+    rows = [exv(r) + [r["method"], f"{r['t_err_percent']:.2f}", f"{r['r_err_deg_per_m']:.4f}",
+                      f"{r['ate_m']:.2f}", r2(r, "dx"), r2(r, "dtheta"), r["num_segments"],
+                      f"{r.get('train_time_s', 0):.0f}"] for r in vo]
+    out.append(tables.format_table(header, rows, rule=True))
   if pl:
     out.append(f"Tables 3-4: place recognition on {_runs(pl)} (accuracy within 1 m)")
-    out.append(_table(ex + ["classifier", "depth", "params", "accuracy_percent", "train_s"],
-                      [exv(r) + [r["method"], model_depth(r["model"]),
-                                 format_params(r["num_params"]),
-                                 f"{r['accuracy_1m_percent']:.1f}",
-                                 f"{r.get('train_time_s', 0):.0f}"] for r in pl]))
+    header = ex + ["classifier", "depth", "params", "accuracy_percent", "train_s"]
+    rows = [exv(r) + [r["method"], model_depth(r["model"]), format_params(r["num_params"]),
+                      f"{r['accuracy_1m_percent']:.1f}", f"{r.get('train_time_s', 0):.0f}"]
+            for r in pl]
+    out.append(tables.format_table(header, rows, rule=True))
   return "\n\n".join(out)
 
 
