@@ -76,12 +76,11 @@ def run(route, run_name: str = "query_run", vo: bool = True, say=print) -> dict:
       t0 = time.time()
       inc = np.asarray(fn(), np.float64)
       est = np.array(geometry.compose(gt[0], geometry.accumulate(inc)), np.float64)
-      r = metrics.kitti_errors(gt, est, lengths=lengths)
-      rows.append({"method": name, "task": "vo", "t_err_percent": r.t_err_percent,
-                   "r_err_deg_per_m": r.r_err_deg_per_m, "ate_m": metrics.ate(gt, est),
-                   "lengths_m": list(lengths), "time_s": time.time() - t0})
-      say(f"{name}: t_err_percent {r.t_err_percent:.2f}, r_err_deg_per_m "
-          f"{r.r_err_deg_per_m:.4f} ({time.time() - t0:.0f} s)")
+      row = metrics.error_row(gt, est, lengths)
+      rows.append({"method": name, "task": "vo", **row, "lengths_m": list(lengths),
+                   "time_s": time.time() - t0})
+      say(f"{name}: t_err_percent {row['t_err_percent']:.2f}, r_err_deg_per_m "
+          f"{row['r_err_deg_per_m']:.4f} ({time.time() - t0:.0f} s)")
   return {"route": os.fspath(route.root), "route_name": route.name, "run": run_name,
           "conditions": route.meta.get("query_conditions"), "rows": rows}
 
@@ -234,14 +233,12 @@ def write_fusion_inputs(route, out_dir, run_name: str = "query_run", vo: bool = 
       t0 = time.time()
       est = _absolute(gt, np.asarray(fn(), np.float64))
       put(f"vo_{key}.csv", poses.write_route_csv, poses.RouteTrajectory(frames, stamps, est))
-      r = metrics.kitti_errors(gt, est, lengths=lengths)
-      row = {"method": method, "task": "vo", "t_err_percent": r.t_err_percent,
-             "r_err_deg_per_m": r.r_err_deg_per_m, "ate_m": metrics.ate(gt, est),
+      row = {"method": method, "task": "vo", **metrics.error_row(gt, est, lengths),
              "lengths_m": list(lengths)}
       odometry[key] = {"file": f"vo_{key}.csv", **row}
       rows.append({**row, "time_s": time.time() - t0})
-      say(f"{method}: t_err_percent {r.t_err_percent:.2f}, r_err_deg_per_m "
-          f"{r.r_err_deg_per_m:.4f}, ATE {row['ate_m']:.2f} m ({time.time() - t0:.0f} s)")
+      say(f"{method}: t_err_percent {row['t_err_percent']:.2f}, r_err_deg_per_m "
+          f"{row['r_err_deg_per_m']:.4f}, ATE {row['ate_m']:.2f} m ({time.time() - t0:.0f} s)")
 
   summary = {
       "route": os.fspath(route.root), "route_name": route.name, "run": run_name,

@@ -115,14 +115,9 @@ def fusion_params(config):
 
 
 def _row(name: str, gt, est, lengths) -> dict:
-  r = metrics.kitti_errors(gt, est, lengths=lengths)
   err = np.linalg.norm(est[:, :2] - gt[:, :2], axis=1)
-  return {"method": name, "t_err_percent": r.t_err_percent,
-          "r_err_deg_per_m": r.r_err_deg_per_m, "ate_m": metrics.ate(gt, est),
-          "max_error_m": float(np.max(err)),
-          "within_1m_percent": float(100 * np.mean(err <= 1.0)),
-          "within_2m_percent": float(100 * np.mean(err <= 2.0)),
-          "num_segments": r.num_segments}
+  return {"method": name, "max_error_m": float(np.max(err)),
+          **metrics.error_row(gt, est, lengths, within_m=(1, 2), segments=True)}
 
 
 def format_table5(rows: list[dict]) -> str:

@@ -194,6 +194,31 @@ def place_accuracy(pred_xy, gt_xy, radius_m: float = 1.0) -> float:
   return float(np.mean(np.linalg.norm(p[:, :2] - g[:, :2], axis=1) <= radius_m))
 
 
+def error_row(gt, est, lengths: Sequence[float] = KITTI_LENGTHS_M, *,
+              within_m: Sequence[float] = (), segments: bool = False) -> dict:
+  """One estimate's result row: KITTI errors at `lengths`, ATE, and shares close to the truth.
+
+  Keys: `t_err_percent`, `r_err_deg_per_m`, `ate_m`; then `within_<r>m_percent` for each radius
+  `r` of `within_m` (the percentage of poses within `r` metres of the truth in x, y); then
+  `num_segments` when `segments`.
+
+  >>> import numpy as np
+  >>> gt = np.stack([np.arange(200.0), np.zeros(200), np.zeros(200)], -1)
+  >>> row = error_row(gt, gt * np.array([1.02, 1.0, 1.0]), lengths=(50, 100), within_m=(1,))
+  >>> sorted(row), round(row["t_err_percent"], 6), row["within_1m_percent"]
+  (['ate_m', 'r_err_deg_per_m', 't_err_percent', 'within_1m_percent'], 2.032, 25.5)
+  """
+  r = kitti_errors(gt, est, lengths=lengths)
+  row = {"t_err_percent": r.t_err_percent, "r_err_deg_per_m": r.r_err_deg_per_m,
+         "ate_m": ate(gt, est)}
+  for radius in within_m:
+    row[f"within_{radius:g}m_percent"] = 100.0 * place_accuracy(np.asarray(est)[:, :2],
+                                                                np.asarray(gt)[:, :2], radius)
+  if segments:
+    row["num_segments"] = r.num_segments
+  return row
+
+
 def format_kitti_table(result: KittiResult, ate_m: float | None = None, title: str = "") -> str:
   """The overall and per-length errors as a plain-text table with units in the headers."""
   rows = [[f"{p.length_m:.0f}", p.num_segments, f"{p.t_err_percent:.4f}",

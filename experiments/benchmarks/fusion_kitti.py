@@ -132,21 +132,15 @@ def paper_params():
   return topometric.FusionParams()
 
 
-def evaluate(gt, est, lengths=metrics.KITTI_LENGTHS_M) -> dict:
-  r = metrics.kitti_errors(gt, est, lengths=lengths)
-  return {"t_err_percent": r.t_err_percent, "r_err_deg_per_m": r.r_err_deg_per_m,
-          "ate_m": metrics.ate(gt, est)}
-
-
 def run(gt, seed: int = 0, variants=VARIANTS, lengths=metrics.KITTI_LENGTHS_M) -> dict:
   """All rows of the table: {variant: {"odometry"|"default"|"paper": metrics dict}}."""
   results = {}
   for variant in variants:
     w = make_workload(gt, variant, seed)
-    rows = {"odometry": evaluate(w.gt, w.vo, lengths)}
+    rows = {"odometry": metrics.error_row(w.gt, w.vo, lengths)}
     for mode in ("default", "paper"):
       est, accepted, secs = fuse(w, mode)
-      row = evaluate(w.gt, est, lengths)
+      row = metrics.error_row(w.gt, est, lengths)
       row["accepted"] = int(accepted.sum())
       row["accepted_wrong"] = int(np.isin(w.det_frames[w.det_wrong],
                                           np.nonzero(accepted)[0]).sum())

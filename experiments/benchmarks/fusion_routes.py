@@ -110,20 +110,6 @@ def _ratio(vo_t: float, fused_t: float) -> float:
   return vo_t / fused_t
 
 
-def _within_percent(gt: np.ndarray, est: np.ndarray, radius_m: float) -> float:
-  return 100.0 * float(np.mean(np.linalg.norm(est[:, :2] - gt[:, :2], axis=1) <= radius_m))
-
-
-def trajectory_metrics(gt: np.ndarray, est: np.ndarray, lengths) -> dict:
-  """KITTI errors at `lengths`, ATE and the shares within 1 m and 2 m of one trajectory."""
-  from jtopo import metrics
-
-  r = metrics.kitti_errors(gt, est, lengths=lengths)
-  return {"t_err_percent": r.t_err_percent, "r_err_deg_per_m": r.r_err_deg_per_m,
-          "ate_m": metrics.ate(gt, est), "within_1m_percent": _within_percent(gt, est, 1.0),
-          "within_2m_percent": _within_percent(gt, est, 2.0)}
-
-
 def write_oracle_places(path: pathlib.Path, frames, node_ids, nearest) -> pathlib.Path:
   """Writes `path`: for every frame, its nearest node (`node_ids[nearest]`) with probability
   `ORACLE_PROBABILITY`. The fusion of these detections bounds what any recogniser of these
@@ -171,7 +157,7 @@ def evaluate_workload(inputs_dir, fused_dir, odometry=tuple(ODOMETRY), places=tu
     vo_path = inputs_dir / f"vo_{odo}.csv"
     if not vo_path.exists():
       continue  # no ORB RGB-D on a route without depth
-    vo = trajectory_metrics(gt, poses.read_route_csv(vo_path).poses, lengths)
+    vo = metrics.error_row(gt, poses.read_route_csv(vo_path).poses, lengths, within_m=(1, 2))
     for place in places:
       places_path = oracle_path if place == "oracle" else inputs_dir / f"places_{place}.csv"
       if not places_path.exists():
@@ -184,7 +170,8 @@ def evaluate_workload(inputs_dir, fused_dir, odometry=tuple(ODOMETRY), places=tu
         out = fused_dir / f"{odo}_{place}_{mode}.csv"
         result = fuse.fuse_files(vo_path, inputs_dir / "nodes.csv", places_path, out,
                                  mode=mode)
-        fused = trajectory_metrics(gt, poses.read_route_csv(out).poses, lengths)
+        fused = metrics.error_row(gt, poses.read_route_csv(out).poses, lengths,
+                                       within_m=(1, 2))
         row.update({f"{mode}_{k}": v for k, v in fused.items()})
         row[f"{mode}_improvement"] = _ratio(vo["t_err_percent"], fused["t_err_percent"])
         row[f"{mode}_matches_used"] = int(np.asarray(result.accepted).sum())
