@@ -23,11 +23,6 @@ jtopo.enable_compilation_cache()
 
 REPO = pathlib.Path(__file__).resolve().parent.parent
 
-# The PyTorch side of the reference models: imported by the tests that need torch (through
-# `require_module`), never collected on its own (`--doctest-modules` would import it).
-collect_ignore = ["torch_reference.py"]
-
-
 def missing(reason: str, env: str):
   """Skips the test with `reason`, or fails it when the environment variable `env` is 1."""
   if os.environ.get(env) == "1":

@@ -1,6 +1,6 @@
 """ImageNet weight import: torchvision-layout PyTorch models -> jtopo's Flax models, same outputs.
 
-The PyTorch side is `tests/torch_reference.py` (torchvision's layout, written here). Tests that
+The PyTorch side is `experiments/benchmarks/torch_models.py` (torchvision's layout). Tests that
 need torch skip without it, and fail instead under `JTOPO_REQUIRE_TORCH=1` (CI).
 """
 
@@ -43,7 +43,7 @@ def _save_both(torch, net, tmp_path):
 @pytest.mark.parametrize("fmt", ["safetensors", "pth"])
 def test_densenet_import_matches_torch(tmp_path, fmt):
   torch = require_torch()
-  from tests import torch_reference as tr
+  from experiments.benchmarks import torch_models as tr
   ref = tr.DenseNet(TINY_DENSE["block_layers"], TINY_DENSE["growth_rate"],
                     TINY_DENSE["init_features"], bn_size=2, num_classes=7)
   tr.randomize_batchnorm(ref)
@@ -64,7 +64,7 @@ def test_densenet_import_matches_torch(tmp_path, fmt):
 @pytest.mark.parametrize("depth", [34, 50])
 def test_resnet_import_matches_torch(tmp_path, depth):
   torch = require_torch()
-  from tests import torch_reference as tr
+  from experiments.benchmarks import torch_models as tr
   block = tr.BasicBlock if depth == 34 else tr.Bottleneck
   ref = tr.ResNet(block, (1, 2, 1, 1), widths=(8, 8, 16, 16), num_classes=5)
   tr.randomize_batchnorm(ref, seed=depth)
@@ -81,7 +81,7 @@ def test_resnet_import_matches_torch(tmp_path, depth):
 
 def test_locnet_backbone_takes_imagenet_weights_and_keeps_its_head(tmp_path):
   torch = require_torch()
-  from tests import torch_reference as tr
+  from experiments.benchmarks import torch_models as tr
   ref = tr.DenseNet((1, 1, 1, 1), 4, 8, num_classes=1000)
   tr.randomize_batchnorm(ref)
   st, _ = _save_both(torch, ref, tmp_path)
@@ -101,7 +101,7 @@ def test_locnet_backbone_takes_imagenet_weights_and_keeps_its_head(tmp_path):
 
 def test_grey_model_sums_the_rgb_stem(tmp_path):
   torch = require_torch()
-  from tests import torch_reference as tr
+  from experiments.benchmarks import torch_models as tr
   ref = tr.DenseNet((1, 1), 4, 8, num_classes=3)
   net = DenseNet((1, 1), 4, init_features=8, num_classes=3, in_channels=1, rngs=nnx.Rngs(0))
   pretrained.load_torch_weights(net, ref.state_dict())
