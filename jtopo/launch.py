@@ -63,6 +63,9 @@ def maybe_initialize_distributed() -> bool:
   return True
 
 
+_FLAGS = ("config", "workdir", "allow_config_change", "resume_step")
+
+
 def _define_flags(default_config: str):
   if "config" not in flags.FLAGS:
     flags.DEFINE_string("config", default_config,
@@ -75,6 +78,9 @@ def _define_flags(default_config: str):
     flags.DEFINE_integer("resume_step", None,
                          "resume from this saved step instead of the latest (e.g. the last "
                          "intact one before a damaged checkpoint)")
+  # absl's --help lists the main module's key flags: make these the entry point's own.
+  for name in _FLAGS:
+    flags.FLAGS.register_key_flag_for_module(sys.argv[0], flags.FLAGS[name])
 
 
 def run(default_config: str, main: Callable | None = None, argv: Sequence[str] | None = None):

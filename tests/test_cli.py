@@ -285,3 +285,10 @@ def test_bad_config_prints_the_key_without_traceback(route, tmp_path, override, 
   assert f"[{key}]" in r.stderr and "Traceback" not in r.stderr
   assert len([l for l in r.stderr.splitlines() if l.startswith("error:")]) == 1, r.stderr
   assert not (tmp_path / "bad").exists()  # refused before anything is written
+
+
+@pytest.mark.parametrize("module", ["vonet", "locnet", "baselines", "overfit", "topometric",
+                                    "sweep"])
+def test_help_lists_config_and_workdir(module):
+  r = _run([sys.executable, "-m", f"experiments.{module}", "--help"], timeout=120)
+  assert "--config:" in r.stdout and "--workdir:" in r.stdout, r.stdout
