@@ -35,7 +35,7 @@ import time
 
 import numpy as np
 
-from jtopo import geometry, metrics
+from jtopo import atomic, geometry, metrics
 from jtopo.errors import JtopoError
 
 
@@ -76,12 +76,11 @@ def run(route, run_name: str = "query_run", vo: bool = True, say=print) -> dict:
       t0 = time.time()
       inc = np.asarray(fn(), np.float64)
       est = np.array(geometry.compose(gt[0], geometry.accumulate(inc)), np.float64)
-      r = metrics.kitti_errors(gt, est, lengths=lengths)
-      rows.append({"method": name, "task": "vo", "t_err_percent": r.t_err_percent,
-                   "r_err_deg_per_m": r.r_err_deg_per_m, "ate_m": metrics.ate(gt, est),
-                   "lengths_m": list(lengths), "time_s": time.time() - t0})
-      say(f"{name}: t_err_percent {r.t_err_percent:.2f}, r_err_deg_per_m "
-          f"{r.r_err_deg_per_m:.4f} ({time.time() - t0:.0f} s)")
+      row = metrics.error_row(gt, est, lengths)
+      rows.append({"method": name, "task": "vo", **row, "lengths_m": list(lengths),
+                   "time_s": time.time() - t0})
+      say(f"{name}: t_err_percent {row['t_err_percent']:.2f}, r_err_deg_per_m "
+          f"{row['r_err_deg_per_m']:.4f} ({time.time() - t0:.0f} s)")
   return {"route": os.fspath(route.root), "route_name": route.name, "run": run_name,
           "conditions": route.meta.get("query_conditions"), "rows": rows}
 
@@ -113,19 +112,11 @@ def _absolute(gt: np.ndarray, inc: np.ndarray) -> np.ndarray:
   return np.array(geometry.compose(gt[0], geometry.accumulate(inc)), np.float64)
 
 
-def _write_text(path, text: str):
-  """Writes via a temporary file and a rename: a crash never leaves a half-written file."""
-  tmp = f"{path}.tmp-{os.getpid()}"
-  with open(tmp, "w", encoding="utf-8") as f:
-    f.write(text)
-  os.replace(tmp, path)
-
-
 def write_nodes_csv(path, node_poses):
   """`node,x_m,y_m,yaw_rad` with ids 0..K-1 (the format of `topometric.read_nodes_csv`)."""
   lines = ["node,x_m,y_m,yaw_rad"]
   lines += [f"{k},{x:.6f},{y:.6f},{yaw:.9f}" for k, (x, y, yaw) in enumerate(node_poses)]
-  _write_text(path, "\n".join(lines) + "\n")
+  atomic.write_text(path, "\n".join(lines) + "\n")
 
 
 def write_detections_csv(path, frames, nodes, probabilities):
@@ -133,7 +124,7 @@ def write_detections_csv(path, frames, nodes, probabilities):
   lines = ["frame,node,probability"]
   for f, ns, ps in zip(frames, nodes, probabilities):
     lines += [f"{int(f)},{int(n)},{float(p):.6g}" for n, p in zip(ns, ps)]
-  _write_text(path, "\n".join(lines) + "\n")
+  atomic.write_text(path, "\n".join(lines) + "\n")
 
 
 def _place_distances(name, map_frames, query_frames, topomap):
@@ -242,14 +233,12 @@ def write_fusion_inputs(route, out_dir, run_name: str = "query_run", vo: bool = 
       t0 = time.time()
       est = _absolute(gt, np.asarray(fn(), np.float64))
       put(f"vo_{key}.csv", poses.write_route_csv, poses.RouteTrajectory(frames, stamps, est))
-      r = metrics.kitti_errors(gt, est, lengths=lengths)
-      row = {"method": method, "task": "vo", "t_err_percent": r.t_err_percent,
-             "r_err_deg_per_m": r.r_err_deg_per_m, "ate_m": metrics.ate(gt, est),
+      row = {"method": method, "task": "vo", **metrics.error_row(gt, est, lengths),
              "lengths_m": list(lengths)}
       odometry[key] = {"file": f"vo_{key}.csv", **row}
       rows.append({**row, "time_s": time.time() - t0})
-      say(f"{method}: t_err_percent {r.t_err_percent:.2f}, r_err_deg_per_m "
-          f"{r.r_err_deg_per_m:.4f}, ATE {row['ate_m']:.2f} m ({time.time() - t0:.0f} s)")
+      say(f"{method}: t_err_percent {row['t_err_percent']:.2f}, r_err_deg_per_m "
+          f"{row['r_err_deg_per_m']:.4f}, ATE {row['ate_m']:.2f} m ({time.time() - t0:.0f} s)")
 
   summary = {
       "route": os.fspath(route.root), "route_name": route.name, "run": run_name,
@@ -265,7 +254,7 @@ def write_fusion_inputs(route, out_dir, run_name: str = "query_run", vo: bool = 
       "place_accuracy": "best node within 1 m of the true position",
       "rows": rows,
   }
-  put(INPUTS_JSON, _write_text, json.dumps(summary, indent=2) + "\n")
+  put(INPUTS_JSON, atomic.write_text, json.dumps(summary, indent=2) + "\n")
   return summary
 
 

@@ -32,7 +32,7 @@ import time
 import ml_collections
 import numpy as np
 
-from jtopo import configs, geometry, metrics, plots
+from jtopo import atomic, configs, geometry, metrics, plots, tables
 from jtopo.errors import ConfigError, RouteError
 
 VO_PREDICTIONS = "vo_predictions_{run}.csv"
@@ -115,30 +115,25 @@ def fusion_params(config):
 
 
 def _row(name: str, gt, est, lengths) -> dict:
-  r = metrics.kitti_errors(gt, est, lengths=lengths)
   err = np.linalg.norm(est[:, :2] - gt[:, :2], axis=1)
-  return {"method": name, "t_err_percent": r.t_err_percent,
-          "r_err_deg_per_m": r.r_err_deg_per_m, "ate_m": metrics.ate(gt, est),
-          "max_error_m": float(np.max(err)),
-          "within_1m_percent": float(100 * np.mean(err <= 1.0)),
-          "within_2m_percent": float(100 * np.mean(err <= 2.0)),
-          "num_segments": r.num_segments}
+  return {"method": name, "max_error_m": float(np.max(err)),
+          **metrics.error_row(gt, est, lengths, within_m=(1, 2), segments=True)}
 
 
 def format_table5(rows: list[dict]) -> str:
   """The paper's Table 5: metric (VO) vs topometric, with the localization shares and ATE."""
-  head = (f"{'inputs':<22} {'metric t %':>10} {'r deg/m':>8} {'topo t %':>9} {'r deg/m':>8} "
-          f"{'improv. x':>9} {'<=1 m %':>8} {'<=2 m %':>8} {'ATE m':>7} {'matches':>8} "
-          f"{'paper t %':>9}")
-  lines = [head, "-" * len(head)]
+  header = ["inputs", "metric t %", "r deg/m", "topo t %", "r deg/m", "improv. x", "<=1 m %",
+            "<=2 m %", "ATE m", "matches", "paper t %"]
+  cells = []
   for r in rows:
     m, t = r["metric"], r["topometric"]
-    lines.append(f"{r['method']:<22} {m['t_err_percent']:>10.2f} {m['r_err_deg_per_m']:>8.3f} "
-                 f"{t['t_err_percent']:>9.2f} {t['r_err_deg_per_m']:>8.3f} "
-                 f"{r['improvement_t']:>9.2f} {t['within_1m_percent']:>8.1f} "
-                 f"{t['within_2m_percent']:>8.1f} {t['ate_m']:>7.2f} "
-                 f"{r['accepted_matches']:>8d} {r['paper_mode']['t_err_percent']:>9.2f}")
-  return "\n".join(lines)
+    cells.append([r["method"], f"{m['t_err_percent']:.2f}", f"{m['r_err_deg_per_m']:.3f}",
+                  f"{t['t_err_percent']:.2f}", f"{t['r_err_deg_per_m']:.3f}",
+                  f"{r['improvement_t']:.2f}", f"{t['within_1m_percent']:.1f}",
+                  f"{t['within_2m_percent']:.1f}", f"{t['ate_m']:.2f}", r["accepted_matches"],
+                  f"{r['paper_mode']['t_err_percent']:.2f}"])
+  return tables.format_table(header, cells, align="<" + ">" * 10, sep=" ", rule=True,
+                             min_widths=(22, 10, 8, 9, 8, 9, 8, 8, 7, 8, 9))
 
 
 def _fuse_row(label, gt, origin, inc, nodes, params, lengths, *, place_probs=None,
@@ -178,9 +173,7 @@ def write_fuse_inputs(folder, run, vo_poses: dict, node_poses, place_probs: dict
   names = []
 
   def put(name, text):
-    tmp = folder / f".tmp-{name}"
-    tmp.write_text(text)
-    os.replace(tmp, folder / name)
+    atomic.write_text(folder / name, text)
     names.append(name)
 
   put("nodes.csv", "node,x_m,y_m,yaw_rad\n" + "".join(
@@ -321,9 +314,8 @@ def run_topometric(config: ml_collections.ConfigDict, workdir, say=print) -> dic
       r_err_deg_per_m_topometric=head["topometric"]["r_err_deg_per_m"],
       t_err_percent_paper_mode=head["paper_mode"]["t_err_percent"],
       improvement_t=head["improvement_t"], accepted_matches=head["accepted_matches"])
-  tmp = workdir / ".tmp-results.json"
-  tmp.write_text(json.dumps(results, indent=2, sort_keys=True, default=float) + "\n")
-  os.replace(tmp, workdir / "results.json")
+  atomic.write_text(workdir / "results.json",
+                    json.dumps(results, indent=2, sort_keys=True, default=float) + "\n")
   say(f"\nTable 5 ({route.name}, {run.name}, {results['path_length_m']:.0f} m, lengths "
       f"{', '.join(f'{x:g}' for x in lengths)} m; LocNet accuracy within 1 m: "
       f"{place.get('accuracy_1m_percent', float('nan')):.1f} %)")

@@ -27,7 +27,7 @@ from typing import Sequence
 
 import numpy as np
 
-from jtopo import geometry
+from jtopo import geometry, tables
 
 KITTI_LENGTHS_M = (100, 200, 300, 400, 500, 600, 700, 800)
 SHORT_LENGTHS_M = (10, 20, 30, 40, 50, 60, 70, 80)
@@ -194,17 +194,39 @@ def place_accuracy(pred_xy, gt_xy, radius_m: float = 1.0) -> float:
   return float(np.mean(np.linalg.norm(p[:, :2] - g[:, :2], axis=1) <= radius_m))
 
 
+def error_row(gt, est, lengths: Sequence[float] = KITTI_LENGTHS_M, *,
+              within_m: Sequence[float] = (), segments: bool = False) -> dict:
+  """One estimate's result row: KITTI errors at `lengths`, ATE, and shares close to the truth.
+
+  Keys: `t_err_percent`, `r_err_deg_per_m`, `ate_m`; then `within_<r>m_percent` for each radius
+  `r` of `within_m` (the percentage of poses within `r` metres of the truth in x, y); then
+  `num_segments` when `segments`.
+
+  >>> import numpy as np
+  >>> gt = np.stack([np.arange(200.0), np.zeros(200), np.zeros(200)], -1)
+  >>> row = error_row(gt, gt * np.array([1.02, 1.0, 1.0]), lengths=(50, 100), within_m=(1,))
+  >>> sorted(row), round(row["t_err_percent"], 6), row["within_1m_percent"]
+  (['ate_m', 'r_err_deg_per_m', 't_err_percent', 'within_1m_percent'], 2.032, 25.5)
+  """
+  r = kitti_errors(gt, est, lengths=lengths)
+  row = {"t_err_percent": r.t_err_percent, "r_err_deg_per_m": r.r_err_deg_per_m,
+         "ate_m": ate(gt, est)}
+  for radius in within_m:
+    row[f"within_{radius:g}m_percent"] = 100.0 * place_accuracy(np.asarray(est)[:, :2],
+                                                                np.asarray(gt)[:, :2], radius)
+  if segments:
+    row["num_segments"] = r.num_segments
+  return row
+
+
 def format_kitti_table(result: KittiResult, ate_m: float | None = None, title: str = "") -> str:
   """The overall and per-length errors as a plain-text table with units in the headers."""
-  lines = []
-  if title:
-    lines.append(title)
-  lines.append(f"{'length_m':>10} {'segments':>9} {'t_err_percent':>14} {'r_err_deg_per_m':>16}")
-  for p in result.per_length:
-    lines.append(f"{p.length_m:>10.0f} {p.num_segments:>9d} {p.t_err_percent:>14.4f} "
-                 f"{p.r_err_deg_per_m:>16.6f}")
-  lines.append(f"{'all':>10} {result.num_segments:>9d} {result.t_err_percent:>14.4f} "
-               f"{result.r_err_deg_per_m:>16.6f}")
+  rows = [[f"{p.length_m:.0f}", p.num_segments, f"{p.t_err_percent:.4f}",
+           f"{p.r_err_deg_per_m:.6f}"] for p in result.per_length]
+  rows.append(["all", result.num_segments, f"{result.t_err_percent:.4f}",
+               f"{result.r_err_deg_per_m:.6f}"])
+  text = tables.format_table(["length_m", "segments", "t_err_percent", "r_err_deg_per_m"], rows,
+                             align=">", sep=" ", min_widths=(10, 9, 14, 16), title=title)
   if ate_m is not None and math.isfinite(ate_m):
-    lines.append(f"ate_m = {ate_m:.4f}")
-  return "\n".join(lines)
+    text += f"\nate_m = {ate_m:.4f}"
+  return text

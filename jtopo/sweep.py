@@ -26,7 +26,7 @@ import re
 import time
 from typing import Callable, Sequence
 
-from jtopo import configs
+from jtopo import atomic, configs, tables
 from jtopo.errors import ConfigError, JtopoError
 
 
@@ -122,9 +122,8 @@ def run_sweep(config_spec: str, sweeps: Sequence[str], workdir, *,
     runs.append(row)
   out = {"config": config_spec, "base_overrides": list(base_overrides),
          "sweep": {k: v for k, v in parsed}, "runs": runs}
-  tmp = workdir / ".tmp-sweep.json"
-  tmp.write_text(json.dumps(out, indent=2, sort_keys=True, default=str) + "\n")
-  os.replace(tmp, workdir / "sweep.json")
+  atomic.write_text(workdir / "sweep.json",
+                    json.dumps(out, indent=2, sort_keys=True, default=str) + "\n")
   say("\n" + format_sweep(out))
   return out
 
@@ -142,7 +141,7 @@ def format_sweep(sweep: dict) -> str:
     numeric = [k for k in ok[0] if k != "overrides" and isinstance(ok[0][k], (int, float))
                and not isinstance(ok[0][k], bool) and all(k in r for r in ok)]
     rows = [[r["overrides"][k] for k in keys] + [f"{r[k]:.4g}" for k in numeric] for r in ok]
-    text = evaluation._table(keys + numeric, rows)
+    text = tables.format_table(keys + numeric, rows, rule=True)
   else:
     text = "no run finished"
   for r in failed:

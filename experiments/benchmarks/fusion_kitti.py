@@ -25,7 +25,7 @@ import time
 
 import numpy as np
 
-from jtopo import geometry, metrics, poses, topometric
+from jtopo import geometry, metrics, poses, tables, topometric
 
 REPO = pathlib.Path(__file__).resolve().parents[2]
 DEFAULT_GT = pathlib.Path(os.environ.get("JTOPO_SHARED", REPO.parent / "shared")) / "data" / \
@@ -132,21 +132,15 @@ def paper_params():
   return topometric.FusionParams()
 
 
-def evaluate(gt, est, lengths=metrics.KITTI_LENGTHS_M) -> dict:
-  r = metrics.kitti_errors(gt, est, lengths=lengths)
-  return {"t_err_percent": r.t_err_percent, "r_err_deg_per_m": r.r_err_deg_per_m,
-          "ate_m": metrics.ate(gt, est)}
-
-
 def run(gt, seed: int = 0, variants=VARIANTS, lengths=metrics.KITTI_LENGTHS_M) -> dict:
   """All rows of the table: {variant: {"odometry"|"default"|"paper": metrics dict}}."""
   results = {}
   for variant in variants:
     w = make_workload(gt, variant, seed)
-    rows = {"odometry": evaluate(w.gt, w.vo, lengths)}
+    rows = {"odometry": metrics.error_row(w.gt, w.vo, lengths)}
     for mode in ("default", "paper"):
       est, accepted, secs = fuse(w, mode)
-      row = evaluate(w.gt, est, lengths)
+      row = metrics.error_row(w.gt, est, lengths)
       row["accepted"] = int(accepted.sum())
       row["accepted_wrong"] = int(np.isin(w.det_frames[w.det_wrong],
                                           np.nonzero(accepted)[0]).sum())
@@ -158,16 +152,15 @@ def run(gt, seed: int = 0, variants=VARIANTS, lengths=metrics.KITTI_LENGTHS_M) -
 
 
 def format_table(results: dict) -> str:
-  lines = [f"{'variant':<10} {'method':<9} {'t_err_percent':>13} {'r_err_deg_per_m':>15} "
-           f"{'ate_m':>8} {'accepted':>9} {'wrong_used':>10}"]
+  cells = []
   for variant, rows in results.items():
     for method in ("odometry", "default", "paper"):
       r = rows[method]
-      acc = f"{r['accepted']:>9d} {r['accepted_wrong']:>10d}" if "accepted" in r else \
-          f"{'':>9} {'':>10}"
-      lines.append(f"{variant:<10} {method:<9} {r['t_err_percent']:>13.3f} "
-                   f"{r['r_err_deg_per_m']:>15.5f} {r['ate_m']:>8.2f} {acc}")
-  return "\n".join(lines)
+      cells.append([variant, method, f"{r['t_err_percent']:.3f}", f"{r['r_err_deg_per_m']:.5f}",
+                    f"{r['ate_m']:.2f}", r.get("accepted", ""), r.get("accepted_wrong", "")])
+  return tables.format_table(["variant", "method", "t_err_percent", "r_err_deg_per_m", "ate_m",
+                              "accepted", "wrong_used"], cells, align="<<>>>>>", sep=" ",
+                             min_widths=(10, 9, 13, 15, 8, 9, 10))
 
 
 def main(argv=None):
