@@ -3,15 +3,15 @@ r"""End to end: python -m experiments.topometric --config experiments/configs/to
 
 Renders (or reuses) the default route, trains (or reuses) VONet, LocNet and the VO baselines,
 fuses their query-run predictions, prints the paper's Table 5 and writes results.json and the
-trajectory and error figures into the workdir (see `jtopo.evaluate.run_topometric`).
+trajectory and error figures into the workdir (see `jtopo.localization.run_topometric`).
 """
 
 from jtopo import launch
 
 
 def _main(config, workdir):
-  from jtopo import evaluate
-  evaluate.run_topometric(config, workdir)
+  from jtopo import localization
+  localization.run_topometric(config, workdir)
 
 
 if __name__ == "__main__":

@@ -10,7 +10,7 @@ import sys
 import numpy as np
 import pytest
 
-from experiments import evaluate, export_trajectory
+from experiments import export_trajectory, trajectory_error
 from jtopo import geometry, metrics, poses
 from tests.conftest import REPO
 
@@ -57,7 +57,7 @@ def test_exported_files_give_the_route_csvs_metric(tmp_path):
   direct = metrics.kitti_errors(gt.poses, est.poses, lengths=(10, 20, 40))
   for ext, extra in (("csv", []), ("tum", ["--se2", "--axes", "z_up"])):
     js = tmp_path / f"{ext}.json"
-    assert evaluate.main(["--gt", str(tmp_path / f"gt.{ext}"), "--est", str(tmp_path / f"est.{ext}"),
+    assert trajectory_error.main(["--gt", str(tmp_path / f"gt.{ext}"), "--est", str(tmp_path / f"est.{ext}"),
                           "--lengths", "10,20,40", "--json", str(js), *extra]) == 0
     res = json.loads(js.read_text())
     assert res["t_err_percent"] == pytest.approx(direct.t_err_percent, rel=1e-5)

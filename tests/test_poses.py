@@ -250,7 +250,7 @@ def test_tum_estimate_is_paired_with_the_ground_truth_at_its_timestamps(tmp_path
   its own time, so the error is zero, and a pairing one or two frames off is not."""
   import json
 
-  from experiments import evaluate
+  from experiments import trajectory_error
 
   n = 50
   rng = np.random.default_rng(7)
@@ -266,7 +266,7 @@ def test_tum_estimate_is_paired_with_the_ground_truth_at_its_timestamps(tmp_path
   def run(est_poses, name):
     poses.write_tum(tmp_path / f"{name}.txt", ts[5:40] + 0.005, est_poses)
     out = tmp_path / f"{name}.json"
-    assert evaluate.main(["--gt", str(tmp_path / "gt.txt"), "--est", str(tmp_path / f"{name}.txt"),
+    assert trajectory_error.main(["--gt", str(tmp_path / "gt.txt"), "--est", str(tmp_path / f"{name}.txt"),
                           "--format", "tum", "--lengths", "1", "--step", "1",
                           "--json", str(out)]) == 0
     return json.loads(out.read_text())

@@ -26,7 +26,7 @@ def get_config(arg: str = "quick"):
     raise ValueError(f"topometric config takes only a variant {common.VARIANTS}, got {arg!r}")
   c = ml_collections.ConfigDict()
   c.variant = variant
-  c.entry = "jtopo.evaluate:run_topometric"  # what experiments.sweep calls for each grid point
+  c.entry = "jtopo.localization:run_topometric"  # what experiments.sweep calls for each grid point
   c.vonet = vonet.get_config(variant)
   c.locnet = locnet.get_config(variant)
   # Learned VO baselines trained and fused beside VONet, e.g. `--config.vo_baselines=deepvo,cnnbspp`.

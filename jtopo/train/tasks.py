@@ -152,7 +152,7 @@ class _VisualOdometry(Task):
       write_csv(workdir / f"vo_predictions_{tag}.csv", "frame,dx_m,dy_m,sin_dyaw,cos_dyaw",
                 np.column_stack([fr, pred]))
       # A route CSV (frame, timestamp_s, x_m, y_m, yaw_rad): what `experiments.fuse`,
-      # `experiments.evaluate` and `experiments.export_trajectory` read.
+      # `experiments.trajectory_error` and `experiments.export_trajectory` read.
       poses_lib.write_route_csv(workdir / f"vo_trajectory_{tag}.csv", poses_lib.RouteTrajectory(
           frames, run.trajectory.timestamps_s, est))
     return out

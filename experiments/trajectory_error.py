@@ -1,6 +1,6 @@
 r"""Evaluates an estimated trajectory against ground truth with the KITTI odometry metric.
 
-  python -m experiments.evaluate --gt ../shared/data/kitti_gt/00.txt \
+  python -m experiments.trajectory_error --gt ../shared/data/kitti_gt/00.txt \
       --est ../shared/data/kitti_gt/KITTI_00_ORB.txt [--format kitti|tum|route] [--se2] \
       [--lengths 10,20,...] [--align se2|se3] [--json OUT]
 
@@ -60,7 +60,7 @@ def _seconds(text: str) -> float:
 
 
 def parse_args(argv=None):
-  p = argparse.ArgumentParser(prog="python -m experiments.evaluate", description=__doc__,
+  p = argparse.ArgumentParser(prog="python -m experiments.trajectory_error", description=__doc__,
                               formatter_class=argparse.RawDescriptionHelpFormatter)
   p.add_argument("--gt", required=True, help="ground-truth pose file")
   p.add_argument("--est", required=True, help="estimated pose file (same frames)")

@@ -7,7 +7,7 @@ import sys
 import numpy as np
 import pytest
 
-from experiments import evaluate
+from experiments import trajectory_error
 from jtopo import poses
 from tests.conftest import REPO
 
@@ -15,7 +15,7 @@ from tests.conftest import REPO
 def test_cli_on_real_kitti_00_orb_slam(shared_path, tmp_path):
   out = tmp_path / "new_folder" / "orb.json"  # the folder is created
   proc = subprocess.run(
-      [sys.executable, "-m", "experiments.evaluate", "--gt",
+      [sys.executable, "-m", "experiments.trajectory_error", "--gt",
        str(shared_path("data", "kitti_gt", "00.txt")), "--est",
        str(shared_path("data", "kitti_gt", "KITTI_00_ORB.txt")), "--json", str(out)],
       cwd=REPO, capture_output=True, text=True, check=True)
@@ -36,7 +36,7 @@ def test_se2_route_csv_against_kitti_with_short_lengths(shared_path, tmp_path):
   est = tmp_path / "est.csv"
   poses.write_route_csv(est, stretched)
   out = tmp_path / "res.json"
-  assert evaluate.main(["--gt", str(gt_path), "--est", str(est), "--lengths", "10,20,30",
+  assert trajectory_error.main(["--gt", str(gt_path), "--est", str(est), "--lengths", "10,20,30",
                         "--json", str(out)]) == 0
   res = json.loads(out.read_text())
   assert res["space"] == "se2"
@@ -53,7 +53,7 @@ def test_tum_files_are_associated_by_timestamp(tmp_path):
   poses.write_tum(tmp_path / "gt.txt", ts, T)
   poses.write_tum(tmp_path / "est.txt", ts[5:40] + 0.005, T[5:40])
   out = tmp_path / "r.json"
-  assert evaluate.main(["--gt", str(tmp_path / "gt.txt"), "--est", str(tmp_path / "est.txt"),
+  assert trajectory_error.main(["--gt", str(tmp_path / "gt.txt"), "--est", str(tmp_path / "est.txt"),
                         "--format", "tum", "--lengths", "5", "--json", str(out)]) == 0
   res = json.loads(out.read_text())
   assert res["num_poses"] == 35 and res["t_err_percent"] == pytest.approx(0.0, abs=1e-9)
@@ -62,7 +62,7 @@ def test_tum_files_are_associated_by_timestamp(tmp_path):
 def test_bad_input_prints_the_error_without_traceback(tmp_path):
   bad = tmp_path / "bad.txt"
   bad.write_text("1 0 0 0 0 1 0 0 0 0 1 0\n1 0 0 0 0 1\n")
-  proc = subprocess.run([sys.executable, "-m", "experiments.evaluate", "--gt", str(bad), "--est",
+  proc = subprocess.run([sys.executable, "-m", "experiments.trajectory_error", "--gt", str(bad), "--est",
                          str(bad)], cwd=REPO, capture_output=True, text=True)
   assert proc.returncode == 2
   assert f"{bad}:2:" in proc.stderr and "Traceback" not in proc.stderr
@@ -72,7 +72,7 @@ def test_unequal_kitti_files_are_refused(tmp_path):
   T = np.tile(np.eye(4), (5, 1, 1))
   poses.write_kitti(tmp_path / "a.txt", T)
   poses.write_kitti(tmp_path / "b.txt", T[:3])
-  assert evaluate.main(["--gt", str(tmp_path / "a.txt"), "--est", str(tmp_path / "b.txt")]) == 2
+  assert trajectory_error.main(["--gt", str(tmp_path / "a.txt"), "--est", str(tmp_path / "b.txt")]) == 2
 
 
 def _curvy(n, seed=0):
@@ -99,7 +99,7 @@ def test_equal_length_files_are_paired_by_timestamp(tmp_path, capsys):
   poses.write_tum(tmp_path / "gt.txt", ts[:50], T[:50])
   poses.write_tum(tmp_path / "est.txt", ts[5:], T[5:])
   out = tmp_path / "r.json"
-  assert evaluate.main(_tum_args(tmp_path, "--json", str(out))) == 0
+  assert trajectory_error.main(_tum_args(tmp_path, "--json", str(out))) == 0
   res = json.loads(out.read_text())
   assert res["pairing"] == "timestamp" and res["num_poses"] == 45
   assert res["t_err_percent"] == pytest.approx(0.0, abs=1e-6) and res["ate_m"] < 1e-6
@@ -111,7 +111,7 @@ def test_timestamps_that_do_not_overlap_are_refused(tmp_path, capsys):
   T, ts = _curvy(50), np.arange(50) * 0.1
   poses.write_tum(tmp_path / "gt.txt", ts, T)
   poses.write_tum(tmp_path / "est.txt", ts + 1000.0, T)
-  assert evaluate.main(_tum_args(tmp_path)) == 2
+  assert trajectory_error.main(_tum_args(tmp_path)) == 2
   err = capsys.readouterr().err
   assert err == (f"error: {tmp_path / 'est.txt'}: only 0 of its 50 timestamps (1000.000..1004.900 "
                  f"s) lie within 0.02 s of one of {tmp_path / 'gt.txt'} (0.000..4.900 s); at "
@@ -125,11 +125,11 @@ def test_json_path_that_is_a_folder_or_an_input(tmp_path, capsys):
   (tmp_path / "results").mkdir()
   before = sorted(p.name for p in tmp_path.iterdir())
   args = ["--gt", str(tmp_path / "gt.txt"), "--est", str(tmp_path / "est.txt"), "--lengths", "2"]
-  assert evaluate.main(args + ["--json", str(tmp_path / "results")]) == 2
+  assert trajectory_error.main(args + ["--json", str(tmp_path / "results")]) == 2
   assert capsys.readouterr().err == (f"error: {tmp_path / 'results'} [--json]: is a directory; "
                                      "give the path of the JSON file to write\n")
   gt_bytes = (tmp_path / "gt.txt").read_bytes()
-  assert evaluate.main(args + ["--json", str(tmp_path / "gt.txt")]) == 2
+  assert trajectory_error.main(args + ["--json", str(tmp_path / "gt.txt")]) == 2
   assert "[--json]: is also the --gt input" in capsys.readouterr().err
   assert (tmp_path / "gt.txt").read_bytes() == gt_bytes
   # Nothing left beside them (no temporary file), the folder still empty.
@@ -141,7 +141,7 @@ def test_json_path_that_is_a_folder_or_an_input(tmp_path, capsys):
 def test_step_must_be_positive(tmp_path, capsys, step):
   poses.write_kitti(tmp_path / "gt.txt", _curvy(20))
   with pytest.raises(SystemExit) as e:
-    evaluate.main(["--gt", str(tmp_path / "gt.txt"), "--est", str(tmp_path / "gt.txt"),
+    trajectory_error.main(["--gt", str(tmp_path / "gt.txt"), "--est", str(tmp_path / "gt.txt"),
                    "--step", step])
   assert e.value.code == 2
   assert (f"error: argument --step: must be a positive integer (frames between segment starts), "
@@ -153,7 +153,7 @@ def test_json_is_standard_json_with_null_for_undefined_errors(tmp_path):
   poses.write_kitti(tmp_path / "gt.txt", T)
   poses.write_kitti(tmp_path / "est.txt", T)
   out = tmp_path / "r.json"
-  assert evaluate.main(["--gt", str(tmp_path / "gt.txt"), "--est", str(tmp_path / "est.txt"),
+  assert trajectory_error.main(["--gt", str(tmp_path / "gt.txt"), "--est", str(tmp_path / "est.txt"),
                         "--json", str(out)]) == 0
 
   def refuse(name):
@@ -169,6 +169,6 @@ def test_route_csv_with_a_byte_order_mark(tmp_path):
   poses.write_route_csv(tmp_path / "est.csv", traj)
   (tmp_path / "gt.csv").write_bytes(b"\xef\xbb\xbf" + (tmp_path / "est.csv").read_bytes())
   out = tmp_path / "r.json"
-  assert evaluate.main(["--gt", str(tmp_path / "gt.csv"), "--est", str(tmp_path / "est.csv"),
+  assert trajectory_error.main(["--gt", str(tmp_path / "gt.csv"), "--est", str(tmp_path / "est.csv"),
                         "--lengths", "2", "--json", str(out)]) == 0
   assert json.loads(out.read_text())["t_err_percent"] == pytest.approx(0.0, abs=1e-9)
