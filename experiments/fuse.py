@@ -24,7 +24,6 @@ import os
 import re
 import sys
 
-import numpy as np
 
 from jtopo import geometry, poses, topometric
 from jtopo.errors import FusionInputError, JtopoError

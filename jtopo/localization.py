@@ -216,7 +216,6 @@ def _classical_inputs(route, run, topomap, say):
 
 def run_topometric(config: ml_collections.ConfigDict, workdir, say=print) -> dict:
   """Trains or loads the networks, fuses, writes `results.json` and figures; returns results."""
-  from jtopo import topometric
   from jtopo.data import keyframes
   from jtopo.train import input_pipeline
   from jtopo.train import workdir as workdir_lib

@@ -4,7 +4,8 @@ C = F + B + lambda * S + O over a sliding window: F and B pull matched poses to 
 (robustly), S is a LOESS smoothness residual of the correction, O (ours) keeps the VO's shape.
 See `placefilter` for the discrete filter over the map's nodes that decides the matches, `cost`
 for the terms, `solver` for the jitted sliding-window optimisation with the online odometry
-calibration, `paper` for the paper's literal procedure, `streaming` for the per-frame localizer.
+calibration, `relocalize` for the window's re-localization, `paper` for the paper's literal
+procedure, `streaming` for the per-frame localizer.
 
 >>> import numpy as np
 >>> from jtopo import topometric
@@ -15,8 +16,8 @@ calibration, `paper` for the paper's literal procedure, `streaming` for the per-
 (20, 3)
 """
 
-from jtopo.topometric import (cost, inputs, loess, matching, paper, placefilter, solver,
-                              streaming)
+from jtopo.topometric import (cost, inputs, loess, matching, paper, placefilter, relocalize,
+                              solver, streaming)
 from jtopo.topometric.cost import FusionParams, Window, cost_terms, topometric_cost
 from jtopo.topometric.inputs import Detections, Nodes, read_detections_csv, read_nodes_csv
 from jtopo.topometric.loess import loess_smooth, smoother_matrix
@@ -28,7 +29,8 @@ from jtopo.topometric.solver import (FusionResult, fuse_batch, fuse_matches, fus
 from jtopo.topometric.streaming import StreamingLocalizer
 
 __all__ = [
-    "cost", "inputs", "loess", "matching", "paper", "placefilter", "solver", "streaming",
+    "cost", "inputs", "loess", "matching", "paper", "placefilter", "relocalize", "solver",
+    "streaming",
     "FusionParams", "Window", "cost_terms", "topometric_cost",
     "Detections", "Nodes", "read_detections_csv", "read_nodes_csv",
     "loess_smooth", "smoother_matrix",

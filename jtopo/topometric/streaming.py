@@ -31,7 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jtopo import geometry
-from jtopo.topometric import cost, inputs, matching, paper, placefilter, solver
+from jtopo.topometric import cost, inputs, paper, placefilter, solver
 from jtopo.topometric.cost import FusionParams
 
 Array = jax.Array
