@@ -275,6 +275,27 @@ def between_np(a, b):
   return np.stack([c * dx + s * dy, -s * dx + c * dy, np.arctan2(np.sin(d), np.cos(d))], -1)
 
 
+def vo_targets_np(a, b):
+  """VONet's labels of the pairs `a -> b` (poses `[..., 3]`): `(euler6 [..., 4], rel [..., 3])`.
+
+  `rel = between(a, b)` and `euler6 = euler6_encode(rel)`, both float32, computed as float32
+  after moving each pair to the origin of `a` (translation-invariant), so routes far from the
+  origin lose nothing. Numpy, no jax: the data pipelines call it per example.
+
+  >>> t, r = vo_targets_np(np.array([5e5, 0.0, np.pi / 2]), np.array([5e5, 1.0, np.pi / 2]))
+  >>> np.round(t, 6).tolist(), r.dtype.name  # 1 m along the heading: straight ahead
+  ([1.0, -0.0, 0.0, 1.0], 'float32')
+  """
+  a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+  d = (b[..., :2] - a[..., :2]).astype(np.float32)
+  at, bt = a[..., 2].astype(np.float32), b[..., 2].astype(np.float32)
+  c, s = np.cos(at), np.sin(at)
+  dt = np.arctan2(np.sin(bt - at), np.cos(bt - at))
+  rel = np.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1], dt], -1)
+  euler6 = np.stack([rel[..., 0], rel[..., 1], np.sin(rel[..., 2]), np.cos(rel[..., 2])], -1)
+  return euler6.astype(np.float32), rel.astype(np.float32)
+
+
 def increments_np(poses):
   """`increments` in float64 numpy: `[N, 3]` -> `[N - 1, 3]`."""
   poses = np.asarray(poses, np.float64)

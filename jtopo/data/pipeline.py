@@ -37,6 +37,7 @@ import cv2
 import grain
 import numpy as np
 
+from jtopo import geometry
 from jtopo.errors import ConfigError, ImageError
 
 VO_KEYS = ("img_prev", "img_cur", "target", "frame_cur")
@@ -344,19 +345,6 @@ def _eval_dataset(source, decode, *, batch_size, shard_index, shard_count):
   return ds.batch(batch_size, drop_remainder=True)
 
 
-def _relative_euler6(pose_a, pose_b) -> tuple[np.ndarray, np.ndarray]:
-  """(Euler6 target `[4]`, relative pose `[3]`) of `pose_b` seen from `pose_a` (numpy, float32
-  after moving `a` to the origin, as the TFDS builder computes the consecutive pairs)."""
-  a = np.asarray(pose_a, np.float64)
-  b = np.asarray(pose_b, np.float64)
-  d = (b[:2] - a[:2]).astype(np.float32)
-  c, s = np.cos(np.float32(a[2])), np.sin(np.float32(a[2]))
-  dt = np.float32(b[2]) - np.float32(a[2])
-  dt = np.float32(np.arctan2(np.sin(dt), np.cos(dt)))
-  rel = np.array([c * d[0] + s * d[1], -s * d[0] + c * d[1], dt], np.float32)
-  return np.array([rel[0], rel[1], np.sin(dt), np.cos(dt)], np.float32), rel
-
-
 def check_pair_gaps(gaps) -> tuple[int, ...]:
   """`gaps` as a tuple, or `ConfigError [pair_gaps]` unless they are distinct ints >= 0."""
   gaps = tuple(gaps) if isinstance(gaps, (tuple, list)) else (gaps,)
@@ -436,7 +424,7 @@ class VOPairs:
     a, b = self._frame(i), self._frame(i + k)
     if backward:
       a, b = b, a
-    target, rel = _relative_euler6(a["pose"], b["pose"])
+    target, rel = geometry.vo_targets_np(a["pose"], b["pose"])
     if mirrored:
       target, rel = target * [1, -1, -1, 1], rel * [1, -1, -1]
     out = {"target": target.astype(np.float32), "rel_pose": rel.astype(np.float32)}

@@ -78,20 +78,6 @@ def config_name(route: route_lib.Route) -> str:
   return slug or "route"
 
 
-def _pair_targets(poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-  """`[N, 3]` poses -> (`float32 [N-1, 4]` Euler6 targets, `float32 [N-1, 3]` relative poses).
-
-  `between` is invariant to a common translation, so each pair is moved to the origin of
-  p[t-1] first: float32 (jax's default) then loses nothing on routes far from the origin.
-  """
-  a = poses[:-1].copy()
-  b = poses[1:].copy()
-  b[:, :2] -= a[:, :2]
-  a[:, :2] = 0.0
-  rel = geometry.between(a.astype(np.float32), b.astype(np.float32))
-  return np.asarray(geometry.euler6_encode(rel), np.float32), np.asarray(rel, np.float32)
-
-
 def _read_checked(path: pathlib.Path, hw: tuple[int, int], depth: bool) -> bytes:
   """The file's bytes, after checking that they decode to a frame of the route's size."""
   try:
@@ -183,7 +169,7 @@ class JtopoVoPairs(_RouteBuilder):
     w, h = trav.image_size
     depth = self.with_depth
     poses = trav.poses
-    targets, rels = _pair_targets(poses)
+    targets, rels = geometry.vo_targets_np(poses[:-1], poses[1:])
     n = len(trav) - 1
     # Each frame is read once and kept for the next pair: only two frames are in memory.
     prev = _read_checked(trav.rgb_path(0), (h, w), False)
