@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from jtopo import configs, sim
-from jtopo.data import pipeline
+from jtopo.data import augment, pipeline
 from jtopo.data import tfds_builders as tb
 from jtopo.data.route import Route
 from jtopo.errors import ConfigError, ImageError
@@ -186,14 +186,14 @@ def test_corrupt_example_names_the_frame(data):
 def test_jitter_known_answers():
   img = np.random.default_rng(0).uniform(0.2, 0.8, size=(6, 5, 3)).astype(np.float32)
   ident = {"brightness": 0.0, "contrast": 1.0, "saturation": 1.0, "gains": np.ones(3)}
-  np.testing.assert_allclose(pipeline.apply_jitter(img, ident), img, atol=1e-6)
-  np.testing.assert_allclose(pipeline.apply_jitter(img, dict(ident, brightness=0.1)),
+  np.testing.assert_allclose(augment.apply_jitter(img, ident), img, atol=1e-6)
+  np.testing.assert_allclose(augment.apply_jitter(img, dict(ident, brightness=0.1)),
                              np.clip(img + 0.1, 0, 1), atol=1e-6)
-  grey = pipeline.apply_jitter(img, dict(ident, saturation=0.0))
+  grey = augment.apply_jitter(img, dict(ident, saturation=0.0))
   np.testing.assert_allclose(grey, np.repeat(img.mean(-1, keepdims=True), 3, -1), atol=1e-6)
-  flat = pipeline.apply_jitter(img, dict(ident, contrast=0.0))
+  flat = augment.apply_jitter(img, dict(ident, contrast=0.0))
   np.testing.assert_allclose(flat, np.full_like(img, img.mean()), atol=1e-6)
-  cast = pipeline.apply_jitter(img, dict(ident, gains=np.array([2.0, 1.0, 0.5])))
+  cast = augment.apply_jitter(img, dict(ident, gains=np.array([2.0, 1.0, 0.5])))
   np.testing.assert_allclose(cast, np.clip(img * [2.0, 1.0, 0.5], 0, 1), atol=1e-6)
 
 
@@ -201,7 +201,7 @@ def test_jitter_known_answers():
 def test_place_augmentation_known_answers():
   img = np.random.default_rng(0).uniform(0.2, 0.8, size=(8, 10, 3)).astype(np.float32)
   ident = {"brightness": 0.0, "contrast": 1.0, "saturation": 1.0, "gains": np.ones(3)}
-  j = pipeline.apply_jitter
+  j = augment.apply_jitter
   np.testing.assert_allclose(j(img, dict(ident, exposure=0.5)), img * 0.5, atol=1e-6)
   np.testing.assert_allclose(j(img, dict(ident, gamma=2.0)), img ** 2, atol=1e-6)
   fog = np.array([0.3, 0.4, 0.5], np.float32)
@@ -224,31 +224,31 @@ def test_place_augmentation_known_answers():
 def test_place_augmentation_draws_and_ranges():
   rng = np.random.default_rng(0)
   # The default ranges draw only the four photometric parts (older runs keep their streams).
-  assert set(pipeline.Augmentation().sample(rng)) == {"brightness", "contrast", "saturation",
+  assert set(augment.Augmentation().sample(rng)) == {"brightness", "contrast", "saturation",
                                                       "gains"}
-  aug = pipeline.Augmentation.places()
+  aug = augment.Augmentation.places()
   img = np.random.default_rng(1).uniform(0, 1, size=(48, 64, 3)).astype(np.float32)
-  outs = [pipeline.apply_jitter(img, aug.sample(rng)) for _ in range(50)]
+  outs = [augment.apply_jitter(img, aug.sample(rng)) for _ in range(50)]
   assert all(o.shape == img.shape and o.dtype == np.float32 for o in outs)
   assert all(float(o.min()) >= 0.0 and float(o.max()) <= 1.0 for o in outs)
   assert {"crop", "haze", "gamma", "noise_std", "exposure"} <= set(aug.sample(rng))
-  a = pipeline.Augmentation.places().sample(np.random.default_rng(5))
-  b = pipeline.Augmentation.places().sample(np.random.default_rng(5))
+  a = augment.Augmentation.places().sample(np.random.default_rng(5))
+  b = augment.Augmentation.places().sample(np.random.default_rng(5))
   assert a.keys() == b.keys() and a["crop"] == b["crop"]
   with pytest.raises(ConfigError, match="augmentation.darken"):
-    pipeline.Augmentation(darken=1.5)
+    augment.Augmentation(darken=1.5)
   with pytest.raises(ConfigError, match="augmentation.noise_std"):
-    pipeline.Augmentation(noise_std=-1.0)
+    augment.Augmentation(noise_std=-1.0)
 
 
 def test_vo_pairs_refuse_a_crop(data):
   _, ds = data
   with pytest.raises(ConfigError, match="augmentation.scale"):
     pipeline.vo_dataset(ds.vo["map_run"], batch_size=2, image_hw=HW, seed=0, train=True,
-                        augmentation=pipeline.Augmentation(scale=0.1))
+                        augmentation=augment.Augmentation(scale=0.1))
   # The "conditions" preset is the places jitter without the crop: VO pairs take it.
   cond = checks.make_augmentation({"augmentation": {"preset": "conditions", "noise_std": 0.05}})
-  assert cond == pipeline.Augmentation.places(scale=0.0, noise_std=0.05) and not cond.geometric
+  assert cond == augment.Augmentation.places(scale=0.0, noise_std=0.05) and not cond.geometric
   b = next(pipeline.make_iterator(pipeline.vo_dataset(
       ds.vo["map_run"], batch_size=2, image_hw=HW, seed=0, train=True, augmentation=cond)))
   assert b["img_prev"].shape == (2, *HW, 3)
@@ -256,15 +256,15 @@ def test_vo_pairs_refuse_a_crop(data):
   c = configs.load("experiments/configs/vonet.py:smoke",
                    ["augmentation.preset=conditions", "augmentation.haze=0.3"])
   assert set(c.augmentation) == {"preset"} | {f.name for f in dataclasses.fields(
-      pipeline.Augmentation)}
-  assert checks.make_augmentation(c) == pipeline.Augmentation.conditions(haze=0.3)
+      augment.Augmentation)}
+  assert checks.make_augmentation(c) == augment.Augmentation.conditions(haze=0.3)
   with pytest.raises(ConfigError, match="augmentation.haze"):
     checks.make_augmentation(configs.load("experiments/configs/locnet.py:smoke",
                                         ["augmentation.haze=lots"]))
   # Places take it, and keep fixed shapes.
   b = next(pipeline.make_iterator(pipeline.place_dataset(
       ds.places["map_run"], batch_size=2, image_hw=HW, seed=0, train=True,
-      augmentation=pipeline.Augmentation.places())))
+      augmentation=augment.Augmentation.places())))
   assert b["image"].shape == (2, *HW, 3) and 0.0 <= b["image"].min() <= b["image"].max() <= 1.0
 
 @pytest.mark.slow

@@ -11,7 +11,7 @@ from __future__ import annotations
 import ml_collections
 
 VARIANTS = ("smoke", "quick", "paper")
-# The fields of `jtopo.data.pipeline.Augmentation` (a test checks the two lists agree).
+# The fields of `jtopo.data.augment.Augmentation` (a test checks the two lists agree).
 AUGMENTATION_FIELDS = ("brightness", "contrast", "saturation", "colour", "darken", "gamma",
                        "haze", "noise_std", "erase", "scale")
 
@@ -49,7 +49,7 @@ def base(model: str, method: str, variant: str) -> ml_collections.ConfigDict:
   c.augment = True             # jitter of the training images (see jtopo.data.pipeline)
   # `preset`: "default" (photometric), "places" (also haze, noise, occluders, off-path
   # crops) or "conditions" (places without the crops, for VO); the other keys, None for the
-  # preset's value, override a field of `jtopo.data.pipeline.Augmentation`, e.g.
+  # preset's value, override a field of `jtopo.data.augment.Augmentation`, e.g.
   # `--config.augmentation.haze=0.3`.
   c.augmentation = ml_collections.ConfigDict(
       {"preset": "default", **{name: None for name in AUGMENTATION_FIELDS}})

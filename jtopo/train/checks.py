@@ -15,7 +15,7 @@ import jax
 import ml_collections
 
 from jtopo import models
-from jtopo.data import pipeline
+from jtopo.data import augment, pipeline
 from jtopo.errors import ConfigError
 from jtopo.models import checks as model_checks
 from jtopo.train import optim, tasks
@@ -174,12 +174,12 @@ def make_augmentation(config):
   places ranges without the geometric crop, for VO) and field overrides."""
   spec = {k: v for k, v in dict(config.get("augmentation") or {}).items() if v is not None}
   preset = spec.pop("preset", "default")
-  presets = {"default": pipeline.Augmentation, "places": pipeline.Augmentation.places,
-             "conditions": pipeline.Augmentation.conditions}
+  presets = {"default": augment.Augmentation, "places": augment.Augmentation.places,
+             "conditions": augment.Augmentation.conditions}
   if preset not in presets:
     raise ConfigError(None, f"unknown augmentation preset {preset!r}; known: "
                       f"{', '.join(presets)}", key="augmentation.preset")
-  fields = {f.name for f in dataclasses.fields(pipeline.Augmentation)}
+  fields = {f.name for f in dataclasses.fields(augment.Augmentation)}
   for k in spec:
     if k not in fields:
       raise ConfigError(None, f"unknown augmentation field; known: {', '.join(sorted(fields))}",

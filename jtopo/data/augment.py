@@ -1,0 +1,160 @@
+"""Photometric and geometric augmentation of training images: light, weather, camera, occluders.
+
+`Augmentation` holds the jitter ranges and draws one example's parameters (`sample`);
+`apply_jitter` applies them to an image in [0, 1] (numpy, OpenCV), as the Grain pipelines of
+`jtopo.data.pipeline` do per example.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import cv2
+import numpy as np
+
+from jtopo.errors import ConfigError
+
+
+@dataclasses.dataclass(frozen=True)
+class Augmentation:
+  """Jitter ranges (uniform, per example): a change of light, weather, camera or occluders.
+
+  The first four are the photometric jitter every training run gets by default. The others are
+  off (0) by default; the place classifiers' configs turn them on (`places()`), so that a
+  network trained on one clean traversal meets darker, hazier, noisier, occluded and slightly
+  off-path views of the same places.
+
+  Attributes:
+    brightness: additive offset in [-b, b] (images are in [0, 1]).
+    contrast: factor in [1 - c, 1 + c] about the image mean.
+    saturation: factor in [1 - s, 1 + s] about the grey image.
+    colour: per-channel gain in [1 - g, 1 + g] (a colour cast).
+    darken: multiplicative exposure in [1 - d, 1].
+    gamma: exponent in [1 / (1 + g), 1 + g].
+    haze: blend weight in [0, h] toward a uniform grey-blue "fog" colour.
+    noise_std: Gaussian pixel noise with a standard deviation in [0, n].
+    erase: probability of one random rectangle (2-15 % of the image) painted a random colour.
+    scale: crop of a random window of relative size in [1 - s, 1] at a random place, resized
+      back (a view from slightly off the path). Geometric: places only, since it would change
+      a VO pair's apparent motion (`vo_dataset` refuses it).
+  """
+  brightness: float = 0.2
+  contrast: float = 0.2
+  saturation: float = 0.2
+  colour: float = 0.1
+  darken: float = 0.0
+  gamma: float = 0.0
+  haze: float = 0.0
+  noise_std: float = 0.0
+  erase: float = 0.0
+  scale: float = 0.0
+
+  @classmethod
+  def places(cls, **overrides) -> "Augmentation":
+    """The place classifiers' ranges: photometric, haze, noise, occluders, off-path crops."""
+    kw = dict(brightness=0.15, contrast=0.3, saturation=0.3, colour=0.25, darken=0.6,
+              gamma=0.35, haze=0.5, noise_std=0.03, erase=0.5, scale=0.15)
+    kw.update(overrides)
+    return cls(**kw)
+
+  @classmethod
+  def conditions(cls, **overrides) -> "Augmentation":
+    """The places ranges without the off-path crop: photometric, haze, noise and occluders,
+    nothing that moves pixels, so VO pairs can use it (another day, weather or company)."""
+    return cls.places(**{"scale": 0.0, **overrides})
+
+  def __post_init__(self):
+    for f in dataclasses.fields(self):
+      v = getattr(self, f.name)
+      if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+        raise ConfigError(None, f"augmentation {f.name} must be a finite number >= 0, got {v!r}",
+                          key=f"augmentation.{f.name}")
+    for name in ("darken", "scale", "erase", "haze"):
+      if getattr(self, name) >= 1:
+        raise ConfigError(None, f"augmentation {name} must be < 1, got {getattr(self, name)}",
+                          key=f"augmentation.{name}")
+
+  @property
+  def geometric(self) -> bool:
+    return self.scale > 0
+
+  def sample(self, rng: np.random.Generator) -> dict:
+    p = {"brightness": rng.uniform(-self.brightness, self.brightness),
+         "contrast": rng.uniform(1 - self.contrast, 1 + self.contrast),
+         "saturation": rng.uniform(1 - self.saturation, 1 + self.saturation),
+         "gains": rng.uniform(1 - self.colour, 1 + self.colour, size=3).astype(np.float32)}
+    # The optional parts draw only when on: default runs keep their random streams.
+    if self.darken:
+      p["exposure"] = rng.uniform(1 - self.darken, 1.0)
+    if self.gamma:
+      p["gamma"] = float(np.exp(rng.uniform(-np.log1p(self.gamma), np.log1p(self.gamma))))
+    if self.haze:
+      p["haze"] = rng.uniform(0.0, self.haze)
+      p["haze_colour"] = (rng.uniform(0.2, 0.6) + rng.uniform(-0.05, 0.05, size=3)).astype(
+          np.float32)
+    if self.noise_std:
+      p["noise_std"] = rng.uniform(0.0, self.noise_std)
+      p["noise_seed"] = int(rng.integers(2**31))
+    if self.erase and rng.uniform() < self.erase:
+      area, aspect = rng.uniform(0.02, 0.15), float(np.exp(rng.uniform(-0.7, 0.7)))
+      p["erase"] = (area, aspect, rng.uniform(), rng.uniform(),
+                    rng.uniform(0, 1, size=3).astype(np.float32))
+    if self.scale:
+      p["crop"] = (rng.uniform(1 - self.scale, 1.0), rng.uniform(), rng.uniform())
+    return p
+
+
+def crop(img: np.ndarray, crop, interpolation=cv2.INTER_LINEAR) -> np.ndarray:
+  """The window of relative size `s` at relative offset `(u, v)`, resized to the image size."""
+  s, u, v = crop
+  h, w = img.shape[:2]
+  ch, cw = max(1, round(h * s)), max(1, round(w * s))
+  y0, x0 = round((h - ch) * v), round((w - cw) * u)
+  win = img[y0:y0 + ch, x0:x0 + cw]
+  return cv2.resize(win, (w, h), interpolation=interpolation)
+
+
+def erase(img: np.ndarray, erase) -> np.ndarray:
+  area, aspect, u, v, colour = erase
+  h, w = img.shape[:2]
+  eh = min(h, max(1, round(math.sqrt(area * h * w / aspect))))
+  ew = min(w, max(1, round(math.sqrt(area * h * w * aspect))))
+  y0, x0 = round((h - eh) * v), round((w - ew) * u)
+  img = img.copy()
+  img[y0:y0 + eh, x0:x0 + ew] = colour
+  return img
+
+
+def apply_jitter(img: np.ndarray, p: dict) -> np.ndarray:
+  """Applies sampled jitter `p` to `float32 [H, W, 3]` in [0, 1]; the result stays in [0, 1].
+
+  In order: the crop and the erased rectangle (when drawn); contrast `c` about the mean `m`
+  plus brightness `b`, saturation `s` about the grey image, channel gains `g` and exposure
+  `e`, all affine in the pixel, so collapsed into one 3x4 colour matrix applied in a single
+  pass (`cv2.transform`): `out = e (c s g * x + c (1 - s) g * grey(x) + (m (1 - c) + b) g)`;
+  then gamma, haze (`(1 - a) x + a fog`) and noise.
+  """
+  if "crop" in p:
+    img = crop(img, p["crop"])
+  if "erase" in p:
+    img = erase(img, p["erase"])
+  c, b, s = float(p["contrast"]), float(p["brightness"]), float(p["saturation"])
+  g = np.asarray(p["gains"], np.float64) * float(p.get("exposure", 1.0))
+  m = float(np.mean(cv2.mean(img)[:3]))
+  mat = np.zeros((3, 4), np.float64)
+  mat[:, :3] = (c * (1 - s) * g / 3.0)[:, None]  # the grey image's share of each channel
+  mat[np.arange(3), np.arange(3)] += c * s * g
+  mat[:, 3] = (m * (1 - c) + b) * g
+  out = cv2.transform(img, mat)
+  np.clip(out, 0.0, 1.0, out=out)
+  if "gamma" in p:
+    np.power(out, np.float32(p["gamma"]), out=out)
+  if "haze" in p:
+    a = np.float32(p["haze"])
+    out *= 1 - a
+    out += a * np.asarray(p["haze_colour"], np.float32)
+  if "noise_std" in p:
+    noise = np.random.default_rng(p["noise_seed"]).standard_normal(out.shape, np.float32)
+    out += np.float32(p["noise_std"]) * noise
+  return np.clip(out, 0.0, 1.0, out=out)
