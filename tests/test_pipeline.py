@@ -261,6 +261,11 @@ def test_vo_pairs_refuse_a_crop(data):
   with pytest.raises(ConfigError, match="augmentation.haze"):
     checks.make_augmentation(configs.load("experiments/configs/locnet.py:smoke",
                                         ["augmentation.haze=lots"]))
+  # "none" trains on the images as they are, and takes no overrides.
+  assert checks.make_augmentation(configs.load("experiments/configs/vonet.py:smoke",
+                                               ["augmentation.preset=none"])) is None
+  with pytest.raises(ConfigError, match="augmentation.haze"):
+    checks.make_augmentation({"augmentation": {"preset": "none", "haze": 0.3}})
   # Places take it, and keep fixed shapes.
   b = next(pipeline.make_iterator(pipeline.place_dataset(
       ds.places["map_run"], batch_size=2, image_hw=HW, seed=0, train=True,

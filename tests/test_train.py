@@ -391,8 +391,8 @@ def test_pair_sampling_config_is_checked():
   assert checks.pair_sampling(c) == ((0, 1, 2), True, True)
   for field, value, match in [("pair_gaps", (1, -2), "non-negative"),
                               ("pair_gaps", (), "non-negative"),
-                              ("pair_reverse", "yes", "expected a bool"),
-                              ("pair_mirror", 0, "expected a bool")]:
+                              ("pair_reverse", "yes", "expected bool"),
+                              ("pair_mirror", 0, "expected bool")]:
     bad = vonet.get_config("smoke")
     with bad.unlocked():   # a config file of the user's own, with its own types
       del bad[field]

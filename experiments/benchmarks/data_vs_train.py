@@ -40,9 +40,9 @@ def main(argv=None) -> int:
   p.add_argument("--models", default="", help=f"comma-separated subset of {sorted(MODELS)}")
   args = p.parse_args(argv)
   import jtopo  # pylint: disable=g-import-not-at-top
-  from jtopo.data import augment, tfds_builders  # pylint: disable=g-import-not-at-top
+  from jtopo.data import tfds_builders  # pylint: disable=g-import-not-at-top
   from jtopo.data.route import Route  # pylint: disable=g-import-not-at-top
-  from jtopo.train import input_pipeline, tasks  # pylint: disable=g-import-not-at-top
+  from jtopo.train import checks, input_pipeline, tasks  # pylint: disable=g-import-not-at-top
   from experiments.benchmarks import pipeline as pipe_bench  # pylint: disable=g-import-not-at-top
   from experiments.benchmarks import train_throughput as tt  # pylint: disable=g-import-not-at-top
   jtopo.enable_compilation_cache()
@@ -64,8 +64,8 @@ def main(argv=None) -> int:
     task = tasks.get(kind)
     source = input_pipeline.training_source(data, cfg, task, pairs=False)
     for workers in (int(v) for v in args.workers.split(",")):
-      ds = task.train_dataset(source, batch_size=batch, image_hw=hw, seed=0, train=True, num_epochs=None,
-                augmentation=augment.Augmentation() if cfg.augment else None)
+      ds = task.train_dataset(source, batch_size=batch, image_hw=hw, seed=0, train=True,
+                              num_epochs=None, augmentation=checks.make_augmentation(cfg))
       data_rates, train_times = [], []
       for _ in range(repeats):  # alternate so that both see the same load
         r = pipe_bench.time_pipeline(ds, batch, batches, workers, warmup=1)

@@ -46,11 +46,10 @@ def base(model: str, method: str, variant: str) -> ml_collections.ConfigDict:
   c.num_epochs = 100
   c.num_steps = 0              # > 0 overrides num_epochs
   c.image_hw = (384, 512)      # network input (height, width)
-  c.augment = True             # jitter of the training images (see jtopo.data.pipeline)
-  # `preset`: "default" (photometric), "places" (also haze, noise, occluders, off-path
-  # crops) or "conditions" (places without the crops, for VO); the other keys, None for the
-  # preset's value, override a field of `jtopo.data.augment.Augmentation`, e.g.
-  # `--config.augmentation.haze=0.3`.
+  # Jitter of the training images. `preset`: "default" (photometric), "places" (also haze,
+  # noise, occluders, off-path crops), "conditions" (places without the crops, for VO) or
+  # "none"; the other keys, None for the preset's value, override a field of
+  # `jtopo.data.augment.Augmentation`, e.g. `--config.augmentation.haze=0.3`.
   c.augmentation = ml_collections.ConfigDict(
       {"preset": "default", **{name: None for name in AUGMENTATION_FIELDS}})
   c.lr_schedule = "staircase"  # or "cosine": to zero over the run

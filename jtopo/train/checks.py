@@ -25,11 +25,12 @@ REQUIRED_FIELDS = {
     "beta": float, "optimizer": str, "learning_rate": float, "lr_decay": float,
     "lr_decay_epochs": float, "momentum": float, "nesterov": bool, "grad_clip_norm": float,
     "batch_size": int, "eval_batch_size": int, "num_epochs": int, "num_steps": int,
-    "image_hw": tuple, "augment": bool, "seed": int, "route": str,
+    "image_hw": tuple, "augmentation": ml_collections.ConfigDict, "seed": int, "route": str,
     "route_kwargs": ml_collections.ConfigDict, "data_dir": str, "train_runs": tuple,
     "eval_run": str, "eval_lengths_m": tuple, "keyframe_kwargs": ml_collections.ConfigDict,
     "log_every_steps": int, "checkpoint_every_steps": int, "keep_checkpoints": int,
     "worker_count": int, "progress": bool, "lr_schedule": str, "async_checkpointing": bool,
+    "pair_gaps": tuple, "pair_reverse": bool, "pair_mirror": bool,
 }
 
 
@@ -147,7 +148,7 @@ def check_train_runs(config) -> tuple[str, ...]:
                       key="train_runs")
   if len(set(runs)) != len(runs):
     raise ConfigError(None, f"names a run twice: {tuple(runs)}", key="train_runs")
-  if config.get("eval_run") in runs:
+  if config.eval_run in runs:
     raise ConfigError(None, f"includes the evaluation run {config.eval_run!r}: the run a "
                       "network is evaluated on is never trained on", key="train_runs")
   return tuple(runs)
@@ -157,28 +158,26 @@ DEFAULT_PAIRS = ((1,), False, False)  # the training run's consecutive pairs, as
 
 
 def pair_sampling(config) -> tuple[tuple[int, ...], bool, bool]:
-  """`(config.pair_gaps, config.pair_reverse, config.pair_mirror)`, by default
-  `DEFAULT_PAIRS`: which training pairs a VO model sees (`jtopo.data.pipeline.VOPairs`)."""
-  gaps = pipeline.check_pair_gaps(config.get("pair_gaps", (1,)))
-  flags = []
-  for key in ("pair_reverse", "pair_mirror"):
-    v = config.get(key, False)
-    if not isinstance(v, bool):
-      raise ConfigError(None, f"expected a bool, got {v!r}", key=key)
-    flags.append(v)
-  return (gaps, *flags)
+  """`(config.pair_gaps, config.pair_reverse, config.pair_mirror)`: which training pairs a VO
+  model sees (`jtopo.data.pipeline.VOPairs`); `DEFAULT_PAIRS` are the paper's."""
+  return (pipeline.check_pair_gaps(config.pair_gaps), config.pair_reverse, config.pair_mirror)
 
 
 def make_augmentation(config):
-  """`config.augmentation` (optional): `preset` ("default", "places" or "conditions", the
-  places ranges without the geometric crop, for VO) and field overrides."""
-  spec = {k: v for k, v in dict(config.get("augmentation") or {}).items() if v is not None}
+  """`config.augmentation`: `preset` ("none", "default", "places" or "conditions", the places
+  ranges without the geometric crop, for VO) and field overrides; None for "none"."""
+  spec = {k: v for k, v in dict(config["augmentation"]).items() if v is not None}
   preset = spec.pop("preset", "default")
-  presets = {"default": augment.Augmentation, "places": augment.Augmentation.places,
+  presets = {"none": None, "default": augment.Augmentation, "places": augment.Augmentation.places,
              "conditions": augment.Augmentation.conditions}
   if preset not in presets:
     raise ConfigError(None, f"unknown augmentation preset {preset!r}; known: "
                       f"{', '.join(presets)}", key="augmentation.preset")
+  if preset == "none":
+    if spec:
+      raise ConfigError(None, "the preset 'none' (no augmentation) takes no field overrides",
+                        key=f"augmentation.{next(iter(spec))}")
+    return None
   fields = {f.name for f in dataclasses.fields(augment.Augmentation)}
   for k in spec:
     if k not in fields:

@@ -40,7 +40,7 @@ def default_route_train_runs(config) -> int:
   """How many training runs the default route needs for `config.train_runs`: the largest
   `k` of a `train_run_<k>` it names (0 when it names none)."""
   prefix = route_lib.TRAIN_RUN_PREFIX
-  return max([int(r[len(prefix):]) for r in config.get("train_runs", ())
+  return max([int(r[len(prefix):]) for r in config.train_runs
               if isinstance(r, str) and r.startswith(prefix) and r[len(prefix):].isdigit()],
              default=0)
 
@@ -101,5 +101,5 @@ def train_iterator(config, source, task: tasks.Task, depth: bool):
       source, batch_size=local_batch_size(config), image_hw=tuple(config.image_hw),
       seed=data_seed(config.seed), train=True, num_epochs=None,
       shard_index=jax.process_index(), shard_count=jax.process_count(), depth=depth,
-      augmentation=checks.make_augmentation(config) if config.augment else None)
+      augmentation=checks.make_augmentation(config))
   return pipeline.make_iterator(train_ds, config.worker_count)
