@@ -267,6 +267,7 @@ def run_topometric(config: ml_collections.ConfigDict, workdir, say=print) -> dic
   pairs.append((f"{nets['vonet'].method} + HOG", "vonet+hog", vo_inc["vonet"], hog_probs))
   if orb_inc is not None:
     pairs.append(("ORB RGB-D + HOG", "orb_rgbd+hog", orb_inc, hog_probs))
+    pairs.append(("ORB RGB-D + LocNet", "orb_rgbd+locnet", orb_inc, probs))
   for label, key, inc, places in pairs:
     row, traj = _fuse_row(label, gt, origin, inc, topomap.node_poses, params, lengths,
                           place_probs=places)

@@ -9,6 +9,7 @@ import nbclient
 import nbformat
 import pytest
 
+from experiments import report
 from tests.conftest import REPO
 
 CONFIG = "experiments/configs/topometric.py:smoke"
@@ -60,6 +61,9 @@ def test_end_to_end_writes_table5_results_and_figures(finished_run):
   lines = (root / "run" / "topometric_query_run.csv").read_text().splitlines()
   assert lines[0] == "frame,timestamp_s,x_m,y_m,yaw_rad" and len(lines) == res["num_frames"] + 1
   assert set(res["networks"]) == {"vonet", "locnet", "deepvo"}
+  # The docs' Markdown table of the run: one line a row, under its header.
+  table = report.table5(res).splitlines()
+  assert len(table) == 2 + len(methods) and table[2].startswith("| VONet + LocNet | ")
 
 
 def test_changing_fusion_settings_reuses_the_networks(finished_run):

@@ -1,0 +1,194 @@
+r"""Results tables in Markdown from the runs' JSON, written into the docs' tables.
+
+  python -m experiments.report table5 runs/topometric_quick/results.json [--update docs/results.md]
+  python -m experiments.report fusion-routes runs/fusion_routes.json [--places hog seqslam] \
+      [--maps freedoom1:E1M6 ...] [--block NAME] [--update docs/results.md]
+
+`table5` lays out the `table5` rows of `python -m experiments.topometric`'s `results.json`;
+`fusion-routes` the rows of `python -m experiments.benchmarks.fusion_routes --json`, optionally
+only some recognisers or maps. The table is printed; with `--update FILE` it also replaces the
+lines between `<!-- report:NAME -->` and `<!-- /report:NAME -->` in FILE (NAME: `--block`, by
+default `table5` or `fusion_routes`), so the numbers in the docs are the runs' own. The file is
+rewritten atomically: a failure leaves it as it was. Bad input (a missing or malformed JSON
+file, rows without the fields of their table, a file without the block) prints one line
+`error: ...` and exits with status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import pathlib
+import re
+import sys
+from typing import Sequence
+
+from jtopo import atomic
+
+TABLE5_HEADER = ("inputs", "metric t % / r °/m", "topometric t % / r °/m", "improvement",
+                 "within 1 m / 2 m", "ATE m", "matches (of {frames})", "paper mode t %")
+ROUTES_HEADER = ("map", "query", "odometry", "places (best node within 1 m)",
+                 "VO t % / r °/m", "default t % / r °/m", "improvement", "within 1 m / 2 m",
+                 "ATE m: VO / default", "matches", "paper t %", "paper within 2 m")
+
+
+class ReportError(Exception):
+  """Bad input of the report: the message names the file and the field or block."""
+
+
+def _num(value, fmt: str) -> str:
+  if value is None or (isinstance(value, float) and not math.isfinite(value)):
+    return "-"
+  return format(value, fmt)
+
+
+def _markdown(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
+  lines = ["| " + " | ".join(header) + " |", "| " + " | ".join("---" for _ in header) + " |"]
+  lines += ["| " + " | ".join(r) + " |" for r in rows]
+  return "\n".join(lines)
+
+
+def _field(row: dict, path: str, source: str, index: int):
+  value = row
+  for key in path.split("."):
+    if not isinstance(value, dict) or key not in value:
+      raise ReportError(f"{source}: row {index} has no field {path!r}")
+    value = value[key]
+  return value
+
+
+def table5(results: dict, source: str = "results.json") -> str:
+  """The Markdown Table 5 of a topometric run's `results.json` (as a dict).
+
+  >>> m = {"t_err_percent": 78.9, "r_err_deg_per_m": 2.31, "within_1m_percent": 3.0,
+  ...      "within_2m_percent": 5.0, "ate_m": 30.0}
+  >>> t = dict(m, t_err_percent=26.6, r_err_deg_per_m=1.31, within_1m_percent=57.2,
+  ...          within_2m_percent=82.1, ate_m=2.94)
+  >>> row = {"method": "VONet + LocNet", "metric": m, "topometric": t, "num_frames": 1647,
+  ...        "paper_mode": dict(m, t_err_percent=55.9), "improvement_t": 2.966,
+  ...        "accepted_matches": 1449}
+  >>> print(table5({"table5": [row]}).splitlines()[2])
+  | VONet + LocNet | 78.9 / 2.31 | 26.6 / 1.31 | 2.97x | 57 / 82 % | 2.9 | 1,449 | 55.9 |
+  """
+  rows = results.get("table5") if isinstance(results, dict) else None
+  if not isinstance(rows, list) or not rows:
+    raise ReportError(f"{source}: no 'table5' rows (is it a topometric run's results.json?)")
+  cells = []
+  for i, r in enumerate(rows):
+    f = lambda path: _field(r, path, source, i)  # pylint: disable=cell-var-from-loop
+    cells.append([
+        str(f("method")),
+        f"{_num(f('metric.t_err_percent'), '.1f')} / {_num(f('metric.r_err_deg_per_m'), '.2f')}",
+        f"{_num(f('topometric.t_err_percent'), '.1f')} / "
+        f"{_num(f('topometric.r_err_deg_per_m'), '.2f')}",
+        f"{_num(f('improvement_t'), '.2f')}x",
+        f"{_num(f('topometric.within_1m_percent'), '.0f')} / "
+        f"{_num(f('topometric.within_2m_percent'), '.0f')} %",
+        _num(f("topometric.ate_m"), ".1f"),
+        f"{f('accepted_matches'):,}",
+        _num(f("paper_mode.t_err_percent"), ".1f")])
+  header = list(TABLE5_HEADER)
+  header[6] = header[6].format(frames=f"{_field(rows[0], 'num_frames', source, 0):,}")
+  return _markdown(header, cells)
+
+
+def fusion_routes(results: dict, places: Sequence[str] = (), maps: Sequence[str] = (),
+                  source: str = "fusion_routes.json") -> str:
+  """The Markdown table of a `fusion_routes` benchmark's JSON, its rows in their order,
+  optionally only those of some recognisers (`places`) and maps."""
+  rows = results.get("rows") if isinstance(results, dict) else None
+  if not isinstance(rows, list):
+    raise ReportError(f"{source}: no 'rows' (is it the JSON of benchmarks.fusion_routes?)")
+  cells = []
+  for i, r in enumerate(rows):
+    f = lambda path: _field(r, path, source, i)  # pylint: disable=cell-var-from-loop
+    if (places and f("places") not in places) or (maps and f("map") not in maps):
+      continue
+    cells.append([
+        str(f("map")), str(f("condition")), str(f("odometry")),
+        f"{f('places')} ({_num(f('place_accuracy_1m_percent'), '.0f')} %)",
+        f"{_num(f('vo_t_err_percent'), '.1f')} / {_num(f('vo_r_err_deg_per_m'), '.2f')}",
+        f"{_num(f('default_t_err_percent'), '.1f')} / "
+        f"{_num(f('default_r_err_deg_per_m'), '.2f')}",
+        f"{_num(f('default_improvement'), '.2f')}x",
+        f"{_num(f('default_within_1m_percent'), '.0f')} / "
+        f"{_num(f('default_within_2m_percent'), '.0f')} %",
+        f"{_num(f('vo_ate_m'), '.1f')} / {_num(f('default_ate_m'), '.1f')}",
+        f"{f('default_matches_used')} of {f('frames')}",
+        _num(f("paper_t_err_percent"), ".1f"),
+        f"{_num(f('paper_within_2m_percent'), '.0f')} %"])
+  if not cells:
+    raise ReportError(f"{source}: no rows for places {list(places) or 'any'} and maps "
+                      f"{list(maps) or 'any'}")
+  return _markdown(ROUTES_HEADER, cells)
+
+
+def update_block(text: str, name: str, table: str, source: str = "the file") -> str:
+  """`text` with the lines between `<!-- report:name -->` and `<!-- /report:name -->` replaced.
+
+  >>> doc = "intro\\n<!-- report:t -->\\nold\\n<!-- /report:t -->\\nafter\\n"
+  >>> print(update_block(doc, "t", "| new |"), end="")
+  intro
+  <!-- report:t -->
+  | new |
+  <!-- /report:t -->
+  after
+  """
+  begin, end = f"<!-- report:{name} -->", f"<!-- /report:{name} -->"
+  pattern = re.compile(rf"^{re.escape(begin)}\n.*?^{re.escape(end)}$", re.M | re.S)
+  found = pattern.findall(text)
+  if len(found) != 1:
+    raise ReportError(f"{source}: expected one block {begin} ... {end}, found {len(found)}")
+  return pattern.sub(lambda _: f"{begin}\n{table}\n{end}", text)
+
+
+def _load_json(path: str):
+  try:
+    return json.loads(pathlib.Path(path).read_text())
+  except OSError as e:
+    raise ReportError(f"{path}: cannot read ({e.strerror})") from None
+  except (json.JSONDecodeError, UnicodeDecodeError) as e:
+    raise ReportError(f"{path}: not JSON ({e})") from None
+
+
+def main(argv=None) -> int:
+  p = argparse.ArgumentParser(prog="python -m experiments.report",
+                              description=__doc__.split("\n\n")[1].strip(),
+                              formatter_class=argparse.RawDescriptionHelpFormatter)
+  sub = p.add_subparsers(dest="table", required=True)
+  t5 = sub.add_parser("table5", help="Table 5 of a topometric run's results.json")
+  t5.add_argument("json", help="results.json of python -m experiments.topometric")
+  fr = sub.add_parser("fusion-routes", help="the fusion_routes benchmark's JSON")
+  fr.add_argument("json", help="the JSON of python -m experiments.benchmarks.fusion_routes")
+  fr.add_argument("--places", nargs="+", default=[], help="only these recognisers' rows")
+  fr.add_argument("--maps", nargs="+", default=[], metavar="WAD:MAP", help="only these maps")
+  for sp in (t5, fr):
+    sp.add_argument("--update", metavar="FILE", help="replace the table's block in FILE")
+    sp.add_argument("--block", help="the block's name (default: table5 or fusion_routes)")
+  args = p.parse_args(argv)
+  try:
+    results = _load_json(args.json)
+    if args.table == "table5":
+      table, block = table5(results, args.json), args.block or "table5"
+    else:
+      table = fusion_routes(results, args.places, args.maps, args.json)
+      block = args.block or "fusion_routes"
+    if args.update:
+      path = pathlib.Path(args.update)
+      try:
+        text = path.read_text()
+      except OSError as e:
+        raise ReportError(f"{path}: cannot read ({e.strerror})") from None
+      atomic.write_text(path, update_block(text, block, table, str(path)))
+  except ReportError as e:
+    print(f"error: {e}", file=sys.stderr)
+    return 2
+  print(table)
+  if args.update:
+    print(f"updated the block {block!r} of {args.update}")
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())

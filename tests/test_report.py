@@ -1,0 +1,85 @@
+"""`python -m experiments.report`: the docs' tables from the runs' JSON, and its bad inputs."""
+
+import doctest
+import json
+import subprocess
+import sys
+
+from experiments import report
+from tests.conftest import REPO
+
+
+def _metrics(t, r, w1, w2, ate):
+  return {"t_err_percent": t, "r_err_deg_per_m": r, "within_1m_percent": w1,
+          "within_2m_percent": w2, "ate_m": ate}
+
+
+def _routes_row(map_name, places, t):
+  row = {"map": map_name, "condition": "clean", "odometry": "orb_rgbd", "places": places,
+         "place_accuracy_1m_percent": 41.2, "frames": 1647, "default_matches_used": 1132,
+         "default_improvement": 5.4 / t}
+  for prefix, m in (("vo", _metrics(5.4, 0.18, 3.0, 5.0, 6.8)),
+                    ("default", _metrics(t, 0.16, 76.0, 97.0, 0.9)),
+                    ("paper", _metrics(52.6, 1.0, 10.0, 33.0, 20.0))):
+    row.update({f"{prefix}_{k}": v for k, v in m.items()})
+  return row
+
+
+def test_docstring_examples():
+  assert doctest.testmod(report).failed == 0
+
+
+def test_fusion_routes_rows_in_order_and_filtered():
+  rows = [_routes_row("freedoom1:E1M6", "hog", 4.6), _routes_row("freedoom1:E1M6", "seqslam", 3.0),
+          _routes_row("freedoom2:MAP29", "hog", float("nan"))]
+  text = report.fusion_routes({"rows": rows}).splitlines()
+  assert text[0].startswith("| map | query | odometry |") and len(text) == 5
+  assert text[2] == ("| freedoom1:E1M6 | clean | orb_rgbd | hog (41 %) | 5.4 / 0.18 | 4.6 / 0.16 "
+                     "| 1.17x | 76 / 97 % | 6.8 / 0.9 | 1132 of 1647 | 52.6 | 33 % |")
+  assert "| - / 0.16 | -x |" in text[4]  # an undefined error is a dash, never "nan"
+  only = report.fusion_routes({"rows": rows}, places=["seqslam"]).splitlines()
+  assert len(only) == 3 and "seqslam (41 %)" in only[2]
+  assert len(report.fusion_routes({"rows": rows}, maps=["freedoom2:MAP29"]).splitlines()) == 3
+
+
+def test_update_replaces_only_its_block_and_keeps_the_file_on_error(tmp_path):
+  results = {"table5": [{
+      "method": "VONet + LocNet", "num_frames": 1647, "improvement_t": 2.966,
+      "accepted_matches": 1449, "metric": _metrics(78.9, 2.31, 3.0, 5.0, 30.0),
+      "topometric": _metrics(26.6, 1.31, 57.2, 82.1, 2.94),
+      "paper_mode": _metrics(55.9, 1.9, 10.0, 20.0, 9.0)}]}
+  (tmp_path / "results.json").write_text(json.dumps(results))
+  doc = tmp_path / "results.md"
+  text = ("# Results\n\n<!-- report:table5 -->\n| old |\n<!-- /report:table5 -->\n\nprose\n"
+          "<!-- report:fusion_routes -->\n| keep |\n<!-- /report:fusion_routes -->\n")
+  doc.write_text(text)
+  assert report.main(["table5", str(tmp_path / "results.json"), "--update", str(doc)]) == 0
+  new = doc.read_text()
+  assert "| old |" not in new and "| keep |" in new and new.startswith("# Results\n\n")
+  assert ("| VONet + LocNet | 78.9 / 2.31 | 26.6 / 1.31 | 2.97x | 57 / 82 % | 2.9 | 1,449 | "
+          "55.9 |") in new
+  assert "| matches (of 1,647) |" in new
+  # A block the file lacks: one line, and the file as it was.
+  proc = subprocess.run([sys.executable, "-m", "experiments.report", "table5",
+                         str(tmp_path / "results.json"), "--block", "table9", "--update",
+                         str(doc)], cwd=REPO, capture_output=True, text=True, timeout=120)
+  assert proc.returncode == 2 and proc.stderr.count("\n") == 1
+  assert proc.stderr.startswith(f"error: {doc}: expected one block <!-- report:table9 -->")
+  assert doc.read_text() == new and sorted(p.name for p in tmp_path.iterdir()) == [
+      "results.json", "results.md"]
+
+
+def test_bad_inputs_are_one_line_errors(tmp_path, capsys):
+  bad = tmp_path / "bad.json"
+  bad.write_text("{not json")
+  assert report.main(["table5", str(bad)]) == 2
+  assert capsys.readouterr().err.startswith(f"error: {bad}: not JSON")
+  assert report.main(["fusion-routes", str(tmp_path / "missing.json")]) == 2
+  assert "missing.json: cannot read" in capsys.readouterr().err
+  (tmp_path / "routes.json").write_text(json.dumps({"rows": [{"map": "freedoom1:E1M6"}]}))
+  assert report.main(["fusion-routes", str(tmp_path / "routes.json")]) == 2
+  err = capsys.readouterr().err
+  assert err.count("\n") == 1 and "row 0 has no field 'condition'" in err
+  (tmp_path / "r5.json").write_text(json.dumps({"rows": []}))
+  assert report.main(["table5", str(tmp_path / "r5.json")]) == 2
+  assert "no 'table5' rows" in capsys.readouterr().err
