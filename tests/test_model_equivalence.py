@@ -51,10 +51,11 @@ def test_buffer_and_concat_dense_blocks_agree_on_outputs_and_gradients(name):
     out, new_state = pure.apply_model(model_def, p, model_state, inputs, train=True, step=5)
     return jnp.sum(jnp.sin(out)), (out, new_state)
 
-  results = {}
-  for key, model_def in (("fast", fast_def), ("plain", plain_def)):
-    fn = jax.jit(jax.value_and_grad(lambda p, d=model_def: loss(p, d), has_aux=True))
-    results[key] = fn(params)
+  # The shipped form runs jitted, as training runs it; the textbook reference runs op by op:
+  # under jit, XLA:CPU (jax 0.10) computes wrong gradients for the concatenating form with
+  # dropout on (the same form op by op, and the buffer form either way, agree).
+  grad_fn = lambda d: jax.value_and_grad(lambda p: loss(p, d), has_aux=True)
+  results = {"fast": jax.jit(grad_fn(fast_def))(params), "plain": grad_fn(plain_def)(params)}
   (l_fast, (out_fast, st_fast)), g_fast = results["fast"]
   (l_plain, (out_plain, st_plain)), g_plain = results["plain"]
   np.testing.assert_allclose(out_fast, out_plain, rtol=1e-5, atol=1e-5)
