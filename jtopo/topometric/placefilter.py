@@ -72,6 +72,9 @@ class PlaceGraph:
     nbr_same: `[2K, M]` bool, the neighbour faces within 90 degrees of the state's heading.
     nbr_ok: `[2K, M]` bool, real neighbours (False for padding on maps with few nodes).
     spacing_m: the median distance of a node to its nearest other node.
+    nbr_dx, nbr_dy: `[2K, M]` each neighbour's position in the state's own axes (m), and
+    nbr_dyaw: `[2K, M]` its heading relative to the state's (rad, wrapped): the motion
+      update needs only these and the travel, no trigonometry per neighbour.
   """
   poses: Array
   nbr: Array
@@ -79,6 +82,9 @@ class PlaceGraph:
   nbr_same: Array
   nbr_ok: Array
   spacing_m: Array
+  nbr_dx: Array
+  nbr_dy: Array
+  nbr_dyaw: Array
 
   @property
   def num_nodes(self) -> int:
@@ -119,9 +125,11 @@ def build_graph(node_poses, max_neighbours: int = 16) -> PlaceGraph:
     dist = np.pad(dist, ((0, 0), (0, pad)), constant_values=0.0)
     ok = np.pad(ok, ((0, 0), (0, pad)), constant_values=False)
   same = np.cos(poses[idx, 2] - poses[:, None, 2]) > 0
+  rel = geometry.between_np(np.broadcast_to(poses[:, None], idx.shape + (3,)), poses[idx])
   return PlaceGraph(jnp.asarray(poses, jnp.float32), jnp.asarray(idx, jnp.int32),
                     jnp.asarray(dist ** 2, jnp.float32), jnp.asarray(same & ok),
-                    jnp.asarray(ok), jnp.float32(spacing))
+                    jnp.asarray(ok), jnp.float32(spacing),
+                    *(jnp.asarray(rel[..., i], jnp.float32) for i in range(3)))
 
 
 @flax.struct.dataclass
@@ -176,17 +184,26 @@ def _transition_weights(graph: PlaceGraph, travel, params: FusionParams, expecte
   last update times the typical step) when that is longer, so where the odometry under-reports
   the motion the belief still spreads as far as the robot usually moves.
   """
-  n = graph.poses
-  c, s = jnp.cos(n[:, 2]), jnp.sin(n[:, 2])
-  pred = n[:, :2] + jnp.stack([c * travel[0] - s * travel[1], s * travel[0] + c * travel[1]],
-                              axis=-1)
-  d2 = jnp.sum((n[graph.nbr, :2] - pred[:, None]) ** 2, axis=-1)
-  dyaw = geometry.angle_diff(n[graph.nbr, 2], (n[:, 2] + travel[2])[:, None])
+  # In each state's axes: the neighbour's offset from the predicted position `travel`, and its
+  # heading from the predicted heading, wrapped to [-pi, pi].
+  d2 = jnp.square(graph.nbr_dx - travel[0]) + jnp.square(graph.nbr_dy - travel[1])
+  turn = graph.nbr_dyaw - travel[2]
+  dyaw = turn - 2.0 * jnp.pi * jnp.round(turn / (2.0 * jnp.pi))
   dist = jnp.maximum(jnp.linalg.norm(travel[:2]), expected_m)
   var = params.filter_motion_sigma_m ** 2 + (params.filter_scale_sigma * dist) ** 2
   logw = -0.5 * d2 / var - 0.5 * jnp.square(dyaw / params.filter_heading_sigma_rad)
   logw = jnp.where(graph.nbr_ok, logw, -jnp.inf)
-  return jax.nn.softmax(logw, axis=-1)
+  e = jnp.exp(logw - _row_reduce(jnp.maximum, logw)[:, None])
+  return e / _row_reduce(jnp.add, e)[:, None]
+
+
+def _row_reduce(op, x):
+  """`op` over the few columns of `x` `[S, M]`, one column after the other (XLA:CPU reduces a
+  short minor axis many times slower than it combines its columns elementwise)."""
+  out = x[:, 0]
+  for m in range(1, x.shape[1]):
+    out = op(out, x[:, m])
+  return out
 
 
 def predict(belief, graph: PlaceGraph, travel, params: FusionParams, expected_m=0.0):
@@ -201,7 +218,7 @@ def retrodict(message, graph: PlaceGraph, travel, params: FusionParams, expected
   """The backward message through the same transition: `m'_i = sum_j T_ij m_j`."""
   w = _transition_weights(graph, travel, params, expected_m)
   k = message.shape[0]
-  return ((1.0 - params.filter_floor) * jnp.sum(w * message[graph.nbr], axis=-1)
+  return ((1.0 - params.filter_floor) * _row_reduce(jnp.add, w * message[graph.nbr])
           + params.filter_floor * jnp.sum(message) / k)
 
 
