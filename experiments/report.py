@@ -1,12 +1,12 @@
 r"""Results tables in Markdown from the runs' JSON, written into the docs' tables.
 
   python -m experiments.report table5 runs/topometric_quick/results.json [--update docs/results.md]
-  python -m experiments.report fusion-routes runs/fusion_routes.json [--places hog seqslam] \
-      [--maps freedoom1:E1M6 ...] [--block NAME] [--update docs/results.md]
+  python -m experiments.report fusion-routes runs/fusion_routes.json [MORE.json ...] \
+      [--places hog seqslam] [--maps freedoom1:E1M6 ...] [--block NAME] [--update docs/results.md]
 
 `table5` lays out the `table5` rows of `python -m experiments.topometric`'s `results.json`;
-`fusion-routes` the rows of `python -m experiments.benchmarks.fusion_routes --json`, optionally
-only some recognisers or maps. The table is printed; with `--update FILE` it also replaces the
+`fusion-routes` the rows of `python -m experiments.benchmarks.fusion_routes --json` (of several
+files, one after the other), optionally only some recognisers or maps. The table is printed; with `--update FILE` it also replaces the
 lines between `<!-- report:NAME -->` and `<!-- /report:NAME -->` in FILE (NAME: `--block`, by
 default `table5` or `fusion_routes`), so the numbers in the docs are the runs' own. The file is
 rewritten atomically: a failure leaves it as it was. Bad input (a missing or malformed JSON
@@ -100,8 +100,14 @@ def fusion_routes(results: dict, places: Sequence[str] = (), maps: Sequence[str]
   rows = results.get("rows") if isinstance(results, dict) else None
   if not isinstance(rows, list):
     raise ReportError(f"{source}: no 'rows' (is it the JSON of benchmarks.fusion_routes?)")
+  return fusion_routes_rows([(source, i, r) for i, r in enumerate(rows)], places, maps)
+
+
+def fusion_routes_rows(rows: Sequence[tuple[str, int, dict]], places: Sequence[str] = (),
+                       maps: Sequence[str] = ()) -> str:
+  """`fusion_routes` of `(source, index, row)` triples, from one file or several."""
   cells = []
-  for i, r in enumerate(rows):
+  for source, i, r in rows:
     f = lambda path: _field(r, path, source, i)  # pylint: disable=cell-var-from-loop
     if (places and f("places") not in places) or (maps and f("map") not in maps):
       continue
@@ -119,7 +125,8 @@ def fusion_routes(results: dict, places: Sequence[str] = (), maps: Sequence[str]
         _num(f("paper_t_err_percent"), ".1f"),
         f"{_num(f('paper_within_2m_percent'), '.0f')} %"])
   if not cells:
-    raise ReportError(f"{source}: no rows for places {list(places) or 'any'} and maps "
+    sources = ", ".join(dict.fromkeys(src for src, _, _ in rows)) or "the input"
+    raise ReportError(f"{sources}: no rows for places {list(places) or 'any'} and maps "
                       f"{list(maps) or 'any'}")
   return _markdown(ROUTES_HEADER, cells)
 
@@ -160,7 +167,8 @@ def main(argv=None) -> int:
   t5 = sub.add_parser("table5", help="Table 5 of a topometric run's results.json")
   t5.add_argument("json", help="results.json of python -m experiments.topometric")
   fr = sub.add_parser("fusion-routes", help="the fusion_routes benchmark's JSON")
-  fr.add_argument("json", help="the JSON of python -m experiments.benchmarks.fusion_routes")
+  fr.add_argument("json", nargs="+",
+                  help="the JSON of python -m experiments.benchmarks.fusion_routes (one or more)")
   fr.add_argument("--places", nargs="+", default=[], help="only these recognisers' rows")
   fr.add_argument("--maps", nargs="+", default=[], metavar="WAD:MAP", help="only these maps")
   for sp in (t5, fr):
@@ -168,11 +176,16 @@ def main(argv=None) -> int:
     sp.add_argument("--block", help="the block's name (default: table5 or fusion_routes)")
   args = p.parse_args(argv)
   try:
-    results = _load_json(args.json)
     if args.table == "table5":
-      table, block = table5(results, args.json), args.block or "table5"
+      table, block = table5(_load_json(args.json), args.json), args.block or "table5"
     else:
-      table = fusion_routes(results, args.places, args.maps, args.json)
+      rows = []
+      for path in args.json:
+        results = _load_json(path)
+        if not isinstance(results, dict) or not isinstance(results.get("rows"), list):
+          raise ReportError(f"{path}: no 'rows' (is it the JSON of benchmarks.fusion_routes?)")
+        rows += [(path, i, r) for i, r in enumerate(results["rows"])]
+      table = fusion_routes_rows(rows, args.places, args.maps)
       block = args.block or "fusion_routes"
     if args.update:
       path = pathlib.Path(args.update)

@@ -83,3 +83,17 @@ def test_bad_inputs_are_one_line_errors(tmp_path, capsys):
   (tmp_path / "r5.json").write_text(json.dumps({"rows": []}))
   assert report.main(["table5", str(tmp_path / "r5.json")]) == 2
   assert "no 'table5' rows" in capsys.readouterr().err
+
+
+def test_fusion_routes_of_several_files_in_their_order(tmp_path, capsys):
+  (tmp_path / "a.json").write_text(json.dumps({"rows": [_routes_row("freedoom1:E1M6", "oracle",
+                                                                    3.7)]}))
+  (tmp_path / "b.json").write_text(json.dumps({"rows": [
+      _routes_row("freedoom2:MAP02", "hog", 21.8), _routes_row("freedoom2:MAP02", "oracle", 10.1)]}))
+  assert report.main(["fusion-routes", str(tmp_path / "a.json"), str(tmp_path / "b.json"),
+                      "--places", "oracle"]) == 0
+  lines = capsys.readouterr().out.splitlines()
+  assert [line.split(" | ")[0] for line in lines[2:4]] == ["| freedoom1:E1M6", "| freedoom2:MAP02"]
+  assert len(lines) == 4
+  assert report.main(["fusion-routes", str(tmp_path / "a.json"), "--places", "hog"]) == 2
+  assert "a.json: no rows for places ['hog']" in capsys.readouterr().err
