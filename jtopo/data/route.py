@@ -51,16 +51,29 @@ def frame_name(frame: int) -> str:
   return f"{int(frame):06d}.png"
 
 
-def read_rgb(path, expected_hw: tuple[int, int] | None = None) -> np.ndarray:
-  """Decodes an 8-bit image file to RGB `uint8 [H, W, 3]`, with clear errors."""
+def read_8bit(path, *, from_16bit: bool = False) -> np.ndarray:
+  """An image file as OpenCV decodes it (grey `[H, W]` or BGR(A) `[H, W, C]`), `uint8`.
+
+  With `from_16bit`, 16-bit images keep their top 8 bits (some datasets store 16-bit colour);
+  otherwise anything but 8 bits is an `ImageError`, as are a missing or undecodable file.
+  """
   path = os.fspath(path)
   if not os.path.exists(path):
     raise ImageError(path, "missing frame: file not found")
   img = cv2.imread(path, cv2.IMREAD_UNCHANGED)
   if img is None:
     raise ImageError(path, "cannot decode the image (corrupt or truncated file?)")
+  if from_16bit and img.dtype == np.uint16:
+    img = (img >> 8).astype(np.uint8)
   if img.dtype != np.uint8:
     raise ImageError(path, f"expected an 8-bit image, got {img.dtype}")
+  return img
+
+
+def read_rgb(path, expected_hw: tuple[int, int] | None = None) -> np.ndarray:
+  """Decodes an 8-bit image file to RGB `uint8 [H, W, 3]`, with clear errors."""
+  path = os.fspath(path)
+  img = read_8bit(path)
   if img.ndim == 2:
     img = cv2.cvtColor(img, cv2.COLOR_GRAY2RGB)
   elif img.shape[2] == 3:

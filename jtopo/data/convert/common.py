@@ -18,16 +18,7 @@ _R_CAM_BODY = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]])
 
 def read_image(path, *, gray_ok: bool = True) -> np.ndarray:
   """`uint8 [H, W]` (gray) or `[H, W, 3]` RGB from an image file, with located errors."""
-  path = os.fspath(path)
-  if not os.path.exists(path):
-    raise ImageError(path, "missing frame: file not found")
-  img = cv2.imread(path, cv2.IMREAD_UNCHANGED)
-  if img is None:
-    raise ImageError(path, "cannot decode the image (corrupt or truncated file?)")
-  if img.dtype == np.uint16:  # some datasets store 16-bit colour: keep the top 8 bits
-    img = (img >> 8).astype(np.uint8)
-  if img.dtype != np.uint8:
-    raise ImageError(path, f"expected an 8-bit image, got {img.dtype}")
+  img = route_lib.read_8bit(path, from_16bit=True)
   if img.ndim == 2:
     return img if gray_ok else cv2.cvtColor(img, cv2.COLOR_GRAY2RGB)
   if img.shape[2] == 4:
