@@ -1,4 +1,5 @@
-"""TFDS builders: both datasets round-trip, keep order, are reused, and refuse bad data_dirs."""
+"""The TFDS build of a route's frames: its VO and place views round-trip, keep order, are reused,
+and bad data_dirs are refused."""
 
 from __future__ import annotations
 
@@ -73,7 +74,7 @@ def test_places_round_trip(built):
 def test_unchanged_route_reuses_the_build_and_a_changed_one_rebuilds(tmp_path):
   route = synthetic_routes.make_route(tmp_path / "route", n_map=12, n_query=8)
   ds = tb.build_datasets(route, tmp_path / "data", kinds=("vo",))
-  files = sorted(ds.version_dirs["vo"].glob("*.array_record*"))
+  files = sorted(ds.version_dir.glob("*.array_record*"))
   before = [f.stat().st_mtime_ns for f in files]
   ds2 = tb.build_datasets(route, tmp_path / "data", kinds=("vo",))
   assert [f.stat().st_mtime_ns for f in files] == before
@@ -153,7 +154,7 @@ def _copy_build(data_dir, tmp_path):
 def test_truncated_array_record_is_corrupt(built, tmp_path):
   route_dir, data_dir, _ = built
   copy = _copy_build(data_dir, tmp_path)
-  shard = sorted((copy / tb.VO_NAME).rglob("*map_run.array_record*"))[0]
+  shard = sorted((copy / tb.FRAMES_NAME).rglob("*map_run.array_record*"))[0]
   with open(shard, "r+b") as f:
     f.truncate(os.path.getsize(shard) // 2)
   with pytest.raises(tb.DataDirError, match="corrupt") as e:
@@ -164,7 +165,7 @@ def test_truncated_array_record_is_corrupt(built, tmp_path):
 def test_interrupted_build_is_never_read(built, tmp_path):
   route_dir, data_dir, _ = built
   copy = _copy_build(data_dir, tmp_path)
-  stamp = next((copy / tb.PLACES_NAME).rglob(tb.STAMP))
+  stamp = next((copy / tb.FRAMES_NAME).rglob(tb.STAMP))
   stamp.unlink()
   with pytest.raises(tb.DataDirError, match="interrupted"):
     tb.open_datasets(route_dir, copy)

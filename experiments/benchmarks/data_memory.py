@@ -5,7 +5,7 @@
 For each length it writes a synthetic 128x96 route (a bank of pose-dependent textures, so
 writing 100,000 frames takes a minute, not an engine's hour), then runs each stage in its own
 process and reports that process's peak RSS: `keyframes` (select + save the topological map),
-`build_vo`, `build_places` (the TFDS ArrayRecord builds) and `stream` (`--stream-batches`
+`build` (the TFDS ArrayRecord build of the frames) and `stream` (`--stream-batches`
 training batches plus a whole in-order eval pass over the places of the query run). Memory
 that stays flat as the route grows 50x is memory that does not hold the route.
 
@@ -30,7 +30,7 @@ import time
 
 import numpy as np
 
-STAGES = ("keyframes", "build_vo", "build_places", "stream")
+STAGES = ("keyframes", "build", "stream")
 
 
 def write_route(out: pathlib.Path, frames: int, size=(128, 96), bank: int = 97):
@@ -71,10 +71,9 @@ def run_stage(stage: str, route: str, data_dir: str, batches: int, frames: int =
     tm = keyframes.select_keyframes(r)
     tm.save(r.root)
     info["nodes"] = tm.num_nodes
-  elif stage in ("build_vo", "build_places"):
-    kind = stage.split("_")[1]
-    ds = tfds_builders.build_datasets(route, data_dir, kinds=(kind,))
-    info["examples"] = sum(len(s) for s in getattr(ds, kind).values())
+  elif stage == "build":
+    ds = tfds_builders.build_datasets(route, data_dir)
+    info["examples"] = sum(len(s) for s in ds.frames.values())
   elif stage == "stream":
     ds = tfds_builders.open_datasets(route, data_dir)
     it = pipeline.make_iterator(pipeline.vo_dataset(ds.vo["map_run"], batch_size=16,

@@ -213,8 +213,13 @@ def check_pair_gaps(gaps) -> tuple[int, ...]:
 
 
 class VOPairs:
-  """Pairs `(I_i, I_{i+k})` for every gap `k` of `gaps`, optionally also reversed and mirrored,
-  built from a source of consecutive pairs (`tfds_builders.build_datasets(...).vo[run]`).
+  """Pairs `(I_i, I_{i+k})` of one run's frames for every gap `k` of `gaps`, optionally also
+  reversed and mirrored: an index transform, each frame stored once.
+
+  `frames` is a random-access source of a run's frames in sequence order, examples with
+  `image`, `pose` `[3]`, `frame` (and `depth`), as `tfds_builders.build_datasets(...).frames[run]`;
+  or another `VOPairs`, whose frames are then paired anew. `build_datasets(...).vo[run]` is
+  `VOPairs(frames[run])`, the consecutive pairs.
 
   A mapping run driven at one speed along one path teaches a network the run, not the motion:
   every consecutive pair moves about the same distance, and each place's turn can be told from
@@ -228,43 +233,43 @@ class VOPairs:
   centre, as rendered routes have). A mirrored place turns the other way, so it too stops a
   network from telling the turn from one image, without asking it for the sign of `dx`.
 
-  Examples have the source's keys; `target`, `rel_pose`, `pose_*`, `frame_*` (and `depth_*`)
-  are those of the new pair; a mirrored one also has `mirror` True (the decoder flips its
-  images; poses stay the route's). Index order: gap by gap (in `gaps` order), forward pairs of
-  a gap first, then its reversed ones; with `mirror` the mirrored copies of all of them follow.
+  Examples: `img_prev`, `img_cur` (the frames' `image`), `pose_*`, `frame_*` (and `depth_*`)
+  of the two frames, `target` (Euler6) and `rel_pose` (`geometry.vo_targets_np`); with
+  `mirror` also `mirror` (True on a mirrored copy: the decoder flips its images; poses stay
+  the route's). Index order: gap by gap (in `gaps` order), forward pairs of a gap first, then
+  its reversed ones; with `mirror` the mirrored copies of all of them follow.
 
-  >>> src = [{"img_prev": f"{i}", "img_cur": f"{i + 1}", "frame_prev": i, "frame_cur": i + 1,
-  ...         "pose_prev": np.array([i, 0.0, 0.0]), "pose_cur": np.array([i + 1, 0.0, 0.0]),
-  ...         "target": np.array([1.0, 0, 0, 1]), "rel_pose": np.array([1.0, 0, 0])}
-  ...        for i in range(3)]
-  >>> pairs = VOPairs(src, gaps=(2,), reverse=True)
+  >>> frames = [{"image": f"{i}", "frame": i, "pose": np.array([i, 0.0, 0.0])} for i in range(4)]
+  >>> pairs = VOPairs(frames, gaps=(2,), reverse=True)
   >>> len(pairs), pairs[0]["img_prev"], pairs[0]["img_cur"], pairs[0]["target"].tolist()
   (4, '0', '2', [2.0, 0.0, 0.0, 1.0])
   >>> pairs[2]["img_prev"], pairs[2]["img_cur"], float(pairs[2]["target"][0])
   ('2', '0', -2.0)
   """
 
-  def __init__(self, source, gaps: Sequence[int] = (1,), reverse: bool = False,
+  _FIELDS = {"image": "img", "depth": "depth", "pose": "pose", "frame": "frame"}
+
+  def __init__(self, frames, gaps: Sequence[int] = (1,), reverse: bool = False,
                mirror: bool = False):
     gaps = check_pair_gaps(gaps)
-    n = len(source)  # consecutive pairs: frames 0..n
-    if max(gaps) > n:
-      raise ConfigError(None, f"gap {max(gaps)} is longer than the run ({n + 1} frames)",
+    frames = frames.frames if isinstance(frames, VOPairs) else frames
+    n = len(frames)
+    if max(gaps) >= n:
+      raise ConfigError(None, f"gap {max(gaps)} is longer than the run ({n} frames)",
                         key="pair_gaps")
-    self.source, self.gaps, self.reverse, self.mirror = source, gaps, bool(reverse), bool(mirror)
-    # Frames 0..n; a gap-k pair starts at frame i in [0, n - k]. A gap-0 pair reversed is
-    # itself, so it is not repeated.
-    self._counts = [(n - k + 1) * (2 if reverse and k else 1) for k in gaps]
+    self.frames, self.gaps, self.reverse, self.mirror = frames, gaps, bool(reverse), bool(mirror)
+    # A gap-k pair starts at frame i in [0, n - 1 - k]. A gap-0 pair reversed is itself, so it
+    # is not repeated.
+    self._counts = [(n - k) * (2 if reverse and k else 1) for k in gaps]
     self._starts = np.cumsum([0] + self._counts)
 
   def __len__(self) -> int:
     return int(self._starts[-1]) * (2 if self.mirror else 1)
 
   def _frame(self, i: int) -> dict:
-    """Frame `i`'s fields (image, depth, pose, id) from the consecutive pair that holds it."""
-    n = len(self.source)
-    ex, side = (self.source[i], "prev") if i < n else (self.source[n - 1], "cur")
-    return {k[:-len(side) - 1]: v for k, v in ex.items() if k.endswith("_" + side)}
+    """Frame `i`'s fields under their pair names (`image` -> `img`, ...)."""
+    ex = self.frames[i]
+    return {name: ex[key] for key, name in self._FIELDS.items() if key in ex}
 
   def __getitem__(self, index):
     index = int(index)
@@ -275,7 +280,7 @@ class VOPairs:
     index -= unmirrored if mirrored else 0
     g = int(np.searchsorted(self._starts, index, side="right")) - 1
     k, j = self.gaps[g], index - int(self._starts[g])
-    forward = len(self.source) - k + 1
+    forward = len(self.frames) - k
     backward = j >= forward  # (never for k = 0)
     i = j - forward if backward else j
     a, b = self._frame(i), self._frame(i + k)
@@ -298,7 +303,7 @@ def concat_sources(sources: Sequence):
   """Several random-access sources as one: the examples of `sources[0]`, then `sources[1]`...
 
   This is how training takes several runs (`map_run`, `train_run_1`, ...): each run's source
-  (its VO pairs, or `VOPairs` of them, or its places) is made alone, so that no pair spans two
+  (its VO pairs, `VOPairs` of its frames, or its places) is made alone, so that no pair spans two
   runs, and the shuffle of `vo_dataset` / `place_dataset` mixes the runs in every epoch. A
   single source is returned as it is.
 

@@ -1,25 +1,27 @@
-"""TFDS builders over route folders: VO pairs and places, stored as ArrayRecord.
+"""The TFDS build of a route's frames, stored as ArrayRecord, and the VO and place views of it.
 
-Two datasets are built from one route folder, one split per run (`map_run`, `query_run`, any
-`train_run_<k>`), in sequence order (`disable_shuffling=True`), without TensorFlow and without
-the network:
+One dataset, `jtopo_frames`, is built from a route folder, one split per run (`map_run`,
+`query_run`, any `train_run_<k>`), in sequence order (`disable_shuffling=True`), without
+TensorFlow and without the network: one example per frame, `image` (PNG bytes, exactly the
+route's file), `depth` (16-bit millimetre PNG bytes, only when every run has depth), `pose`
+float64 `[3]` and `frame` int32. Every frame is stored once; the training data are views of it:
 
-* `jtopo_vo_pairs`: one example per consecutive pair (I_{t-1}, I_t) of a run:
-  `img_prev`, `img_cur` (PNG bytes, exactly the route's files), `depth_prev`, `depth_cur`
-  (16-bit millimetre PNG bytes, only when every run has depth), `target` float32 `[4]` =
-  `euler6_encode(between(p[t-1], p[t]))` (Section 3.1), `rel_pose` float32 `[3]`,
-  `frame_prev`, `frame_cur` int32 frame ids, `pose_prev`, `pose_cur` float64 `[3]`.
-* `jtopo_places`: one example per frame: `image` (PNG bytes), `depth` (if any), `label` int32
-  (node of the topological map, `jtopo.data.keyframes`), `pose` float64 `[3]`, `frame` int32,
-  `node_distance_m` float32.
+* VO (`RouteDatasets.vo[run]`): the consecutive pairs (I_{t-1}, I_t) of a run,
+  `jtopo.data.pipeline.VOPairs` of its frames: `img_prev`, `img_cur`, `depth_*`, `pose_*`,
+  `frame_*` and the target `euler6_encode(between(p[t-1], p[t]))` (Section 3.1), `rel_pose`.
+  Other gaps, reversed and mirrored pairs are the same index transform.
+* Places (`RouteDatasets.places[run]`): each frame with its `label` int32 (the nearest node of
+  the route's topological map, `jtopo.data.keyframes`) and `node_distance_m` float32. Labels
+  come from `topomap.json` when the datasets are opened: another key-frame selection needs no
+  new build.
 
 Images stay encoded: the Grain pipeline (`jtopo.data.pipeline`) decodes them with OpenCV.
 
-`build_datasets(route_dir, data_dir)` builds both (or reuses a build of the unchanged route)
-and returns their data sources; `open_datasets` only reads, and says clearly when the data_dir
-is missing, corrupt or was built from another route. Each build records the route's
-fingerprint and the size of every file it wrote in `jtopo_build.json`, written last: a build
-without it (interrupted) is never read.
+`build_datasets(route_dir, data_dir)` builds the frames (or reuses a build of the unchanged
+route) and returns the views; `open_datasets` only reads, and says clearly when the data_dir is
+missing, corrupt or was built from another route. Each build records the route's fingerprint
+and the size of every file it wrote in `jtopo_build.json`, written last: a build without it
+(interrupted) is never read.
 
 Memory: TFDS's writer keeps up to 1 GB of examples in memory, then spills them to 1000
 temporary bucket files which it sorts one at a time. Three things keep a build of any length
@@ -38,7 +40,6 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import hashlib
 import importlib.util
 import json
 import os
@@ -52,13 +53,13 @@ import numpy as np
 import tensorflow_datasets as tfds
 from tensorflow_datasets.core import shuffle as tfds_shuffle
 
-from jtopo import atomic, geometry
+from jtopo import atomic
 from jtopo.data import keyframes as keyframes_lib
+from jtopo.data import pipeline
 from jtopo.data import route as route_lib
 from jtopo.errors import DataDirError, ImageError, RouteError
 
-VO_NAME = "jtopo_vo_pairs"
-PLACES_NAME = "jtopo_places"
+FRAMES_NAME = "jtopo_frames"
 STAMP = "jtopo_build.json"
 STAMP_VERSION = 1
 # TFDS's shuffler keeps examples in memory up to this many bytes before spilling to disk.
@@ -113,11 +114,12 @@ def _f64x3():
                               encoding=tfds.features.Encoding.BYTES)
 
 
-class _RouteBuilder(tfds.core.GeneratorBasedBuilder, skip_registration=True):
-  """Shared parts of the two builders: the route, its splits, the feature dict."""
+class JtopoFrames(tfds.core.GeneratorBasedBuilder, skip_registration=True):
+  """The frames of a route (image, depth, pose, frame id), one split per run."""
 
-  VERSION = tfds.core.Version("1.0.0")
-  RELEASE_NOTES = {"1.0.0": "First release."}
+  name = FRAMES_NAME
+  VERSION = tfds.core.Version("2.0.0")
+  RELEASE_NOTES = {"2.0.0": "One example per frame: VO pairs and places are views of it."}
 
   # TFDS locates a builder's source through `importlib_resources`, which is not a jtopo
   # dependency (and not needed: there is no checksum file or metadata next to this module).
@@ -140,92 +142,43 @@ class _RouteBuilder(tfds.core.GeneratorBasedBuilder, skip_registration=True):
     del dl_manager  # everything is local
     return {run: self._generate_examples(run) for run in self.route.traversals}
 
-
-class JtopoVoPairs(_RouteBuilder):
-  """VO pairs (I_{t-1}, I_t) of a route with their Euler6 targets, one split per run."""
-
-  name = VO_NAME
-
   def _info(self):
-    feats = {
-        "img_prev": tfds.features.Tensor(shape=(), dtype=np.object_),
-        "img_cur": tfds.features.Tensor(shape=(), dtype=np.object_),
-        "target": tfds.features.Tensor(shape=(4,), dtype=np.float32),
-        "rel_pose": tfds.features.Tensor(shape=(3,), dtype=np.float32),
-        "frame_prev": np.int32,
-        "frame_cur": np.int32,
-        "pose_prev": _f64x3(),
-        "pose_cur": _f64x3(),
-    }
-    if self.with_depth:
-      feats["depth_prev"] = tfds.features.Tensor(shape=(), dtype=np.object_)
-      feats["depth_cur"] = tfds.features.Tensor(shape=(), dtype=np.object_)
-    return tfds.core.DatasetInfo(
-        builder=self, description="Consecutive frame pairs of a jtopo route (VONet data).",
-        features=tfds.features.FeaturesDict(feats), disable_shuffling=True)
-
-  def _generate_examples(self, run):
-    trav = self.route[run]
-    w, h = trav.image_size
-    depth = self.with_depth
-    poses = trav.poses
-    targets, rels = geometry.vo_targets_np(poses[:-1], poses[1:])
-    n = len(trav) - 1
-    # Each frame is read once and kept for the next pair: only two frames are in memory.
-    prev = _read_checked(trav.rgb_path(0), (h, w), False)
-    prev_d = _read_checked(trav.depth_path(0), (h, w), True) if depth else None
-    for t in range(1, len(trav)):
-      cur = _read_checked(trav.rgb_path(t), (h, w), False)
-      ex = {
-          "img_prev": prev, "img_cur": cur, "target": targets[t - 1], "rel_pose": rels[t - 1],
-          "frame_prev": int(trav.frames[t - 1]), "frame_cur": int(trav.frames[t]),
-          "pose_prev": poses[t - 1], "pose_cur": poses[t],
-      }
-      if depth:
-        cur_d = _read_checked(trav.depth_path(t), (h, w), True)
-        ex["depth_prev"], ex["depth_cur"] = prev_d, cur_d
-        prev_d = cur_d
-      yield _spread_key(t - 1, n), ex
-      prev = cur
-
-
-class JtopoPlaces(_RouteBuilder):
-  """Frames of a route with their place labels (LocNet data), one split per run."""
-
-  name = PLACES_NAME
-
-  def _info(self):
-    feats = {
-        "image": tfds.features.Tensor(shape=(), dtype=np.object_),
-        "label": np.int32,
-        "pose": _f64x3(),
-        "frame": np.int32,
-        "node_distance_m": np.float32,
-    }
+    feats = {"image": tfds.features.Tensor(shape=(), dtype=np.object_), "pose": _f64x3(),
+             "frame": np.int32}
     if self.with_depth:
       feats["depth"] = tfds.features.Tensor(shape=(), dtype=np.object_)
     return tfds.core.DatasetInfo(
-        builder=self, description="Frames of a jtopo route labelled with their topological node.",
+        builder=self, description="The frames of a jtopo route, in sequence order.",
         features=tfds.features.FeaturesDict(feats), disable_shuffling=True)
 
   def _generate_examples(self, run):
     trav = self.route[run]
     w, h = trav.image_size
-    tm = keyframes_lib.TopologicalMap.load(self.route)
-    labels, dist = tm.nearest_node(trav.poses)
-    if not np.array_equal(labels, tm.labels[run]):
-      raise RouteError(self.route.root / keyframes_lib.TOPOMAP_JSON,
-                       f"labels of run {run!r} are not the nearest nodes", key="labels")
     for i in range(len(trav)):
-      ex = {"image": _read_checked(trav.rgb_path(i), (h, w), False), "label": int(labels[i]),
-            "pose": trav.poses[i], "frame": int(trav.frames[i]),
-            "node_distance_m": np.float32(dist[i])}
+      ex = {"image": _read_checked(trav.rgb_path(i), (h, w), False), "pose": trav.poses[i],
+            "frame": int(trav.frames[i])}
       if self.with_depth:
         ex["depth"] = _read_checked(trav.depth_path(i), (h, w), True)
       yield _spread_key(i, len(trav)), ex
 
 
-BUILDERS = {"vo": JtopoVoPairs, "places": JtopoPlaces}
+class Places:
+  """A run's frames with their place labels: `label` (nearest node) and `node_distance_m`.
+
+  A random-access source (`len`, `[i]`) over the frames source, labels given per frame.
+  """
+
+  def __init__(self, frames, labels: np.ndarray, node_distance_m: np.ndarray):
+    self.frames, self.labels, self.node_distance_m = frames, labels, node_distance_m
+
+  def __len__(self) -> int:
+    return len(self.frames)
+
+  def __getitem__(self, i):
+    ex = dict(self.frames[i])
+    ex["label"] = np.int32(self.labels[i])
+    ex["node_distance_m"] = np.float32(self.node_distance_m[i])
+    return ex
 
 
 class _NeverRaised(Exception):
@@ -272,31 +225,28 @@ class RouteDatasets:
   """The data sources of one route.
 
   Attributes:
-    vo: run -> random-access source of VO pair examples (`len`, `[i]` -> dict of numpy).
-    places: run -> source of place examples (absent when not built).
-    topomap: the route's topological map (labels of `places`), or None.
+    frames: run -> random-access source of the run's frames (`len`, `[i]` -> dict of numpy).
+    vo: run -> its consecutive VO pairs (`pipeline.VOPairs` of `frames[run]`).
+    places: run -> its frames with place labels (`Places`; empty unless "places" was asked).
+    topomap: the route's topological map (the labels of `places`), or None.
     route: the route.
-    version_dirs: dataset kind -> the folder holding its ArrayRecord files.
+    version_dir: the folder holding the frames' ArrayRecord files.
   """
+  frames: dict
   vo: dict
   places: dict
   topomap: keyframes_lib.TopologicalMap | None
   route: route_lib.Route
-  version_dirs: dict
+  version_dir: pathlib.Path
 
 
-def _version_dir(data_dir: pathlib.Path, kind: str, route: route_lib.Route) -> pathlib.Path:
-  cls = BUILDERS[kind]
-  return data_dir / cls.name / config_name(route) / str(cls.VERSION)
+def _version_dir(data_dir: pathlib.Path, route: route_lib.Route) -> pathlib.Path:
+  return data_dir / JtopoFrames.name / config_name(route) / str(JtopoFrames.VERSION)
 
 
-def _expected_stamp(kind: str, route: route_lib.Route, route_fp: str) -> dict:
-  stamp = {"format_version": STAMP_VERSION, "dataset": BUILDERS[kind].name,
-           "route_dir": os.fspath(route.root), "route_fingerprint": route_fp}
-  if kind == "places":
-    path = route.root / keyframes_lib.TOPOMAP_JSON
-    stamp["topomap_sha256"] = hashlib.sha256(path.read_bytes()).hexdigest()
-  return stamp
+def _expected_stamp(route: route_lib.Route, route_fp: str) -> dict:
+  return {"format_version": STAMP_VERSION, "dataset": JtopoFrames.name,
+          "route_dir": os.fspath(route.root), "route_fingerprint": route_fp}
 
 
 def _file_sizes(vdir: pathlib.Path) -> dict[str, int]:
@@ -321,14 +271,13 @@ def _check_build(vdir: pathlib.Path, expected: dict) -> dict:
   except (json.JSONDecodeError, KeyError, TypeError):
     raise DataDirError(stamp_path, "corrupt build record; rebuild with build_datasets(...)") \
         from None
-  for key in ("route_fingerprint", "topomap_sha256"):
-    if stamp.get(key) != expected.get(key):
-      what = "route" if key == "route_fingerprint" else "topological map"
-      raise DataDirError(stamp_path, f"was built from another {what} (built from "
-                         f"{stamp.get('route_dir')!r}, {key} {str(stamp.get(key))[:12]}..., "
-                         f"this route {expected['route_dir']!r} has "
-                         f"{str(expected.get(key))[:12]}...); rebuild with build_datasets(...)",
-                         key=key)
+  key = "route_fingerprint"
+  if stamp.get(key) != expected.get(key):
+    raise DataDirError(stamp_path, f"was built from another route (built from "
+                       f"{stamp.get('route_dir')!r}, {key} {str(stamp.get(key))[:12]}..., "
+                       f"this route {expected['route_dir']!r} has "
+                       f"{str(expected.get(key))[:12]}...); rebuild with build_datasets(...)",
+                       key=key)
   sizes = _file_sizes(vdir)
   for name, size in files.items():
     if sizes.get(name) != size:
@@ -347,11 +296,14 @@ def _check_build(vdir: pathlib.Path, expected: dict) -> dict:
 
 
 def open_datasets(route_dir, data_dir, *, kinds=("vo", "places")) -> RouteDatasets:
-  """Opens the datasets of a route built earlier by `build_datasets`; builds nothing.
+  """Opens the frames of a route built earlier by `build_datasets`; builds nothing.
+
+  `kinds` says which views are wanted: "places" needs the route's topological map.
 
   Raises:
     DataDirError: the data_dir does not exist, holds no (or an interrupted, or damaged) build
-      of this route, or was built from another route or topological map; names the path.
+      of this route, was built from another route, or the route has no topological map for
+      "places"; names the path.
   """
   route = route_lib.Route.open(route_dir)
   return _open(route, pathlib.Path(data_dir).absolute(), kinds,
@@ -362,33 +314,37 @@ def _open(route, data_dir: pathlib.Path, kinds, route_fp) -> RouteDatasets:
   if not data_dir.is_dir():
     raise DataDirError(data_dir, "TFDS data_dir does not exist (or is not a folder); build "
                        "it with build_datasets(route_dir, data_dir)")
-  out, vdirs = {}, {}
-  for kind in kinds:
-    vdir = _version_dir(data_dir, kind, route)
-    if kind == "places" and not (route.root / keyframes_lib.TOPOMAP_JSON).exists():
-      raise DataDirError(route.root / keyframes_lib.TOPOMAP_JSON, "the route has no topological "
-                         "map, so no places dataset; run build_datasets(...)")
-    out[kind] = _check_build(vdir, _expected_stamp(kind, route, route_fp))
-    vdirs[kind] = vdir
-  topomap = None
+  vdir = _version_dir(data_dir, route)
+  frames = _check_build(vdir, _expected_stamp(route, route_fp))
+  vo = {run: pipeline.VOPairs(src) for run, src in frames.items() if len(src) > 1}
+  places, topomap = {}, None
   if "places" in kinds:
+    if not (route.root / keyframes_lib.TOPOMAP_JSON).exists():
+      raise DataDirError(route.root / keyframes_lib.TOPOMAP_JSON, "the route has no "
+                         "topological map, so no places; run build_datasets(...)")
     topomap = keyframes_lib.TopologicalMap.load(route, fingerprint=route_fp)
-  return RouteDatasets(vo=out.get("vo", {}), places=out.get("places", {}), topomap=topomap,
-                       route=route, version_dirs=vdirs)
+    for run, src in frames.items():
+      labels, dist = topomap.nearest_node(route[run].poses)
+      if not np.array_equal(labels, topomap.labels[run]):
+        raise RouteError(route.root / keyframes_lib.TOPOMAP_JSON,
+                         f"labels of run {run!r} are not the nearest nodes", key="labels")
+      places[run] = Places(src, labels, dist)
+  return RouteDatasets(frames=frames, vo=vo, places=places, topomap=topomap, route=route,
+                       version_dir=vdir)
 
 
 def build_datasets(route_dir, data_dir, *, kinds=("vo", "places"), keyframe_kwargs=None,
                    rebuild: bool = False, progress: bool = False,
                    shuffle_buffer_bytes: int = SHUFFLE_BUFFER_BYTES) -> RouteDatasets:
-  """Builds (or reuses) the VO-pair and places datasets of a route; returns their sources.
+  """Builds (or reuses) the frames dataset of a route; returns its VO and place views.
 
   Args:
     route_dir: the route folder.
     data_dir: the TFDS data_dir (created if absent).
-    kinds: which datasets: `"vo"`, `"places"`.
-    keyframe_kwargs: arguments of `keyframes.select_keyframes`. The places dataset uses the
-      route's `topomap.json`, selected anew when it is missing, stale, or was made with values
-      other than those given here (None: any valid map of this route is kept).
+    kinds: which views: `"vo"`, `"places"` (the frames are built either way).
+    keyframe_kwargs: arguments of `keyframes.select_keyframes`. The places use the route's
+      `topomap.json`, selected anew when it is missing, stale, or was made with values other
+      than those given here (None: any valid map of this route is kept).
     rebuild: build even when an intact build of the unchanged route exists.
     progress: show TFDS's progress bars.
     shuffle_buffer_bytes: TFDS writer memory (see the module docstring).
@@ -408,27 +364,24 @@ def build_datasets(route_dir, data_dir, *, kinds=("vo", "places"), keyframe_kwar
   route_fp = keyframes_lib.route_fingerprint(route)
   if "places" in kinds:
     keyframes_lib.load_or_select(route, **(keyframe_kwargs or {}))
-  for kind in kinds:
-    vdir = _version_dir(data_dir, kind, route)
-    expected = _expected_stamp(kind, route, route_fp)
-    if not rebuild:
-      try:
-        _check_build(vdir, expected)
-        continue  # an intact build of this very route: reuse it
-      except DataDirError:
-        pass
+  vdir = _version_dir(data_dir, route)
+  expected = _expected_stamp(route, route_fp)
+  try:
+    if rebuild:
+      raise DataDirError(vdir, "rebuild asked")
+    _check_build(vdir, expected)  # an intact build of this very route: reuse it
+  except DataDirError:
     if vdir.exists():
       shutil.rmtree(vdir)  # stale, damaged or forced: TFDS would otherwise reuse it as is
     cfg = RouteConfig(name=config_name(route), route_dir=os.fspath(route.root))
-    builder = BUILDERS[kind](data_dir=os.fspath(data_dir), config=cfg,
-                             file_format="array_record")
+    builder = JtopoFrames(data_dir=os.fspath(data_dir), config=cfg, file_format="array_record")
     tfds.display_progress_bar(progress)
     try:
       with _bounded_writer(shuffle_buffer_bytes):
         builder.download_and_prepare(download_config=tfds.download.DownloadConfig(
             try_download_gcs=False, compute_stats=tfds.download.ComputeStatsMode.SKIP))
     except OSError as e:  # not writable, disk full: TFDS leaves only an `incomplete.*` dir
-      raise DataDirError(data_dir, f"cannot write the {BUILDERS[kind].name} build: "
+      raise DataDirError(data_dir, f"cannot write the {JtopoFrames.name} build: "
                          f"{e.strerror or e}") from None
     stamp = dict(expected, files=_file_sizes(vdir))
     # Written last: its presence means the build is complete.
