@@ -341,21 +341,30 @@ def filter_places(increments, obs_nodes, obs_probs, graph: PlaceGraph, origin,
   # the streaming localizer, which starts at the origin, runs the same updates).
   score0 = jnp.zeros_like(state0.belief)
 
-  def fwd(state, xs):
-    inc, on, op = xs
-    state, out = step(state, inc, on, op, graph, params)
-    return state, (out["belief"], out["score"], out["weight"], out["moved"], out["travel"],
-                   out["expected"])
+  match = lambda b, on, op: match_from_belief(b, on, op, graph, params)
+  xs = (increments, obs_nodes[1:], obs_probs[1:])
+  if smooth:  # the backward pass needs every frame's posterior and score: [N, 2K] each
+    def fwd(state, xs):
+      inc, on, op = xs
+      state, out = step(state, inc, on, op, graph, params)
+      return state, (out["belief"], out["score"], out["weight"], out["moved"], out["travel"],
+                     out["expected"])
 
-  _, (beliefs, scores, weights, moved, travel, expected) = jax.lax.scan(
-      fwd, state0, (increments, obs_nodes[1:], obs_probs[1:]))
-  beliefs = jnp.concatenate([state0.belief[None], beliefs], axis=0)
-  scores = jnp.concatenate([score0[None], scores], axis=0)
-  if smooth:
+    _, (beliefs, scores, weights, moved, travel, expected) = jax.lax.scan(fwd, state0, xs)
+    beliefs = jnp.concatenate([state0.belief[None], beliefs], axis=0)
+    scores = jnp.concatenate([score0[None], scores], axis=0)
     beliefs = _smooth(beliefs, scores, weights, moved, travel, expected, graph, params)
-  target, confident, mass, node = jax.vmap(
-      lambda b, on, op: match_from_belief(b, on, op, graph, params))(beliefs, obs_nodes,
-                                                                      obs_probs)
+    target, confident, mass, node = jax.vmap(match)(beliefs, obs_nodes, obs_probs)
+  else:  # forward only: each frame's match as it is filtered, O(N) memory
+    def fwd_match(state, xs):
+      inc, on, op = xs
+      state, out = step(state, inc, on, op, graph, params)
+      return state, (match(out["belief"], on, op), out["weight"])
+
+    _, (found, weights) = jax.lax.scan(fwd_match, state0, xs)
+    first = match(state0.belief, obs_nodes[0], obs_probs[0])
+    target, confident, mass, node = (jnp.concatenate([a[None], b], axis=0)
+                                     for a, b in zip(first, found))
   confident = confident.at[0].set(False)
   share = jnp.concatenate([jnp.zeros((1,), weights.dtype), weights])
   return Matches(target, confident, jnp.where(confident, mass, 0.0),
