@@ -73,5 +73,18 @@ class FusionInputError(LocatedError):
   """Malformed odometry, node or detection inputs to the topometric fusion."""
 
 
+class ArgumentError(ValueError):
+  """A bad argument of a library function (a data pipeline, an augmentation): `arg` names it.
+
+  Not a `JtopoError`: the library does not know where the value came from. The config layer
+  (`jtopo.train.checks.config_errors`) turns it into a `ConfigError` naming the config key.
+  """
+
+  def __init__(self, arg: str, message: str):
+    super().__init__(message)
+    self.arg = arg
+    self.reason = message
+
+
 class NumericalError(JtopoError):
   """A NaN or inf where a finite number is required (loss, gradients, poses)."""

@@ -15,7 +15,7 @@ from jtopo import configs, sim
 from jtopo.data import augment, pipeline
 from jtopo.data import tfds_builders as tb
 from jtopo.data.route import Route
-from jtopo.errors import ConfigError, ImageError
+from jtopo.errors import ArgumentError, ConfigError, ImageError
 from jtopo.train import checks, input_pipeline, tasks
 from tests import synthetic_routes
 
@@ -160,17 +160,22 @@ def test_sharded_eval_and_training(data):
 def test_bad_arguments(data):
   _, ds = data
   src = ds.vo["map_run"]
-  with pytest.raises(ConfigError, match="batch_size"):
+  # The library names its own argument; the config layer maps it to the config key.
+  with pytest.raises(ArgumentError, match="batch_size") as e:
     pipeline.vo_dataset(src, batch_size=0, image_hw=HW, seed=0, train=True)
-  with pytest.raises(ConfigError, match="image_hw"):
+  assert e.value.arg == "batch_size"
+  with pytest.raises(ConfigError, match=r"\[batch_size\]: batch_size must be a positive int"):
+    with checks.config_errors():
+      pipeline.vo_dataset(src, batch_size=0, image_hw=HW, seed=0, train=True)
+  with pytest.raises(ArgumentError, match="image_hw"):
     pipeline.vo_dataset(src, batch_size=2, image_hw=(0, 4), seed=0, train=True)
-  with pytest.raises(ConfigError, match="fewer than batch_size"):
+  with pytest.raises(ArgumentError, match="fewer than batch_size"):
     pipeline.vo_dataset(src, batch_size=64, image_hw=HW, seed=0, train=True)
-  with pytest.raises(ConfigError, match="shard_index"):
+  with pytest.raises(ArgumentError, match="shard_index"):
     pipeline.vo_dataset(src, batch_size=2, image_hw=HW, seed=0, train=True, shard_index=2,
                         shard_count=2)
   no_depth = [{k: v for k, v in src[i].items() if not k.startswith("depth")} for i in range(4)]
-  with pytest.raises(ConfigError, match="depth_prev"):
+  with pytest.raises(ArgumentError, match="depth_prev"):
     pipeline.vo_dataset(no_depth, batch_size=2, image_hw=HW, seed=0, train=True, depth=True)
 
 
@@ -235,17 +240,19 @@ def test_place_augmentation_draws_and_ranges():
   a = augment.Augmentation.places().sample(np.random.default_rng(5))
   b = augment.Augmentation.places().sample(np.random.default_rng(5))
   assert a.keys() == b.keys() and a["crop"] == b["crop"]
-  with pytest.raises(ConfigError, match="augmentation.darken"):
+  with pytest.raises(ArgumentError, match="augmentation darken") as e:
     augment.Augmentation(darken=1.5)
-  with pytest.raises(ConfigError, match="augmentation.noise_std"):
+  assert e.value.arg == "augmentation.darken"
+  with pytest.raises(ArgumentError, match="augmentation noise_std"):
     augment.Augmentation(noise_std=-1.0)
 
 
 def test_vo_pairs_refuse_a_crop(data):
   _, ds = data
-  with pytest.raises(ConfigError, match="augmentation.scale"):
+  with pytest.raises(ArgumentError, match="crop") as e:
     pipeline.vo_dataset(ds.vo["map_run"], batch_size=2, image_hw=HW, seed=0, train=True,
                         augmentation=augment.Augmentation(scale=0.1))
+  assert e.value.arg == "augmentation.scale"
   # The "conditions" preset is the places jitter without the crop: VO pairs take it.
   cond = checks.make_augmentation({"augmentation": {"preset": "conditions", "noise_std": 0.05}})
   assert cond == augment.Augmentation.places(scale=0.0, noise_std=0.05) and not cond.geometric
@@ -361,9 +368,9 @@ def test_mirrored_pairs_flip_the_images_and_the_turn(data):
                                          ((-1,), "non-negative"), ((99,), "longer than")])
 def test_bad_pair_gaps(data, gaps, match):
   _, ds = data
-  with pytest.raises(ConfigError, match=match) as e:
+  with pytest.raises(ArgumentError, match=match) as e:
     pipeline.VOPairs(ds.vo["map_run"], gaps=gaps)
-  assert e.value.key == "pair_gaps"
+  assert e.value.arg == "pair_gaps"
   with pytest.raises(IndexError):
     pipeline.VOPairs(ds.vo["map_run"])[len(ds.vo["map_run"])]
 

@@ -29,7 +29,7 @@ import psutil
 from jtopo.data import pipeline
 from jtopo.data import tfds_builders
 from jtopo.data.route import Route, RouteWriter
-from jtopo.errors import JtopoError
+from jtopo.errors import ArgumentError, JtopoError
 
 
 def synthetic_route(out: pathlib.Path, frames: int, size=(128, 96)) -> Route:
@@ -138,6 +138,9 @@ def main(argv=None) -> int:
       ):
         r = time_pipeline(make(), args.batch_size, args.batches, workers, args.warmup)
         rows.append(dict(r, pipeline=kind, workers=workers))
+  except ArgumentError as e:  # the command's own flags, by their names
+    print(f"error: --{e.arg.replace('_', '-')}: {e.reason}", file=sys.stderr)
+    return 1
   except JtopoError as e:
     print(f"error: {e}", file=sys.stderr)
     return 1

@@ -13,7 +13,8 @@ import math
 import cv2
 import numpy as np
 
-from jtopo.errors import ConfigError
+from jtopo.errors import ArgumentError
+
 
 
 @dataclasses.dataclass(frozen=True)
@@ -68,12 +69,12 @@ class Augmentation:
     for f in dataclasses.fields(self):
       v = getattr(self, f.name)
       if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
-        raise ConfigError(None, f"augmentation {f.name} must be a finite number >= 0, got {v!r}",
-                          key=f"augmentation.{f.name}")
+        raise ArgumentError(f"augmentation.{f.name}",
+                            f"augmentation {f.name} must be a finite number >= 0, got {v!r}")
     for name in ("darken", "scale", "erase", "haze"):
       if getattr(self, name) >= 1:
-        raise ConfigError(None, f"augmentation {name} must be < 1, got {getattr(self, name)}",
-                          key=f"augmentation.{name}")
+        raise ArgumentError(f"augmentation.{name}",
+                            f"augmentation {name} must be < 1, got {getattr(self, name)}")
 
   @property
   def geometric(self) -> bool:

@@ -42,7 +42,7 @@ from scipy import spatial
 
 from jtopo import atomic
 from jtopo.data import route as route_lib
-from jtopo.errors import ConfigError, RouteError
+from jtopo.errors import ArgumentError, RouteError
 
 TOPOMAP_JSON = "topomap.json"
 TOPOMAP_VERSION = 1
@@ -212,8 +212,9 @@ def select_keyframes(route: route_lib.Route, *, d_th_m: float = 1.5, min_spacing
   (True, (30,))
   """
   if not (d_th_m > 0 and min_spacing_m >= 0 and -1 <= min_corr <= 1):
-    raise ConfigError(None, f"key-frame selection needs d_th_m > 0, min_spacing_m >= 0 and "
-                      f"min_corr in [-1, 1]; got {d_th_m}, {min_spacing_m}, {min_corr}")
+    raise ArgumentError("keyframe_kwargs", f"key-frame selection needs d_th_m > 0, "
+                        f"min_spacing_m >= 0 and min_corr in [-1, 1]; got {d_th_m}, "
+                        f"{min_spacing_m}, {min_corr}")
   trav = route[map_run]
   poses = trav.poses
 

@@ -39,7 +39,7 @@ import numpy as np
 from jtopo import geometry
 from jtopo.data import augment
 from jtopo.data.augment import Augmentation
-from jtopo.errors import ConfigError, ImageError
+from jtopo.errors import ArgumentError, ImageError
 
 VO_KEYS = ("img_prev", "img_cur", "target", "frame_cur")
 VO_DEPTH_KEYS = ("depth_prev", "depth_cur")
@@ -154,22 +154,20 @@ def _derived_seeds(seed: int) -> tuple[int, int]:
 
 def _check_args(source, batch_size, image_hw, shard_index, shard_count, keys):
   if not (isinstance(batch_size, (int, np.integer)) and batch_size > 0):
-    raise ConfigError(None, f"batch_size must be a positive int, got {batch_size!r}",
-                      key="batch_size")
+    raise ArgumentError("batch_size", f"batch_size must be a positive int, got {batch_size!r}")
   if (len(image_hw) != 2 or not all(isinstance(v, (int, np.integer)) and v > 0
                                     for v in image_hw)):
-    raise ConfigError(None, f"image_hw must be (height, width) of positive ints, got "
-                      f"{image_hw!r}", key="image_hw")
+    raise ArgumentError("image_hw", f"image_hw must be (height, width) of positive ints, got "
+                      f"{image_hw!r}")
   if not (0 <= shard_index < shard_count):
-    raise ConfigError(None, f"need 0 <= shard_index < shard_count, got {shard_index}, "
-                      f"{shard_count}", key="shard_index")
+    raise ArgumentError("shard_index", f"need 0 <= shard_index < shard_count, got {shard_index}, "
+                      f"{shard_count}")
   if len(source) == 0:
-    raise ConfigError(None, "the data source is empty", key="source")
+    raise ArgumentError("source", "the data source is empty")
   missing = [k for k in keys if k not in source[0]]
   if missing:
-    raise ConfigError(None, f"the data source's examples lack {missing} (has "
-                      f"{sorted(source[0])}); for depth, build the route with depth",
-                      key=missing[0])
+    raise ArgumentError(missing[0], f"the data source's examples lack {missing} (has "
+                        f"{sorted(source[0])}); for depth, build the route with depth")
 
 
 def _train_dataset(source, decode, aug_keys, *, batch_size, seed, train, num_epochs,
@@ -179,8 +177,8 @@ def _train_dataset(source, decode, aug_keys, *, batch_size, seed, train, num_epo
   # host has the same number of batches and no host waits for another at an epoch's end.
   per_shard = len(ds) // shard_count
   if per_shard < batch_size:
-    raise ConfigError(None, f"a shard holds {per_shard} examples, fewer than batch_size "
-                      f"{batch_size}: no full batch", key="batch_size")
+    raise ArgumentError("batch_size", f"a shard holds {per_shard} examples, fewer than batch_size "
+                      f"{batch_size}: no full batch")
   ds = ds[:per_shard * shard_count][shard_index::shard_count]
   shuffle_seed, aug_seed = _derived_seeds(seed)
   ds = ds.shuffle(seed=shuffle_seed).repeat(num_epochs).map(decode)
@@ -203,12 +201,12 @@ def _eval_dataset(source, decode, *, batch_size, shard_index, shard_count):
 
 
 def check_pair_gaps(gaps) -> tuple[int, ...]:
-  """`gaps` as a tuple, or `ConfigError [pair_gaps]` unless they are distinct ints >= 0."""
+  """`gaps` as a tuple; `ArgumentError [pair_gaps]` unless they are distinct ints >= 0."""
   gaps = tuple(gaps) if isinstance(gaps, (tuple, list)) else (gaps,)
   if not gaps or any(not isinstance(k, (int, np.integer)) or isinstance(k, bool) or k < 0
                      for k in gaps) or len(set(gaps)) != len(gaps):
-    raise ConfigError(None, f"pair gaps must be distinct non-negative ints, got {gaps!r}",
-                      key="pair_gaps")
+    raise ArgumentError("pair_gaps",
+                        f"pair gaps must be distinct non-negative ints, got {gaps!r}")
   return gaps
 
 
@@ -255,8 +253,7 @@ class VOPairs:
     frames = frames.frames if isinstance(frames, VOPairs) else frames
     n = len(frames)
     if max(gaps) >= n:
-      raise ConfigError(None, f"gap {max(gaps)} is longer than the run ({n} frames)",
-                        key="pair_gaps")
+      raise ArgumentError("pair_gaps", f"gap {max(gaps)} is longer than the run ({n} frames)")
     self.frames, self.gaps, self.reverse, self.mirror = frames, gaps, bool(reverse), bool(mirror)
     # A gap-k pair starts at frame i in [0, n - 1 - k]. A gap-0 pair reversed is itself, so it
     # is not repeated.
@@ -313,7 +310,7 @@ def concat_sources(sources: Sequence):
   """
   sources = list(sources)
   if not sources:
-    raise ConfigError(None, "no source to concatenate", key="source")
+    raise ArgumentError("source", "no source to concatenate")
   if len(sources) == 1:
     return sources[0]
   return grain.MapDataset.concatenate([grain.MapDataset.source(s) for s in sources])
@@ -341,13 +338,13 @@ def vo_dataset(source, *, batch_size: int, image_hw: tuple[int, int], seed: int,
     A `grain.MapDataset` of batches (see the module docstring); iterate with `make_iterator`.
 
   Raises:
-    ConfigError: bad arguments, or a source without the needed fields.
+    ArgumentError: bad arguments, or a source without the needed fields (`arg` names them).
   """
   keys = VO_KEYS + (VO_DEPTH_KEYS if depth else ())
   _check_args(source, batch_size, image_hw, shard_index, shard_count, keys)
   if train and augmentation is not None and augmentation.geometric:
-    raise ConfigError(None, "VO pairs take photometric augmentation only: a crop (scale > 0) "
-                      "would change the pair's apparent motion", key="augmentation.scale")
+    raise ArgumentError("augmentation.scale", "VO pairs take photometric augmentation only: a "
+                        "crop (scale > 0) would change the pair's apparent motion")
   return _train_dataset(source, _DecodeVO(image_hw, depth), ("img_prev", "img_cur"),
                         batch_size=batch_size, seed=seed, train=train, num_epochs=num_epochs,
                         shard_index=shard_index, shard_count=shard_count,
@@ -410,7 +407,7 @@ def make_iterator(ds: grain.MapDataset, worker_count: int = 0, *, read_threads: 
     right after the last batch taken when the state was saved.
   """
   if worker_count < 0:
-    raise ConfigError(None, f"worker_count must be >= 0, got {worker_count}", key="worker_count")
+    raise ArgumentError("worker_count", f"worker_count must be >= 0, got {worker_count}")
   it_ds = ds.to_iter_dataset(grain.ReadOptions(num_threads=read_threads,
                                                prefetch_buffer_size=prefetch_batches))
   if worker_count > 0:

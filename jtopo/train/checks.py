@@ -4,10 +4,14 @@
 field (`[learning_rate]: must be positive, got -1`), so a bad value fails in a second with one
 line instead of after minutes of rendering, building and compiling. It also resolves the two
 structured fields the input pipeline takes: `pair_sampling` and `make_augmentation`.
+
+The data library names a bad argument by its own name (`jtopo.errors.ArgumentError`);
+`config_errors()` turns that into the `ConfigError` of the config key it came from.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
 
@@ -16,9 +20,23 @@ import ml_collections
 
 from jtopo import models
 from jtopo.data import augment, pipeline
-from jtopo.errors import ConfigError
+from jtopo.errors import ArgumentError, ConfigError
 from jtopo.models import checks as model_checks
 from jtopo.train import optim, tasks
+
+# The config key of a data-library argument, where the names differ.
+_ARGUMENT_KEYS = {"source": "train_runs", "shard_index": "batch_size"}
+
+
+@contextlib.contextmanager
+def config_errors():
+  """Turns an `ArgumentError` of the data library raised inside into a `ConfigError` naming the
+  config key the argument came from (`pair_gaps`, `batch_size`, `augmentation.haze`, ...)."""
+  try:
+    yield
+  except ArgumentError as e:
+    raise ConfigError(None, e.reason, key=_ARGUMENT_KEYS.get(e.arg, e.arg)) from None
+
 
 REQUIRED_FIELDS = {
     "model": str, "model_kwargs": ml_collections.ConfigDict, "method": str, "loss": str,
@@ -160,7 +178,9 @@ DEFAULT_PAIRS = ((1,), False, False)  # the training run's consecutive pairs, as
 def pair_sampling(config) -> tuple[tuple[int, ...], bool, bool]:
   """`(config.pair_gaps, config.pair_reverse, config.pair_mirror)`: which training pairs a VO
   model sees (`jtopo.data.pipeline.VOPairs`); `DEFAULT_PAIRS` are the paper's."""
-  return (pipeline.check_pair_gaps(config.pair_gaps), config.pair_reverse, config.pair_mirror)
+  with config_errors():
+    gaps = pipeline.check_pair_gaps(config.pair_gaps)
+  return (gaps, config.pair_reverse, config.pair_mirror)
 
 
 def make_augmentation(config):
@@ -183,4 +203,5 @@ def make_augmentation(config):
     if k not in fields:
       raise ConfigError(None, f"unknown augmentation field; known: {', '.join(sorted(fields))}",
                         key=f"augmentation.{k}")
-  return presets[preset](**spec)
+  with config_errors():
+    return presets[preset](**spec)

@@ -78,8 +78,9 @@ def overfit_check(config, num_pairs: int = 32, iterations: int = 60, every: int 
     raise ConfigError(None, f"the training run has only {len(src)} examples", key="num_pairs")
   sub = [src[i] for i in _pick(len(src), num_pairs, spread)]
   depth = models.spec(config.model).inputs == "depth"
-  batches = list(pipeline.make_iterator(task.eval_dataset(
-      sub, batch_size=config.batch_size, image_hw=tuple(config.image_hw), depth=depth)))
+  with checks.config_errors():
+    batches = list(pipeline.make_iterator(task.eval_dataset(
+        sub, batch_size=config.batch_size, image_hw=tuple(config.image_hw), depth=depth)))
   model_def, params, model_state, _ = task.init_network(config, ds)
   loss_fn = task.loss_fn(config.loss, config.beta)
   tx = optim.OPTIMIZERS[config.optimizer](config, config.learning_rate)

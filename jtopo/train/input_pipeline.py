@@ -51,8 +51,9 @@ def open_data(config, route):
   kinds = (tasks.for_model(config.model).data_kind,)
   # One process builds; the others wait and open the finished build.
   if jax.process_index() == 0:
-    ds = tfds_builders.build_datasets(route.root, data_dir, kinds=kinds,
-                                      keyframe_kwargs=dict(config.keyframe_kwargs) or None)
+    with checks.config_errors():
+      ds = tfds_builders.build_datasets(route.root, data_dir, kinds=kinds,
+                                        keyframe_kwargs=dict(config.keyframe_kwargs) or None)
   if jax.process_count() > 1:
     multihost_utils.sync_global_devices("jtopo:datasets-built")
     if jax.process_index() != 0:
@@ -70,9 +71,10 @@ def training_source(ds, config, task: tasks.Task, pairs: bool = True):
   """
   sources = [task.source(ds, run, "train_runs") for run in checks.check_train_runs(config)]
   sampling = checks.pair_sampling(config)
-  if pairs and task.takes_pairs and sampling != checks.DEFAULT_PAIRS:
-    sources = [pipeline.VOPairs(s, *sampling) for s in sources]
-  return pipeline.concat_sources(sources)
+  with checks.config_errors():
+    if pairs and task.takes_pairs and sampling != checks.DEFAULT_PAIRS:
+      sources = [pipeline.VOPairs(s, *sampling) for s in sources]
+    return pipeline.concat_sources(sources)
 
 
 def data_seed(seed: int) -> int:
@@ -97,9 +99,10 @@ def steps_per_epoch(config, source) -> int:
 
 def train_iterator(config, source, task: tasks.Task, depth: bool):
   """This process's training batches of `source`, endless, as a checkpointable iterator."""
-  train_ds = task.train_dataset(
-      source, batch_size=local_batch_size(config), image_hw=tuple(config.image_hw),
-      seed=data_seed(config.seed), train=True, num_epochs=None,
-      shard_index=jax.process_index(), shard_count=jax.process_count(), depth=depth,
-      augmentation=checks.make_augmentation(config))
-  return pipeline.make_iterator(train_ds, config.worker_count)
+  with checks.config_errors():
+    train_ds = task.train_dataset(
+        source, batch_size=local_batch_size(config), image_hw=tuple(config.image_hw),
+        seed=data_seed(config.seed), train=True, num_epochs=None,
+        shard_index=jax.process_index(), shard_count=jax.process_count(), depth=depth,
+        augmentation=checks.make_augmentation(config))
+    return pipeline.make_iterator(train_ds, config.worker_count)
