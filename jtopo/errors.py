@@ -2,7 +2,9 @@
 
 Every error jtopo raises about data a user handed it derives from `JtopoError`, so the command
 line entry points can print the message (which names the file, line, frame or key) and exit
-non-zero without a traceback.
+non-zero without a traceback. A bad argument of a library function is an `ArgumentError` (a
+`ValueError` naming the argument); `config_errors` turns it into the `ConfigError` of the
+config key it came from.
 
 >>> try:
 ...     raise PoseFileError("poses.txt", "expected 12 or 13 columns, got 3", line=7)
@@ -13,6 +15,7 @@ poses.txt:7: expected 12 or 13 columns, got 3
 
 from __future__ import annotations
 
+import contextlib
 import os
 
 
@@ -84,6 +87,16 @@ class ArgumentError(ValueError):
     super().__init__(message)
     self.arg = arg
     self.reason = message
+
+
+@contextlib.contextmanager
+def config_errors(**keys: str):
+  """Turns an `ArgumentError` raised inside into a `ConfigError` naming the config key of the
+  argument: its own name, or `keys[name]` where the config calls it otherwise."""
+  try:
+    yield
+  except ArgumentError as e:
+    raise ConfigError(None, e.reason, key=keys.get(e.arg, e.arg)) from None
 
 
 class NumericalError(JtopoError):

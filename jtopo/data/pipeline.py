@@ -38,7 +38,6 @@ import numpy as np
 
 from jtopo import geometry
 from jtopo.data import augment
-from jtopo.data.augment import Augmentation
 from jtopo.errors import ArgumentError, ImageError
 
 VO_KEYS = ("img_prev", "img_cur", "target", "frame_cur")
@@ -121,7 +120,7 @@ class _Augment(grain.transforms.RandomMap):
   brightness jump between consecutive frames would be a cue unrelated to motion.
   """
 
-  def __init__(self, keys: Sequence[str], aug: Augmentation):
+  def __init__(self, keys: Sequence[str], aug: augment.Augmentation):
     self.keys, self.aug = tuple(keys), aug
 
   def random_map(self, ex, rng: np.random.Generator):
@@ -319,7 +318,8 @@ def concat_sources(sources: Sequence):
 def vo_dataset(source, *, batch_size: int, image_hw: tuple[int, int], seed: int,
                train: bool, num_epochs: int | None = None, shard_index: int = 0,
                shard_count: int = 1, depth: bool = False,
-               augmentation: Augmentation | None = Augmentation()) -> grain.MapDataset:
+               augmentation: augment.Augmentation | None = augment.Augmentation()
+               ) -> grain.MapDataset:
   """Batches of VO pairs for training (`train=True`: augmented) or validation.
 
   Args:
@@ -354,7 +354,8 @@ def vo_dataset(source, *, batch_size: int, image_hw: tuple[int, int], seed: int,
 def place_dataset(source, *, batch_size: int, image_hw: tuple[int, int], seed: int,
                   train: bool, num_epochs: int | None = None, shard_index: int = 0,
                   shard_count: int = 1, depth: bool = False,
-                  augmentation: Augmentation | None = Augmentation()) -> grain.MapDataset:
+                  augmentation: augment.Augmentation | None = augment.Augmentation()
+               ) -> grain.MapDataset:
   """Batches of labelled frames for LocNet; arguments as in `vo_dataset`.
 
   `source` is a split of `build_datasets(...).places`.

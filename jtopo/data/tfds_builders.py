@@ -310,12 +310,14 @@ def open_datasets(route_dir, data_dir, *, kinds=("vo", "places")) -> RouteDatase
                keyframes_lib.route_fingerprint(route))
 
 
-def _open(route, data_dir: pathlib.Path, kinds, route_fp) -> RouteDatasets:
+def _open(route, data_dir: pathlib.Path, kinds, route_fp, frames=None) -> RouteDatasets:
+  """The views of the build in `data_dir`; `frames`: its sources, when already checked."""
   if not data_dir.is_dir():
     raise DataDirError(data_dir, "TFDS data_dir does not exist (or is not a folder); build "
                        "it with build_datasets(route_dir, data_dir)")
   vdir = _version_dir(data_dir, route)
-  frames = _check_build(vdir, _expected_stamp(route, route_fp))
+  if frames is None:
+    frames = _check_build(vdir, _expected_stamp(route, route_fp))
   vo = {run: pipeline.VOPairs(src) for run, src in frames.items() if len(src) > 1}
   places, topomap = {}, None
   if "places" in kinds:
@@ -366,24 +368,32 @@ def build_datasets(route_dir, data_dir, *, kinds=("vo", "places"), keyframe_kwar
     keyframes_lib.load_or_select(route, **(keyframe_kwargs or {}))
   vdir = _version_dir(data_dir, route)
   expected = _expected_stamp(route, route_fp)
-  try:
-    if rebuild:
-      raise DataDirError(vdir, "rebuild asked")
-    _check_build(vdir, expected)  # an intact build of this very route: reuse it
-  except DataDirError:
-    if vdir.exists():
-      shutil.rmtree(vdir)  # stale, damaged or forced: TFDS would otherwise reuse it as is
-    cfg = RouteConfig(name=config_name(route), route_dir=os.fspath(route.root))
-    builder = JtopoFrames(data_dir=os.fspath(data_dir), config=cfg, file_format="array_record")
-    tfds.display_progress_bar(progress)
+  frames = None
+  if not rebuild:
     try:
-      with _bounded_writer(shuffle_buffer_bytes):
-        builder.download_and_prepare(download_config=tfds.download.DownloadConfig(
-            try_download_gcs=False, compute_stats=tfds.download.ComputeStatsMode.SKIP))
-    except OSError as e:  # not writable, disk full: TFDS leaves only an `incomplete.*` dir
-      raise DataDirError(data_dir, f"cannot write the {JtopoFrames.name} build: "
-                         f"{e.strerror or e}") from None
-    stamp = dict(expected, files=_file_sizes(vdir))
-    # Written last: its presence means the build is complete.
-    atomic.write_text(vdir / STAMP, json.dumps(stamp, indent=2) + "\n")
-  return _open(route, data_dir, kinds, route_fp)
+      frames = _check_build(vdir, expected)  # an intact build of this very route: reuse it
+    except DataDirError:
+      pass
+  if frames is None:
+    _write_build(route, data_dir, vdir, expected, progress, shuffle_buffer_bytes)
+  return _open(route, data_dir, kinds, route_fp, frames)
+
+
+def _write_build(route, data_dir: pathlib.Path, vdir: pathlib.Path, expected: dict,
+                 progress: bool, shuffle_buffer_bytes: int) -> None:
+  """Builds the frames of `route` into `vdir` (replacing what is there), its stamp last."""
+  if vdir.exists():
+    shutil.rmtree(vdir)  # stale, damaged or forced: TFDS would otherwise reuse it as is
+  cfg = RouteConfig(name=config_name(route), route_dir=os.fspath(route.root))
+  builder = JtopoFrames(data_dir=os.fspath(data_dir), config=cfg, file_format="array_record")
+  tfds.display_progress_bar(progress)
+  try:
+    with _bounded_writer(shuffle_buffer_bytes):
+      builder.download_and_prepare(download_config=tfds.download.DownloadConfig(
+          try_download_gcs=False, compute_stats=tfds.download.ComputeStatsMode.SKIP))
+  except OSError as e:  # not writable, disk full: TFDS leaves only an `incomplete.*` dir
+    raise DataDirError(data_dir, f"cannot write the {JtopoFrames.name} build: "
+                       f"{e.strerror or e}") from None
+  stamp = dict(expected, files=_file_sizes(vdir))
+  # Written last: its presence means the build is complete.
+  atomic.write_text(vdir / STAMP, json.dumps(stamp, indent=2) + "\n")

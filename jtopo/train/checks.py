@@ -11,16 +11,15 @@ The data library names a bad argument by its own name (`jtopo.errors.ArgumentErr
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import math
 
 import jax
 import ml_collections
 
-from jtopo import models
+from jtopo import errors, models
 from jtopo.data import augment, pipeline
-from jtopo.errors import ArgumentError, ConfigError
+from jtopo.errors import ConfigError
 from jtopo.models import checks as model_checks
 from jtopo.train import optim, tasks
 
@@ -28,14 +27,11 @@ from jtopo.train import optim, tasks
 _ARGUMENT_KEYS = {"source": "train_runs", "shard_index": "batch_size"}
 
 
-@contextlib.contextmanager
-def config_errors():
-  """Turns an `ArgumentError` of the data library raised inside into a `ConfigError` naming the
-  config key the argument came from (`pair_gaps`, `batch_size`, `augmentation.haze`, ...)."""
-  try:
-    yield
-  except ArgumentError as e:
-    raise ConfigError(None, e.reason, key=_ARGUMENT_KEYS.get(e.arg, e.arg)) from None
+def config_errors(**keys: str):
+  """`errors.config_errors` with the config keys of the data library's arguments: a bad
+  `pair_gaps`, `batch_size` or `augmentation.haze` becomes the `ConfigError` of that key;
+  `keys` maps more argument names (`batch_size="eval_batch_size"`)."""
+  return errors.config_errors(**{**_ARGUMENT_KEYS, **keys})
 
 
 REQUIRED_FIELDS = {

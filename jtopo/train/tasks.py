@@ -22,10 +22,10 @@ import jax
 import numpy as np
 from jax.experimental import multihost_utils
 
-from jtopo import inference, models, pure
+from jtopo import errors, inference, models, pure
 from jtopo import poses as poses_lib
 from jtopo.data import keyframes, pipeline
-from jtopo.errors import ArgumentError, ConfigError
+from jtopo.errors import ConfigError
 from jtopo.train import evaluation, losses
 
 
@@ -120,13 +120,10 @@ class Task:
 
     `predict(variables, batch) -> outputs` is `steps.sharded_predict(self.predict_fn(...))`.
     """
-    try:
+    with errors.config_errors(batch_size="eval_batch_size"):
       ds = self.eval_dataset(source, batch_size=config.eval_batch_size,
                              image_hw=tuple(config.image_hw), shard_index=jax.process_index(),
                              shard_count=jax.process_count(), depth=depth)
-    except ArgumentError as e:
-      key = "eval_batch_size" if e.arg == "batch_size" else e.arg
-      raise ConfigError(None, e.reason, key=key) from None
     out, extra = predict_dataset(predict, variables, ds, self.eval_keys)
     order = np.argsort(extra["frame"], kind="stable")
     out, extra = out[order], {k: v[order] for k, v in extra.items()}
