@@ -149,11 +149,13 @@ def test_locnet_smoke_on_three_training_runs(train_route, tmp_path):
   from jtopo.data import route as route_lib
 
   wd = tmp_path / "locnet"
+  # With soft targets over the key-frames (`label_sigma_m`).
   r = _run(_cmd("locnet", "experiments/configs/locnet.py:smoke", wd,
-                f"--config.route={train_route}", TRAIN_RUNS))
+                f"--config.route={train_route}", TRAIN_RUNS, "--config.label_sigma_m=0.75"))
   assert r.returncode == 0, r.stderr[-3000:]
   assert "62 training examples of synth:map_run+train_run_1+train_run_2" in r.stdout  # 24+20+18
   res = json.loads((wd / "results.json").read_text())
+  assert 0.0 <= res["ece"] <= 1.0 and res["accuracy_2m"] >= res["accuracy_1m"]
   # The classes are the mapping run's key-frames.
   tm = keyframes.TopologicalMap.load(route_lib.Route.open(train_route))
   assert res["num_places"] == tm.num_nodes and res["num_frames"] == 16

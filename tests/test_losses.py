@@ -70,6 +70,29 @@ def test_place_cross_entropy_hand_computed():
   np.testing.assert_allclose(terms["accuracy"], 0.5)
 
 
+def test_soft_place_targets_weigh_the_neighbours_by_distance():
+  # Nodes along a line 1 m apart, and one at the origin facing back.
+  nodes = np.array([[0.0, 0, 0], [1, 0, 0], [2, 0, 0], [3, 0, 0], [0, 0, math.pi]])
+  soft = losses.soft_place_targets(nodes, sigma_m=1.0)
+  w = np.exp(-0.5 * np.arange(4) ** 2)
+  np.testing.assert_allclose(soft[0], np.append(w / w.sum(), 0.0), rtol=1e-6)
+  np.testing.assert_allclose(soft.sum(axis=1), 1.0, rtol=1e-6)
+  assert soft[4].tolist() == [0, 0, 0, 0, 1]  # alone in its direction
+  # A narrow Gaussian is the one-hot target; the loss then equals the integer-label one.
+  narrow = losses.soft_place_targets(nodes, sigma_m=0.05)
+  np.testing.assert_allclose(narrow, np.eye(5), atol=1e-6)
+  logits = jnp.array([[2.0, 0.5, 0.0, -1.0, 0.3], [0.0, 1.0, 0.0, 0.2, 0.1]])
+  labels = jnp.array([0, 2])
+  np.testing.assert_allclose(losses.place_loss(logits, labels, narrow)[0],
+                             losses.place_loss(logits, labels)[0], rtol=1e-5)
+  # Hand-computed: the soft cross-entropy is -sum_j q_j log p_j of the label's row.
+  logp = np.asarray(jax.nn.log_softmax(logits))
+  want = -np.mean([np.dot(soft[0], logp[0]), np.dot(soft[2], logp[1])])
+  np.testing.assert_allclose(losses.place_loss(logits, labels, soft)[0], want, rtol=1e-5)
+  with pytest.raises(ValueError, match="sigma_m must be positive"):
+    losses.soft_place_targets(nodes, 0.0)
+
+
 def test_shape_errors():
   with pytest.raises(ValueError, match=r"\[B, 4\]"):
     losses.vo_loss(jnp.zeros((2, 3)), jnp.zeros((2, 3)))

@@ -218,3 +218,33 @@ def test_place_results_of_the_true_places_are_the_share_near_their_node():
   # One place off for every frame: the accuracy of the neighbouring nodes, not the oracle's.
   wrong = np.eye(len(nodes))[(labels + 1) % len(nodes)]
   assert evaluation.place_results(wrong, frames, nodes, labels)["accuracy_1m"] < want / 2
+  # The oracle is certain and right on `want` of the frames: its calibration error is the rest.
+  assert res["ece"] == pytest.approx(1.0 - want, abs=1e-6)
+  dist_top = dist[np.arange(200), labels]
+  assert res["accuracy_2m"] == pytest.approx(float(np.mean(dist_top <= 2.0)))
+
+
+def test_expected_calibration_error_of_a_calibrated_and_an_overconfident_classifier():
+  from jtopo.train import evaluation
+
+  rng = np.random.default_rng(0)
+  conf = rng.uniform(0.0, 1.0, 200_000)
+  right = rng.uniform(size=conf.shape) < conf  # right as often as it says
+  assert evaluation.expected_calibration_error(conf, right) < 0.01
+  # Always 0.95 sure and right half of the time: 0.45.
+  assert evaluation.expected_calibration_error(np.full(1000, 0.95),
+                                               np.arange(1000) % 2 == 0) == pytest.approx(0.45)
+  with pytest.raises(ValueError, match="expected two"):
+    evaluation.expected_calibration_error(np.ones(3), np.ones(4))
+
+
+def test_vo_results_report_the_mean_predicted_and_true_step():
+  from jtopo import geometry
+  from jtopo.train import evaluation
+
+  gt = np.stack([np.arange(30) * 0.2, np.zeros(30), np.zeros(30)], -1)
+  true = np.asarray(geometry.euler6_encode(geometry.increments(gt.astype(np.float32))))
+  long = true * np.array([1.6, 1.6, 1, 1], np.float32)  # 60 % too long, as VONet on `both`
+  res, _ = evaluation.vo_results(long, gt)
+  assert res["true_mean_step_m"] == pytest.approx(0.2, abs=1e-6)
+  assert res["mean_step_m"] == pytest.approx(0.32, abs=1e-5)

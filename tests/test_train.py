@@ -408,6 +408,32 @@ def test_pair_sampling_config_is_checked():
   assert e.value.key == "pair_gaps"
 
 
+def test_label_sigma_config_is_checked(tmp_path):
+  from experiments.configs import locnet, vonet
+
+  from jtopo.errors import ConfigError
+
+  c = locnet.get_config("smoke")
+  assert c.label_sigma_m == 0.0  # one-hot targets, the paper's
+  with c.unlocked():
+    c.label_sigma_m = 0.75
+  checks.check_config(c)
+  for get, value, match in [(locnet.get_config, -1.0, "label_sigma_m"),
+                            (vonet.get_config, 0.75, "soft place targets are for place models")]:
+    bad = get("smoke")
+    with bad.unlocked():
+      bad.label_sigma_m = value
+    with pytest.raises(ConfigError, match=match) as e:
+      checks.check_config(bad)
+    assert e.value.key == "label_sigma_m"
+  # A recorded config without the field trained on one-hot targets: it resumes with 0.
+  configs.write_json(c, tmp_path / "config.json")
+  recorded = json.loads((tmp_path / "config.json").read_text())
+  del recorded["label_sigma_m"]
+  (tmp_path / "config.json").write_text(json.dumps(recorded))
+  assert workdir_lib.read_config(tmp_path)["label_sigma_m"] == 0.0
+
+
 def test_train_runs_config(tmp_path):
   """`train_runs`: the mapping run by default; run names on the command line; bad lists
   refused naming the key; the default route renders the training runs a config names."""

@@ -59,6 +59,9 @@ def base(model: str, method: str, variant: str) -> ml_collections.ConfigDict:
   c.pair_gaps = (1,)
   c.pair_reverse = False
   c.pair_mirror = False
+  # Place targets (jtopo.train.losses.soft_place_targets): 0 for one-hot labels (the paper),
+  # else the std in metres of the Gaussian over the key-frames' distances to the labelled one.
+  c.label_sigma_m = 0.0
   c.seed = 0
   # Data: a route folder; empty -> the default ViZDoom route with `route_kwargs`
   # (jtopo.sim.default_route, rendered on first use).

@@ -44,7 +44,7 @@ REQUIRED_FIELDS = {
     "eval_run": str, "eval_lengths_m": tuple, "keyframe_kwargs": ml_collections.ConfigDict,
     "log_every_steps": int, "checkpoint_every_steps": int, "keep_checkpoints": int,
     "worker_count": int, "progress": bool, "lr_schedule": str, "async_checkpointing": bool,
-    "pair_gaps": tuple, "pair_reverse": bool, "pair_mirror": bool,
+    "pair_gaps": tuple, "pair_reverse": bool, "pair_mirror": bool, "label_sigma_m": float,
 }
 
 
@@ -92,6 +92,9 @@ def check_config(config: ml_collections.ConfigDict) -> None:
   _check_model(config)
   make_augmentation(config)
   optim.check_schedule(config.lr_schedule)
+  if config.label_sigma_m > 0 and task.name != "place":
+    raise ConfigError(None, f"soft place targets are for place models; {config.model!r} "
+                      "learns motion (set 0)", key="label_sigma_m")
   if pair_sampling(config) != DEFAULT_PAIRS and not task.takes_pairs:
     raise ConfigError(None, f"pair sampling is for VO models; {config.model!r} learns places",
                       key="pair_gaps")
@@ -107,6 +110,7 @@ RANGES = (
     ("lr_decay_epochs", 0.0, math.inf, False, False),
     ("momentum", 0.0, 1.0, True, False),
     ("grad_clip_norm", 0.0, math.inf, True, False),
+    ("label_sigma_m", 0.0, math.inf, True, False),
 )
 
 

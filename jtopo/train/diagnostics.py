@@ -82,7 +82,7 @@ def overfit_check(config, num_pairs: int = 32, iterations: int = 60, every: int 
     batches = list(pipeline.make_iterator(task.eval_dataset(
         sub, batch_size=config.batch_size, image_hw=tuple(config.image_hw), depth=depth)))
   model_def, params, model_state, _ = task.init_network(config, ds)
-  loss_fn = task.loss_fn(config.loss, config.beta)
+  loss_fn = task.train_loss_fn(config, ds)
   tx = optim.OPTIMIZERS[config.optimizer](config, config.learning_rate)
   trainer = steps.Trainer(model_def, tx, loss_fn, learning_rate=config.learning_rate)
   predict = trainer.predictor(task.predict_fn(model_def))

@@ -68,8 +68,23 @@ def vo_results(pred: np.ndarray, gt: np.ndarray, lengths: Sequence[float] | None
   res = metrics.kitti_errors(gt, est, lengths=lengths)
   out = res.as_dict()
   out.update(ate_m=metrics.ate(gt, est), path_length_m=path_m, num_frames=int(len(gt)),
-             prediction_spread=prediction_spread(pred, gt), motion_r2=motion_r2(pred, gt))
+             prediction_spread=prediction_spread(pred, gt), motion_r2=motion_r2(pred, gt),
+             **step_lengths(pred, gt))
   return out, est
+
+
+def step_lengths(pred: np.ndarray, gt: np.ndarray) -> dict:
+  """The mean predicted step and the mean true step, in metres a pair:
+  `{"mean_step_m", "true_mean_step_m"}` (their ratio is the odometry's scale error).
+
+  >>> gt = np.array([[0.0, 0, 0], [0.2, 0, 0], [0.4, 0, 0]])
+  >>> step_lengths(np.array([[0.3, 0, 0, 1], [0.3, 0, 0, 1]]), gt)
+  {'mean_step_m': 0.3, 'true_mean_step_m': 0.2}
+  """
+  p = np.asarray(pred, np.float64)
+  true = np.linalg.norm(np.diff(np.asarray(gt, np.float64)[:, :2], axis=0), axis=1)
+  return {"mean_step_m": round(float(np.mean(np.linalg.norm(p[:, :2], axis=1))), 6),
+          "true_mean_step_m": round(float(np.mean(true)), 6)}
 
 
 def _true_euler6(gt: np.ndarray) -> np.ndarray:
@@ -128,14 +143,42 @@ def place_results(probs: np.ndarray, gt_poses: np.ndarray, node_poses: np.ndarra
   probs = np.asarray(probs)
   pred = np.argmax(probs, axis=-1)
   pred_xy = np.asarray(node_poses, np.float64)[pred, :2]
-  out = {"accuracy_1m": metrics.place_accuracy(pred_xy, np.asarray(gt_poses)[:, :2], radius_m),
+  gt_xy = np.asarray(gt_poses)[:, :2]
+  error_m = np.linalg.norm(pred_xy - gt_xy, axis=1)
+  top = np.max(probs, axis=-1)
+  out = {"accuracy_1m": metrics.place_accuracy(pred_xy, gt_xy, radius_m),
+         "accuracy_2m": float(np.mean(error_m <= 2.0 * radius_m)),
          "radius_m": float(radius_m), "num_frames": int(len(probs)),
          "num_places": int(probs.shape[-1]),
-         "mean_top_probability": float(np.mean(np.max(probs, axis=-1)))}
+         "mean_top_probability": float(np.mean(top)),
+         "ece": expected_calibration_error(top, error_m <= radius_m)}
   if labels is not None:
     out["label_accuracy"] = float(np.mean(pred == np.asarray(labels)))
   out["accuracy_1m_percent"] = 100.0 * out["accuracy_1m"]
   return out
+
+
+def expected_calibration_error(confidence, correct, bins: int = 15) -> float:
+  """How far a classifier's confidence is from its accuracy: the mean over `bins` equal-width
+  bins of the top probability of `|accuracy - mean confidence|`, weighted by the bin's share of
+  the frames (0: calibrated). For places, `correct` is "the predicted node lies within 1 m",
+  the event whose probability a fusion reads the classifier's output as.
+
+  >>> expected_calibration_error(np.array([0.9, 0.9, 0.9, 0.9]), np.array([1, 1, 1, 0]))
+  0.15
+  >>> expected_calibration_error(np.array([0.5, 0.5]), np.array([1, 0]))
+  0.0
+  """
+  conf = np.asarray(confidence, np.float64)
+  ok = np.asarray(correct, np.float64)
+  if conf.shape != ok.shape or conf.ndim != 1 or not len(conf):
+    raise ValueError(f"expected two [N] arrays, got {conf.shape} and {ok.shape}")
+  idx = np.minimum((conf * bins).astype(int), bins - 1)
+  err = 0.0
+  for b in np.unique(idx):
+    m = idx == b
+    err += m.mean() * abs(ok[m].mean() - conf[m].mean())
+  return round(float(err), 6)
 
 
 def model_depth(model_name: str) -> str:
@@ -152,8 +195,9 @@ def format_tables(results: Sequence[dict], extra_columns: Sequence[str] = ()) ->
   """The paper's tables for a list of `results.json` objects.
 
   Tables 1-2 (odometry): method, t_err_percent, r_err_deg_per_m, ATE, the R² of dx and dθ
-  (`motion_r2`: 0 is no better than the mean motion) and the lengths used;
-  Tables 3-4 (places): classifier, depth, params, accuracy within 1 m. `extra_columns` (e.g.
+  (`motion_r2`: 0 is no better than the mean motion), the mean predicted and true step and the
+  lengths used; Tables 3-4 (places): classifier, depth, params, accuracy within 1 m and 2 m, and
+  the expected calibration error. `extra_columns` (e.g.
   a sweep's overridden fields, read from each result's `"overrides"`) come first.
   """
   out = []
@@ -166,17 +210,24 @@ def format_tables(results: Sequence[dict], extra_columns: Sequence[str] = ()) ->
     span = ", ".join(f"{a:g}..{b:g} m" for a, b in lengths)
     out.append(f"Tables 1-2: visual odometry on {_runs(vo)} (KITTI metric, segments {span})")
     r2 = lambda r, k: (f"{r['motion_r2'][k]:.2f}" if "motion_r2" in r else "-")
+    step = lambda r, k: f"{r[k]:.3f}" if k in r else "-"
     header = ex + ["method", "t_err_percent", "r_err_deg_per_m", "ate_m", "r2_dx", "r2_dtheta",
-                   "segments", "train_s"]
+                   "step_m", "true_step_m", "segments", "train_s"]
     rows = [exv(r) + [r["method"], f"{r['t_err_percent']:.2f}", f"{r['r_err_deg_per_m']:.4f}",
-                      f"{r['ate_m']:.2f}", r2(r, "dx"), r2(r, "dtheta"), r["num_segments"],
+                      f"{r['ate_m']:.2f}", r2(r, "dx"), r2(r, "dtheta"), step(r, "mean_step_m"),
+                      step(r, "true_mean_step_m"), r["num_segments"],
                       f"{r.get('train_time_s', 0):.0f}"] for r in vo]
     out.append(tables.format_table(header, rows, rule=True))
   if pl:
     out.append(f"Tables 3-4: place recognition on {_runs(pl)} (accuracy within 1 m)")
-    header = ex + ["classifier", "depth", "params", "accuracy_percent", "train_s"]
+    opt = lambda r, k, f: format(r[k], f) if k in r else "-"
+    header = ex + ["classifier", "depth", "params", "accuracy_percent", "within_2m_percent",
+                   "ece", "train_s"]
     rows = [exv(r) + [r["method"], model_depth(r["model"]), format_params(r["num_params"]),
-                      f"{r['accuracy_1m_percent']:.1f}", f"{r.get('train_time_s', 0):.0f}"]
+                      f"{r['accuracy_1m_percent']:.1f}",
+                      opt({k: 100 * v for k, v in r.items() if k == "accuracy_2m"},
+                          "accuracy_2m", ".1f"),
+                      opt(r, "ece", ".3f"), f"{r.get('train_time_s', 0):.0f}"]
             for r in pl]
     out.append(tables.format_table(header, rows, rule=True))
   return "\n\n".join(out)

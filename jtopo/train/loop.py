@@ -99,7 +99,7 @@ def _train_and_evaluate(config, workdir: pathlib.Path, t_start: float,
   # The network, the optimiser and the compiled step.
   model_def, params, model_state, model_kwargs = task.init_network(config, ds)
   tx, schedule = optim.make_optimizer(config, steps_per_epoch, total_steps)
-  trainer = steps.Trainer(model_def, tx, task.loss_fn(config.loss, config.beta),
+  trainer = steps.Trainer(model_def, tx, task.train_loss_fn(config, ds),
                           learning_rate=schedule)
   num_params = pure.count_params(params)
 

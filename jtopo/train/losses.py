@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 
 DEFAULT_BETA = 10.0  # the paper's weight of the rotation term in Eq. (1)
@@ -64,12 +65,14 @@ def l2_loss(pred: jax.Array, target: jax.Array):
   return t + r, {"loss_translation": t, "loss_rotation": r}
 
 
-def place_loss(logits: jax.Array, labels: jax.Array):
+def place_loss(logits: jax.Array, labels: jax.Array, soft_targets: jax.Array | None = None):
   """Cross-entropy of the softmax over the route's places (LocNet, ResNet).
 
   Args:
     logits: `[B, K]`.
     labels: `[B]` integer place (key-frame) ids in `[0, K)`.
+    soft_targets: optional `[K, K]` target distributions, row `k` the target of a frame
+      labelled `k` (`soft_place_targets`); None for one-hot targets (the paper).
 
   Returns:
     `(loss, {"accuracy"})`, accuracy being the top-1 fraction of the batch.
@@ -77,14 +80,42 @@ def place_loss(logits: jax.Array, labels: jax.Array):
   >>> loss, t = place_loss(jnp.array([[0.0, 0.0]]), jnp.array([1]))
   >>> round(float(loss), 4), float(t["accuracy"])  # log 2
   (0.6931, 0.0)
+  >>> soft = jnp.array([[0.5, 0.5], [0.5, 0.5]])
+  >>> round(float(place_loss(jnp.array([[0.0, 0.0]]), jnp.array([1]), soft)[0]), 4)
+  0.6931
   """
   if logits.ndim != 2 or labels.shape != logits.shape[:1]:
     raise ValueError(f"place_loss expects logits [B, K] and labels [B], got {logits.shape} "
                      f"and {labels.shape}")
   labels = labels.astype(jnp.int32)
-  loss = jnp.mean(optax.softmax_cross_entropy_with_integer_labels(logits, labels))
+  if soft_targets is None:
+    loss = jnp.mean(optax.softmax_cross_entropy_with_integer_labels(logits, labels))
+  else:
+    loss = jnp.mean(optax.softmax_cross_entropy(logits, jnp.asarray(soft_targets)[labels]))
   acc = jnp.mean((jnp.argmax(logits, axis=-1) == labels).astype(jnp.float32))
   return loss, {"accuracy": acc}
+
+
+def soft_place_targets(node_poses, sigma_m: float) -> np.ndarray:
+  """`[K, K]` target distributions over the places that know neighbouring key-frames are near.
+
+  Row `k` weights node `j` by `exp(-d_kj² / (2 sigma_m²))`, `d_kj` the distance between the
+  two nodes' positions, among the nodes facing within 90° of node `k`'s heading (a corridor
+  walked the other way is another place), normalised to sum to 1. Most of a one-hot
+  classifier's misses are the neighbouring key-frame, 1-2 m away, which a fusion reads as
+  nearly right: these targets make that neighbour the second choice rather than a wrong class.
+
+  >>> nodes = np.array([[0.0, 0, 0], [1, 0, 0], [5, 0, 0], [0, 0, np.pi]])
+  >>> [round(float(w), 3) for w in soft_place_targets(nodes, 1.0)[0]]  # the node facing back: 0
+  [0.622, 0.378, 0.0, 0.0]
+  """
+  nodes = np.asarray(node_poses, np.float64)
+  if not sigma_m > 0:
+    raise ValueError(f"sigma_m must be positive, got {sigma_m}")
+  d2 = np.sum(np.square(nodes[:, None, :2] - nodes[None, :, :2]), axis=-1)
+  facing = np.cos(nodes[:, None, 2] - nodes[None, :, 2]) > 0
+  w = np.where(facing, np.exp(-0.5 * d2 / sigma_m ** 2), 0.0)
+  return (w / np.sum(w, axis=1, keepdims=True)).astype(np.float32)
 
 
 def _check(pred, target):

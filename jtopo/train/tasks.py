@@ -83,6 +83,11 @@ class Task:
       return lambda out, tgt: losses.vo_loss(out, tgt, beta=beta)
     return losses.LOSSES[loss]
 
+  def train_loss_fn(self, config, ds) -> Callable[[jax.Array, jax.Array], tuple[jax.Array, dict]]:
+    """The loss a run of `config` minimises on the route's datasets `ds`: `loss_fn` of
+    `config.loss` and `config.beta` (places: soft targets with `config.label_sigma_m > 0`)."""
+    return self.loss_fn(config.loss, config.beta)
+
   def model_kwargs(self, kwargs: dict, ds) -> dict:
     """The constructor arguments of a network trained on `ds` (places: their number)."""
     return dict(kwargs)
@@ -167,6 +172,12 @@ class _PlaceRecognition(Task):
   train_dataset = staticmethod(pipeline.place_dataset)
   eval_dataset = staticmethod(pipeline.place_eval_dataset)
   predict_fn = staticmethod(inference.make_predict_places)
+
+  def train_loss_fn(self, config, ds):
+    if not config.label_sigma_m > 0:
+      return super().train_loss_fn(config, ds)
+    soft = losses.soft_place_targets(ds.topomap.node_poses, config.label_sigma_m)
+    return lambda out, labels: losses.place_loss(out, labels, soft)
 
   def model_kwargs(self, kwargs: dict, ds) -> dict:
     return {**kwargs, "num_places": int(ds.topomap.num_nodes)}
