@@ -279,7 +279,8 @@ def test_sweep_smoke_two_values(route, tmp_path):
                                           ("--config.beta=-1", "beta"),
                                           ("--config.model_kwargs.dropout=1.5",
                                            "model_kwargs.dropout"),
-                                          ("--config.image_hw=2,2", "image_hw")])
+                                          ("--config.image_hw=2,2", "image_hw"),
+                                          ("--config.label_sigma_m=0.75", "label_sigma_m")])
 def test_bad_config_prints_the_key_without_traceback(route, tmp_path, override, key):
   r = _run(_cmd("vonet", "experiments/configs/vonet.py:smoke", tmp_path / "bad",
                 f"--config.route={route}", override), timeout=300)
