@@ -434,6 +434,29 @@ def test_label_sigma_config_is_checked(tmp_path):
   assert workdir_lib.read_config(tmp_path)["label_sigma_m"] == 0.0
 
 
+def test_varied_protocol_configs():
+  """`varied` in a config arg: the mapping run and four training traversals, the step budget
+  of the mapping-run protocol, soft targets for place networks only."""
+  runs = ("map_run", "train_run_1", "train_run_2", "train_run_3", "train_run_4")
+  for spec, places in [("locnet.py:quick,varied", True), ("locnet.py:169,quick,varied", True),
+                       ("baselines.py:resnet34,quick,varied", True),
+                       ("vonet.py:quick,varied", False),
+                       ("baselines.py:deepvo,quick,varied", False)]:
+    c = configs.load(str(REPO / "experiments/configs" / spec))
+    paper = configs.load(str(REPO / "experiments/configs" / spec.replace(",varied", "")))
+    assert c.train_runs == runs and paper.train_runs == ("map_run",), spec
+    assert c.label_sigma_m == (0.75 if places else 0.0), spec
+    # The same number of steps as the mapping-run protocol on the default route.
+    assert c.num_steps == (2880 if places else paper.num_steps), spec
+    checks.check_config(c)
+    assert input_pipeline.default_route_train_runs(c) == 4
+  topo = configs.load(str(REPO / "experiments/configs/topometric.py:quick,varied"))
+  assert topo.vonet.train_runs == runs and topo.locnet.label_sigma_m == 0.75
+  assert topo.baseline_configs.deepvo.train_runs == runs
+  with pytest.raises(ValueError, match="varied"):
+    configs.load(str(REPO / "experiments/configs/vonet.py:quick,fast"))
+
+
 def test_train_runs_config(tmp_path):
   """`train_runs`: the mapping run by default; run names on the command line; bad lists
   refused naming the key; the default route renders the training runs a config names."""

@@ -5,7 +5,8 @@ Methods: `deepvo` (Mohanty et al.: Siamese AlexNet, plain L2 loss with equal wei
 `depthvo` (after Nicolai et al.: depth images; needs a route with depth), `resnet34`,
 `resnet50`, `resnet101`, `resnet152` (place classifiers compared with LocNet in Tables 3-4).
 VO baselines train like VONet (Adam 1e-3 x0.99 every two epochs), classifiers like LocNet
-(SGD, Nesterov momentum, 0.01), so the tables compare networks, not schedules.
+(SGD, Nesterov momentum, 0.01), so the tables compare networks, not schedules. `varied` in the
+arg (`resnet34,quick,varied`) trains on the varied protocol (`common.varied_protocol`).
 """
 
 from experiments.configs import common
@@ -19,10 +20,18 @@ ALEXNET_WIDTHS = (64, 192, 384, 256, 256)
 
 def get_config(arg: str = "deepvo,quick"):
   variant, rest = common.parse_arg(arg)
+  varied, rest = common.take_protocol(rest)
   if len(rest) != 1 or rest[0] not in METHODS:
-    raise ValueError(f"baselines config needs one method of {sorted(METHODS)} (and a variant), "
-                     f"got {arg!r}")
+    raise ValueError(f"baselines config needs one method of {sorted(METHODS)} (and a variant, "
+                     f"and {common.VARIED!r}), got {arg!r}")
   name = rest[0]
+  c = _method_config(name, variant)
+  if varied:
+    common.varied_protocol(c, variant, places=name.startswith("resnet"))
+  return c
+
+
+def _method_config(name: str, variant: str):
   c = common.base(name, METHODS[name], variant)
   k = c.model_kwargs
   if name.startswith("resnet"):

@@ -16,6 +16,33 @@ AUGMENTATION_FIELDS = ("brightness", "contrast", "saturation", "colour", "darken
                        "haze", "noise_std", "erase", "scale")
 
 
+# The varied protocol (`varied` in a config arg, e.g. `locnet.py:quick,varied`): the mapping run
+# and this many training traversals of the default route, `train_run_1..N`.
+VARIED_TRAIN_RUNS = 4
+VARIED = "varied"
+PLACES_LABEL_SIGMA_M = 0.75  # the varied protocol's soft place targets
+PLACES_QUICK_STEPS = 2880  # the quick place recipe's 40 epochs of the default mapping run
+
+
+def take_protocol(rest: list[str]) -> tuple[bool, list[str]]:
+  """`(whether rest names the varied protocol, the other tokens)`."""
+  return VARIED in rest, [t for t in rest if t != VARIED]
+
+
+def varied_protocol(c: ml_collections.ConfigDict, variant: str, places: bool) -> None:
+  """Trains on the mapping run and `VARIED_TRAIN_RUNS` training traversals (the default route
+  renders them; a route of one's own needs `make_routes --train-runs 4`), with the step budget
+  of the mapping-run protocol; place networks also learn soft targets over the key-frames
+  (`label_sigma_m`, `jtopo.train.losses.soft_place_targets`). The quick VO recipe counts steps
+  already; the quick place recipe's 40 epochs become the 2,880 steps they are on the default
+  route; the `paper` variant keeps its epochs (five times the steps)."""
+  c.train_runs = ("map_run",) + tuple(f"train_run_{k}" for k in range(1, VARIED_TRAIN_RUNS + 1))
+  if places:
+    c.label_sigma_m = PLACES_LABEL_SIGMA_M
+    if variant == "quick":
+      c.num_steps = PLACES_QUICK_STEPS  # num_steps > 0 overrides num_epochs
+
+
 def parse_arg(arg: str, default_variant: str = "quick") -> tuple[str, list[str]]:
   """`"quick"` or `"deepvo,quick"` -> (variant, the other comma-separated tokens)."""
   tokens = [t.strip() for t in (arg or "").split(",") if t.strip()]

@@ -1,6 +1,8 @@
 """LocNet (Section 3.2): `python -m experiments.locnet --config experiments/configs/locnet.py:quick`.
 
-`arg` is a variant, optionally with the depth: `"quick"`, `"169,paper"`. LocNet-121/169/201 is
+`arg` is a variant, optionally with the depth and the protocol: `"quick"`, `"169,paper"`,
+`"quick,varied"` (the mapping run and four training traversals, soft place targets:
+`common.varied_protocol`). LocNet-121/169/201 is
 the paper's DenseNet with ELU, fused earlier-block features and an extra fully connected layer.
 """
 
@@ -11,6 +13,7 @@ DEPTHS = ("121", "169", "201")
 
 def get_config(arg: str = "quick"):
   variant, rest = common.parse_arg(arg)
+  varied, rest = common.take_protocol(rest)
   depth = "121"
   for t in rest:
     if t not in DEPTHS:
@@ -32,4 +35,6 @@ def get_config(arg: str = "quick"):
     c.image_hw = (32, 32)
   elif variant == "quick":
     common.places_quick(c)
+  if varied:
+    common.varied_protocol(c, variant, places=True)
   return c

@@ -22,17 +22,21 @@ VO_BASELINES = ("deepvo", "cnnbspp")  # configs made for these; none is trained 
 
 def get_config(arg: str = "quick"):
   variant, rest = common.parse_arg(arg)
+  varied, rest = common.take_protocol(rest)
   if rest:
-    raise ValueError(f"topometric config takes only a variant {common.VARIANTS}, got {arg!r}")
+    raise ValueError(f"topometric config takes only a variant {common.VARIANTS} and "
+                     f"{common.VARIED!r}, got {arg!r}")
+  # `quick,varied`: every network trains on the varied protocol (common.varied_protocol).
+  net_arg = f"{variant},{common.VARIED}" if varied else variant
   c = ml_collections.ConfigDict()
   c.variant = variant
   c.entry = "jtopo.localization:run_topometric"  # what experiments.sweep calls for each grid point
-  c.vonet = vonet.get_config(variant)
-  c.locnet = locnet.get_config(variant)
+  c.vonet = vonet.get_config(net_arg)
+  c.locnet = locnet.get_config(net_arg)
   # Learned VO baselines trained and fused beside VONet, e.g. `--config.vo_baselines=deepvo,cnnbspp`.
   c.vo_baselines = ()
   c.baseline_configs = ml_collections.ConfigDict(
-      {name: baselines.get_config(f"{name},{variant}") for name in VO_BASELINES})
+      {name: baselines.get_config(f"{name},{net_arg}") for name in VO_BASELINES})
   c.networks_dir = ""
   # Explicit workdirs of finished `experiments.vonet` / `locnet` / `baselines` runs to reuse.
   c.workdirs = ml_collections.ConfigDict({name: "" for name in ("vonet", "locnet") +

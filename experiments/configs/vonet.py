@@ -1,6 +1,7 @@
 """VONet (Section 3.1): `python -m experiments.vonet --config experiments/configs/vonet.py:quick`.
 
-Variants: `smoke`, `quick`, `paper` (see `common.py`). Every field can be overridden,
+Variants: `smoke`, `quick`, `paper` (see `common.py`), each also with `varied` (`quick,varied`:
+the mapping run and four training traversals, `common.varied_protocol`). Every field can be overridden,
 e.g. `--config.beta=1 --config.model_kwargs.growth_rate=8`.
 """
 
@@ -9,8 +10,10 @@ from experiments.configs import common
 
 def get_config(arg: str = "quick"):
   variant, rest = common.parse_arg(arg)
+  varied, rest = common.take_protocol(rest)
   if rest:
-    raise ValueError(f"vonet config takes only a variant {common.VARIANTS}, got {arg!r}")
+    raise ValueError(f"vonet config takes only a variant {common.VARIANTS} and "
+                     f"{common.VARIED!r}, got {arg!r}")
   c = common.base("vonet", "VONet", variant)
   k = c.model_kwargs
   # The paper's VONet: 7x7 and 5x5 convolutions, three dense blocks with transitions, a
@@ -44,4 +47,6 @@ def get_config(arg: str = "quick"):
     k.head_hidden = 64
     # The CPU demo's recipe of every VO network (common.vo_quick says why).
     common.vo_quick(c)
+  if varied:
+    common.varied_protocol(c, variant, places=False)
   return c
