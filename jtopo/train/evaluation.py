@@ -147,7 +147,7 @@ def place_results(probs: np.ndarray, gt_poses: np.ndarray, node_poses: np.ndarra
   error_m = np.linalg.norm(pred_xy - gt_xy, axis=1)
   top = np.max(probs, axis=-1)
   out = {"accuracy_1m": metrics.place_accuracy(pred_xy, gt_xy, radius_m),
-         "accuracy_2m": float(np.mean(error_m <= 2.0 * radius_m)),
+         "accuracy_2m": metrics.place_accuracy(pred_xy, gt_xy, 2.0 * radius_m),
          "radius_m": float(radius_m), "num_frames": int(len(probs)),
          "num_places": int(probs.shape[-1]),
          "mean_top_probability": float(np.mean(top)),
@@ -210,27 +210,28 @@ def format_tables(results: Sequence[dict], extra_columns: Sequence[str] = ()) ->
     span = ", ".join(f"{a:g}..{b:g} m" for a, b in lengths)
     out.append(f"Tables 1-2: visual odometry on {_runs(vo)} (KITTI metric, segments {span})")
     r2 = lambda r, k: (f"{r['motion_r2'][k]:.2f}" if "motion_r2" in r else "-")
-    step = lambda r, k: f"{r[k]:.3f}" if k in r else "-"
     header = ex + ["method", "t_err_percent", "r_err_deg_per_m", "ate_m", "r2_dx", "r2_dtheta",
                    "step_m", "true_step_m", "segments", "train_s"]
     rows = [exv(r) + [r["method"], f"{r['t_err_percent']:.2f}", f"{r['r_err_deg_per_m']:.4f}",
-                      f"{r['ate_m']:.2f}", r2(r, "dx"), r2(r, "dtheta"), step(r, "mean_step_m"),
-                      step(r, "true_mean_step_m"), r["num_segments"],
+                      f"{r['ate_m']:.2f}", r2(r, "dx"), r2(r, "dtheta"), _opt(r, "mean_step_m", ".3f"),
+                      _opt(r, "true_mean_step_m", ".3f"), r["num_segments"],
                       f"{r.get('train_time_s', 0):.0f}"] for r in vo]
     out.append(tables.format_table(header, rows, rule=True))
   if pl:
     out.append(f"Tables 3-4: place recognition on {_runs(pl)} (accuracy within 1 m)")
-    opt = lambda r, k, f: format(r[k], f) if k in r else "-"
     header = ex + ["classifier", "depth", "params", "accuracy_percent", "within_2m_percent",
                    "ece", "train_s"]
     rows = [exv(r) + [r["method"], model_depth(r["model"]), format_params(r["num_params"]),
                       f"{r['accuracy_1m_percent']:.1f}",
-                      opt({k: 100 * v for k, v in r.items() if k == "accuracy_2m"},
-                          "accuracy_2m", ".1f"),
-                      opt(r, "ece", ".3f"), f"{r.get('train_time_s', 0):.0f}"]
+                      _opt(r, "accuracy_2m", ".1%").rstrip("%"), _opt(r, "ece", ".3f"), f"{r.get('train_time_s', 0):.0f}"]
             for r in pl]
     out.append(tables.format_table(header, rows, rule=True))
   return "\n\n".join(out)
+
+
+def _opt(result: dict, key: str, fmt: str) -> str:
+  """`result[key]` formatted, or "-" for a result without it."""
+  return format(result[key], fmt) if key in result else "-"
 
 
 def _runs(results) -> str:
