@@ -81,7 +81,7 @@ def test_round_trip(tmp_path, capsys, mode):
   inc = np.asarray(topometric.solver.geometry.increments(vo_file.poses))
   ref = topometric.fuse_offline(inc, node_map.poses, detections=(fi, ni, p),
                                 origin=vo_file.poses[0], params=params, mode=mode)
-  np.testing.assert_allclose(fused.poses[:, :2], ref.poses[:, :2], atol=1e-5)
+  np.testing.assert_allclose(fused.poses[:, :2], ref.poses[:, :2], atol=5e-5)  # float32 solver
 
 
 def _expect_error(tmp_path, capsys, needle, *extra):

@@ -17,7 +17,8 @@ from jax import enable_x64
 
 from jtopo import geometry
 from jtopo.errors import FusionInputError
-from jtopo.topometric import cost, inputs, loess, matching, placefilter, solver, streaming
+from jtopo.topometric import (cost, inputs, loess, matching, placefilter, solver, streaming,
+                              tracking)
 from jtopo.topometric.cost import FusionParams, Window
 from tests.conftest import require_shared
 
@@ -161,6 +162,99 @@ def test_odometry_term_by_hand():
   assert float(cost.odometry_term(anchor, poses, incs, 20.0, 100.0)) == pytest.approx(5.0, 1e-5)
 
 
+def test_robust_odometry_term_by_hand():
+  anchor = jnp.zeros(3)
+  poses = jnp.array([[1.0, 0.0, 0.0], [2.0, 0.0, 0.1]])
+  incs = jnp.array([[0.5, 0.0, 0.0], [1.0, 0.0, 0.0]])
+  # The first step's whitened translation square is 20 * 0.5^2 = 5, the second's yaw square
+  # 100 * 0.1^2 = 1; each passes through the Cauchy kernel of scale 2.
+  o = lambda s: float(cost.odometry_term(anchor, poses, incs, 20.0, 100.0, robust_scale=s))
+  rho = lambda sq, s: s * s * math.log1p(sq / (s * s))
+  assert o(2.0) == pytest.approx(rho(5.0, 2.0) + rho(1.0, 2.0), 1e-5)
+  assert o(float("inf")) == pytest.approx(6.0, 1e-5)
+  assert float(cost.robust_square(jnp.float32(9.0), 3.0)) == pytest.approx(9 * math.log(2), 1e-6)
+  assert float(cost.robust_square(jnp.float32(9.0), jnp.inf)) == 9.0
+  # The solver's O in the whitened corrections is the same kernel.
+  z = jnp.array([[1.0, 2.0, 3.0]])
+  assert float(solver.odometry_cost(z, jnp.ones(1), 2.0)) == pytest.approx(
+      rho(5.0, 2.0) + rho(9.0, 2.0), 1e-5)
+
+
+def test_robust_odometry_undoes_a_tracking_failure():
+  """A VO that jumps 4 m forward in one frame (lost track, as ORB does in the dark), with the
+  right node at every frame: the robust O lets the matches undo the jump sooner than the
+  Gaussian O, which spreads its correction over many frames."""
+  truth = _truth(161)
+  inc = np.asarray(geometry.between(truth[:-1], truth[1:]), np.float64)
+  inc[80, 0] += 4.0
+  has = np.ones(len(truth), bool)
+  params = P.replace(place_sigma_m=0.5)
+  err = {s: _err(_fuse(inc, truth, has, truth[0], params.replace(odo_robust_scale=s)).poses,
+                 truth)[81:121] for s in (0.5, float("inf"))}
+  assert err[0.5].mean() < 0.7 * err[float("inf")].mean()  # 0.29 m against 0.53 m
+  assert err[0.5][:10].mean() < 0.7 * err[float("inf")][:10].mean()
+
+
+# ----------------------------------------------------------------------------------------------
+# Odometry tracking failures
+
+
+def _fix(inc, **kw):
+  fixed, failed = tracking.fix_increments(jnp.asarray(inc, jnp.float32), FusionParams(**kw))
+  return np.asarray(fixed), np.asarray(failed)
+
+
+def test_tracking_failures_are_replaced_by_the_typical_step():
+  rng = np.random.default_rng(3)
+  inc = np.stack([rng.normal(0.25, 0.03, 300), rng.normal(0, 0.01, 300),
+                  rng.normal(0, 0.02, 300)], -1)
+  jumps = [100, 101, 102, 250]
+  inc[jumps] = [[2.9, 0.5, 2.5], [1.3, -0.2, -0.4], [1.6, 0.0, 0.1], [3.0, 1.0, 0.0]]
+  fixed, failed = _fix(inc)
+  assert np.flatnonzero(failed).tolist() == jumps
+  np.testing.assert_allclose(fixed[~failed], inc[~failed])
+  # The running median, raised by RATE_UP at each failure of the run of three.
+  np.testing.assert_allclose(fixed[jumps, 0], 0.25 * np.exp(tracking.RATE_UP * np.array(
+      [0, 1, 2, 0])), rtol=0.1)
+  np.testing.assert_allclose(fixed[jumps, 1:], 0.0)
+  # Off with an infinite factor; frames before the warm-up are never replaced.
+  assert not _fix(inc, odo_failure_factor=float("inf"))[1].any()
+  early = inc.copy()
+  early[10] = [3.0, 0.0, 0.0]
+  assert not _fix(early)[1][:tracking.WARMUP].any()
+
+
+def test_tracking_check_follows_stops_and_speed_ups():
+  """Standing still does not shrink the typical step (the first steps after a stop are not
+  failures), and a real four-fold speed-up is followed within a few frames."""
+  walk = np.tile([0.25, 0.0, 0.0], (100, 1))
+  stop = np.zeros((300, 3))
+  run = np.tile([1.2, 0.0, 0.0], (100, 1))
+  fixed, failed = _fix(np.concatenate([walk, stop, walk, run]))
+  assert not failed[:500].any()
+  assert 0 < failed[500:].sum() <= 20
+  np.testing.assert_allclose(fixed[-50:, 0], 1.2)
+
+
+def test_fusion_undoes_a_tracking_failure_that_turns_the_odometry():
+  """A VO step that jumps 3 m and turns 1.5 rad, with the right node at every fifth frame: the
+  default mode ends near the truth, as without the failure."""
+  truth = _truth()
+  inc = np.asarray(geometry.between(truth[:-1], truth[1:]), np.float64)
+  bad = inc.copy()
+  bad[100] += [3.0, 0.0, 1.5]
+  nodes = truth[::5]
+  probs = np.zeros((N, len(nodes)))
+  probs[np.arange(0, N, 5), np.arange(len(nodes))] = 0.9
+  params = P.replace(window=32, stride=8)
+  err = lambda i, **kw: _err(solver.fuse_offline(
+      i, nodes, place_probs=probs, origin=truth[0], params=params.replace(**kw)).poses, truth)
+  vo_err = _err(geometry.accumulate_np(bad, truth[0]), truth)
+  assert vo_err[-1] > 50.0
+  assert err(bad)[-20:].max() < 1.0
+  assert err(bad, odo_failure_factor=float("inf"))[-20:].max() > 2 * err(bad)[-20:].max()
+
+
 def test_cauchy_kernel():
   rho = lambda sq, s=3.0: float(cost.cauchy(jnp.float32(sq), s))
   assert rho(9.0) == pytest.approx(9.0 * np.log(2.0), rel=1e-6)  # a residual at the scale
@@ -213,8 +307,10 @@ def test_cost_terms_by_hand_on_a_tiny_window():
   # B: pose 1, age t - tau = 2: 5 m (2.5 sigma) and 0.2 rad (2 sigma) off; the decays are 1/2
   # (translation) and 1/4 (yaw) of its weight 0.8.
   b = 0.4 * 9 * np.log(1 + 6.25 / 9) + 0.2 * 9 * np.log(1 + 4 / 9)
-  # O: the last increment is 0.6 m and 0.05 rad longer than the VO's.
-  o = 100.0 * 0.36 + 400.0 * 0.05**2
+  # O: the last increment is 0.6 m and 0.05 rad longer than the VO's: whitened squares 36 and
+  # 1, each through the Cauchy kernel of odo_robust_scale.
+  c = params.odo_robust_scale
+  o = c * c * (np.log1p(100.0 * 0.36 / c**2) + np.log1p(400.0 * 0.05**2 / c**2))
   # S: the correction w.r.t. the VO chain (anchor row first) is 0.6 m at the last row only, so
   # S = 0.36 ||(I - H) e_4||^2, H the LOESS matrix of the 5 window points.
   H = loess.smoother_matrix(np.arange(5.0), 1.0)
@@ -238,7 +334,8 @@ def test_cost_terms_by_hand_on_a_tiny_window():
   poses0[0] += [0.0, 0.5, 0.0]
   t0 = cost.cost_terms(jnp.asarray(poses0, jnp.float32), virtual, params)
   t1 = cost.cost_terms(jnp.asarray(poses0, jnp.float32), w, params)
-  assert float(t1["O"] - t0["O"]) == pytest.approx(100.0 * 0.5**2, rel=1e-3)  # pose 0's step
+  # pose 0's step, whitened square 100 * 0.5^2
+  assert float(t1["O"] - t0["O"]) == pytest.approx(c * c * np.log1p(25.0 / c**2), rel=1e-3)
 
 
 def _random_window(rng, window, dtype=np.float32):
@@ -315,7 +412,8 @@ def test_curvature_bound_bounds_the_hessian():
       eig = np.linalg.eigvalsh(np.asarray(hess).reshape(24, 24))
       bound = float(jax.jit(lambda zz: solver.curvature_bound(w, zz, params))(z))
       assert eig.max() <= bound
-      assert eig.min() > 1.0  # O's 2 I dominates: the window problem is well conditioned
+      if not float(jnp.abs(z).max()):  # at the VO O's 2 I dominates: well conditioned
+        assert eig.min() > 1.0
 
 
 def test_without_matches_the_objective_is_least_at_zero():
@@ -572,6 +670,7 @@ def test_sparse_and_dense_matching_agree():
                                          ("paper", P)])
 def test_streaming_agrees_with_offline(mode, params):
   truth, inc, nodes, probs = _place_workload()
+  inc[[60, 61, 140], :2] += 5.0  # tracking failures: the streaming check replaces them too
   offline = solver.fuse_offline(inc, nodes, place_probs=probs, origin=truth[0], params=params,
                                 mode=mode)
   loc = streaming.StreamingLocalizer(nodes, params, mode, origin=truth[0])
@@ -675,7 +774,7 @@ def test_bad_params_are_fusion_input_errors():
   with pytest.raises(FusionInputError) as e:
     solver.fuse_offline(inc, nodes, params=FusionParams(delta=math.nan))
   assert str(e.value) == "[params]: delta: must be a finite number, got nan"
-  with pytest.raises(FusionInputError, match=r"^\[params\]: stride: must divide window 64"):
+  with pytest.raises(FusionInputError, match=r"^\[params\]: stride: must divide window 96"):
     solver.fuse_offline(inc, nodes, params=FusionParams(stride=5), mode="paper")
 
 

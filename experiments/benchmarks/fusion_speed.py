@@ -5,7 +5,7 @@
 The workload is synthetic (a 0.8 m-a-frame trajectory winding through a bounded area, a match
 every 10th frame). Offline times are the best of `--repeats` runs after one compiling run, so
 they measure the solver, not XLA. Rows: the window solver from given matches with the default
-parameters (t_w = 64, a solve every 16 frames), `stride32` (a solve every 32 frames), the
+parameters (t_w = 96, a solve every 24 frames), `stride32` (a solve every 32 frames), the
 paper mode, and `filter+solver`, the whole default mode from detections (the place filter over
 a 1,000-node loop, a detection every frame, then the solver: `topometric.fuse_places`).
 """

@@ -2,7 +2,7 @@
 
 C = F + B + lambda * S + O over a sliding window: F and B pull matched poses to their nodes
 (robustly), S is a LOESS smoothness residual of the correction, O (ours) keeps the VO's shape.
-See `placefilter` for the discrete filter over the map's nodes that decides the matches, `cost`
+See `tracking` for the odometry's tracking failures, `placefilter` for the discrete filter over the map's nodes that decides the matches, `cost`
 for the terms, `solver` for the jitted sliding-window optimisation with the online odometry
 calibration, `relocalize` for the window's re-localization, `paper` for the paper's literal
 procedure, `streaming` for the per-frame localizer.
@@ -17,7 +17,7 @@ procedure, `streaming` for the per-frame localizer.
 """
 
 from jtopo.topometric import (cost, inputs, loess, matching, paper, placefilter, relocalize,
-                              solver, streaming)
+                              solver, streaming, tracking)
 from jtopo.topometric.cost import FusionParams, Window, cost_terms, topometric_cost
 from jtopo.topometric.inputs import Detections, Nodes, read_detections_csv, read_nodes_csv
 from jtopo.topometric.loess import loess_smooth, smoother_matrix
@@ -30,7 +30,7 @@ from jtopo.topometric.streaming import StreamingLocalizer
 
 __all__ = [
     "cost", "inputs", "loess", "matching", "paper", "placefilter", "relocalize", "solver",
-    "streaming",
+    "streaming", "tracking",
     "FusionParams", "Window", "cost_terms", "topometric_cost",
     "Detections", "Nodes", "read_detections_csv", "read_nodes_csv",
     "loess_smooth", "smoother_matrix",

@@ -18,9 +18,12 @@ a weight c_tau in (0, 1], the filter's belief mass.
   make, as the paper's LOESS blend does, without bending the odometry's own shape; with no match
   every term is 0 at the VO, which the fusion then returns unchanged.
 * O (odometry, our addition; the paper "propagates" the correction through the VO instead):
-  `sum_tau w_tr ||between(x_{tau-1}, x_tau)^tr - u_tau^tr||^2
-   + w_theta |between(x_{tau-1}, x_tau)^theta - u_tau^theta|^2` over the window's increments,
-  u_tau being the (calibrated) VO increments: the negative log-likelihood of Gaussian VO errors.
+  `sum_tau rho(w_tr ||between(x_{tau-1}, x_tau)^tr - u_tau^tr||^2)
+   + rho(w_theta |between(x_{tau-1}, x_tau)^theta - u_tau^theta|^2)` over the window's
+  increments, u_tau being the (calibrated) VO increments and rho the Cauchy kernel of
+  `odo_robust_scale` (the identity where it is inf: the negative log-likelihood of Gaussian VO
+  errors). Visual odometry that loses track reports jumps of metres and turns that are not
+  there; under the kernel such a step costs little to correct, so the matches can undo it.
 
 Angles enter only through `geometry.angle_diff`, so no term jumps where a yaw crosses +-pi.
 
@@ -79,6 +82,12 @@ class FusionParams:
                                 lo=0.0, open_lo=True)
   odo_weight_theta: float = _param(4.0e3, "O's weight of one VO step's yaw error [1/rad^2]",
                                    lo=0.0, open_lo=True)
+  odo_robust_scale: float = _param(1.0, "Cauchy kernel scale of O's whitened step "
+                                   "errors, in standard deviations (inf: Gaussian)", lo=0.0,
+                                   open_lo=True, allow_inf=True)
+  odo_failure_factor: float = _param(4.0, "a VO step this many times the typical step is a "
+                                     "tracking failure, replaced by the typical step straight "
+                                     "ahead (inf: off)", lo=1.0, open_lo=True, allow_inf=True)
   place_sigma_m: float = _param(1.0, "standard deviation of a match's position [m]", lo=0.0,
                                 open_lo=True)
   place_sigma_yaw_rad: float = _param(0.1, "standard deviation of a node's yaw as the query's "
@@ -123,8 +132,8 @@ class FusionParams:
                                   "before they re-localize [m] (0: at the first)", lo=0.0)
   learning_rate: float = _param(1.0, "factor on the sgd rate derived from the window's "
                                 "curvature", lo=0.0, open_lo=True)
-  window: int = _param(64, "t_w, free poses in the sliding window", static=True, lo=2)
-  stride: int = _param(16, "frames between two window solves (divides window)", static=True,
+  window: int = _param(96, "t_w, free poses in the sliding window", static=True, lo=2)
+  stride: int = _param(24, "frames between two window solves (divides window)", static=True,
                        lo=1)
   iterations: int = _param(8, "gradient steps per window solve", static=True, lo=0)
   method: str = _param("sgd", "window solver", static=True, choices=("sgd", "lbfgs"))
@@ -192,12 +201,15 @@ class Window:
     targets: `[t_w, 3]` match targets n_tau (anything where unmatched).
     weights: `[t_w]` the match weight c_tau in [0, 1] (0 where unmatched).
     valid: `[t_w]` 1 for real frames, 0 for the slots before the first frame.
+    failed: `[t_w]` 1 where the VO step was a tracking failure (`jtopo.topometric.tracking`,
+      replaced in `increments`), or None where the caller does not say.
   """
   anchor: Array
   increments: Array
   targets: Array
   weights: Array
   valid: Array
+  failed: Array | None = None
 
   @classmethod
   def empty(cls, origin, window: int) -> "Window":
@@ -205,7 +217,7 @@ class Window:
     origin = jnp.asarray(origin)
     zeros = jnp.zeros((window, 3), origin.dtype)
     return cls(origin, zeros, zeros, jnp.zeros((window,), origin.dtype),
-               jnp.zeros((window,), origin.dtype))
+               jnp.zeros((window,), origin.dtype), jnp.zeros((window,), origin.dtype))
 
 
 def _cumsum(x):
@@ -242,6 +254,12 @@ def cauchy(sq, scale):
   """
   s2 = jnp.square(scale)
   return s2 * jnp.log1p(sq / s2)
+
+
+def robust_square(sq, scale):
+  """`cauchy(sq, scale)`, or `sq` itself where `scale` is inf (traced: no recompilation)."""
+  finite = jnp.isfinite(scale)
+  return jnp.where(finite, cauchy(sq, jnp.where(finite, scale, 1.0)), sq)
 
 
 def decay_weights(weights, lambda_tr, lambda_theta):
@@ -298,17 +316,22 @@ def smoothness_term(translations, H, mask=None):
   return jnp.sum(sq if mask is None else mask * sq)
 
 
-def odometry_term(anchor, poses, increments, weight_tr, weight_theta, mask=None):
-  """O = sum_tau w_tr ||between(x_{tau-1}, x_tau)^tr - u_tau^tr||^2 + w_theta |...^theta|^2.
+def odometry_term(anchor, poses, increments, weight_tr, weight_theta, mask=None,
+                  robust_scale=float("inf")):
+  """O = sum_tau rho(w_tr ||between(x_{tau-1}, x_tau)^tr - u_tau^tr||^2) + rho(w_theta |...|^2).
 
   Args:
     anchor: `[3]` the pose before `poses[0]`.
     poses: `[W, 3]`; increments: `[W, 3]` the VO increments u; mask: optional `[W]`.
+    robust_scale: the Cauchy scale of rho in standard deviations (`robust_square`); inf (the
+      default here) makes O the plain weighted sum of squares.
   """
   before = jnp.concatenate([anchor[None], poses[:-1]], axis=0)
   rel = geometry.between(before, poses)
-  sq = (weight_tr * jnp.sum((rel[:, :2] - increments[:, :2]) ** 2, axis=-1)
-        + weight_theta * geometry.angle_diff(rel[:, 2], increments[:, 2]) ** 2)
+  sq = (robust_square(weight_tr * jnp.sum((rel[:, :2] - increments[:, :2]) ** 2, axis=-1),
+                      robust_scale)
+        + robust_square(weight_theta * geometry.angle_diff(rel[:, 2], increments[:, 2]) ** 2,
+                        robust_scale))
   return jnp.sum(sq if mask is None else mask * sq)
 
 
@@ -325,7 +348,8 @@ def window_smoother(params: FusionParams, dtype=jnp.float32):
 def cost_terms(poses, window: Window, params: FusionParams, H=None):
   """The terms of the default mode's C for window poses `[t_w, 3]`: F, B, S, O and total.
 
-  total = F + B + lambda_smooth * S + O; F and B are robust and whitened (`place_terms`).
+  total = F + B + lambda_smooth * S + O; F and B are robust and whitened (`place_terms`), O
+  robust with `odo_robust_scale`.
   """
   if H is None:
     H = window_smoother(params, poses.dtype)
@@ -334,7 +358,7 @@ def cost_terms(poses, window: Window, params: FusionParams, H=None):
   bb = place_terms(poses[:-1], window.targets[:-1], a[:-1], b[:-1], params)
   s = correction_smoothness(window, poses, H)
   o = odometry_term(window.anchor, poses, window.increments, params.odo_weight_tr,
-                    params.odo_weight_theta, window.valid)
+                    params.odo_weight_theta, window.valid, params.odo_robust_scale)
   return {"F": f, "B": bb, "S": s, "O": o, "total": f + bb + params.lambda_smooth * s + o}
 
 

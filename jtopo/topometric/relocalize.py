@@ -105,10 +105,12 @@ def relocalize(window: Window, z, poses, predicted, targets, weights, step_m, fa
     agree = jnp.abs(geometry.angle_diff(window.targets[:, 2], moved[:, 2])) <= params.reset_yaw_rad
     agree_share = jnp.sum(fit_w * agree) / jnp.maximum(jnp.sum(fit_w), 1e-9)
     # A turn beyond _MAX_RELOCALIZE_TURN needs a tracking failure of the odometry in the
-    # window: a step four times its median or more.
+    # window: one the tracking check replaced, or a step four times its median or more.
     steps = jnp.linalg.norm(window.increments[:, :2], axis=-1)
     median = jnp.nanmedian(jnp.where(window.valid > 0, steps, jnp.nan))
     failed = jnp.max(jnp.where(window.valid > 0, steps, 0.0)) > 4.0 * median
+    if window.failed is not None:
+      failed = failed | jnp.any((window.failed * window.valid) > 0)
     fit_ok = ((misfit(moved) < 0.5 * misfit(both)) & (agree_share >= 0.7)
               & (failed | (jnp.abs(T[2]) <= _MAX_RELOCALIZE_TURN)))
     kk = jnp.maximum(k_lone, 0)

@@ -2,6 +2,8 @@
 
 Default mode (`mode="default"`):
 
+0. The odometry's tracking failures (a step `odo_failure_factor` times its running median step,
+   `jtopo.topometric.tracking`) are replaced by the typical step straight ahead.
 1. The place filter (`jtopo.topometric.placefilter`) turns the detections and the odometry into
    per-frame matches with weights: only detections that the sequence and the motion agree on.
 2. Every `stride` frames the window slides by `stride` poses; the poses leaving it are final.
@@ -19,9 +21,10 @@ Default mode (`mode="default"`):
 
 The unknowns are the whitened corrections z of the VO increments: window pose k is
 `anchor ⊕ (u_0 + d_0) ⊕ ... ⊕ (u_k + d_k)` with `d = z * (1/sqrt(w_tr), 1/sqrt(w_tr),
-1/sqrt(w_theta))`. Then O is exactly `||z||^2` and the Hessian of C is close to 2 I (a match's
-pull on one pose is spread over many increments), so heavy-ball gradient descent with a fixed
-budget converges in a few steps whatever the window's length. Sliding the window only drops the
+1/sqrt(w_theta))`. Then O is `sum rho(z^2)` (exactly `||z||^2` without the robust kernel), its
+curvature at most 2 and 2 near the VO, and the Hessian of C is close to 2 I (a match's pull on
+one pose is spread over many increments), so heavy-ball gradient descent with a fixed budget
+converges in a few steps whatever the window's length. Sliding the window only drops the
 first `stride` rows of z and appends zeros (pure VO prediction): the warm start keeps the poses.
 
 Paper mode (`mode="paper"`): the paper's literal procedure, `jtopo.topometric.paper`.
@@ -29,7 +32,7 @@ Paper mode (`mode="paper"`): the paper's literal procedure, `jtopo.topometric.pa
 The solver runs in float32 in the frame of the first pose (`fuse_offline` moves the nodes there
 and the result back in float64), so georeferenced coordinates lose nothing; the fused
 trajectory is the VO increments plus the solved corrections, chained in float64, so frames the
-matches do not touch keep the odometry exactly.
+matches do not touch keep the odometry exactly (but for its replaced tracking failures).
 
 >>> import jax.numpy as jnp
 >>> from jtopo import geometry
@@ -53,7 +56,7 @@ import optax
 
 from jtopo import geometry
 from jtopo.errors import FusionInputError, NumericalError
-from jtopo.topometric import cost, inputs, matching, paper, placefilter, relocalize
+from jtopo.topometric import cost, inputs, matching, paper, placefilter, relocalize, tracking
 from jtopo.topometric.cost import FusionParams, Window
 
 Array = jax.Array
@@ -118,7 +121,7 @@ def window_poses(window: Window, z, params: FusionParams):
 
 
 def objective(z, window: Window, params: FusionParams, H, match_weights=None, vo=None):
-  """C(z) = ||z||^2 (= O) + F + B + lambda * S, C of `cost.topometric_cost` in the unknowns z.
+  """C(z) = O(z) + F + B + lambda * S, C of `cost.topometric_cost` in the unknowns z.
 
   `match_weights` are `cost.decay_weights(window.weights, ...)` and `vo` the window's VO chain
   `cost.chain(window.anchor, window.increments)`, both constant during a solve.
@@ -132,8 +135,20 @@ def objective(z, window: Window, params: FusionParams, H, match_weights=None, vo
   dev = jnp.concatenate([jnp.zeros((1, 2), poses.dtype), poses[:, :2] - vo[:, :2]], axis=0)
   s_mask = jnp.concatenate([jnp.ones((1,), poses.dtype), window.valid])
   s = cost.smoothness_term(dev, H, s_mask)
-  o = jnp.sum((z * window.valid[:, None]) ** 2)
+  o = odometry_cost(z, window.valid, params.odo_robust_scale)
   return fb + params.lambda_smooth * s + o
+
+
+def odometry_cost(z, valid, robust_scale):
+  """O in the whitened corrections `z` `[t_w, 3]`: `||z||^2`, or robust per step.
+
+  A step's translation `z_x^2 + z_y^2` and yaw `z_theta^2` each pass through the Cauchy kernel
+  of `robust_scale` (`cost.robust_square`): near the VO it is the quadratic, and a step that
+  lost track (a jump of metres, a turn that is not there) costs little to correct.
+  """
+  sq = (z * valid[:, None]) ** 2
+  return jnp.sum(cost.robust_square(sq[:, 0] + sq[:, 1], robust_scale)
+                 + cost.robust_square(sq[:, 2], robust_scale))
 
 
 def _smoother_gain(params: FusionParams) -> float:
@@ -148,7 +163,7 @@ def _smoother_gain(params: FusionParams) -> float:
 
 
 def curvature_bound(window: Window, z, params: FusionParams, poses=None):
-  """An upper bound L of the Hessian of C(z) (Gauss-Newton part); C's lower bound is 2 (O).
+  """An upper bound L of the Hessian of C(z) (Gauss-Newton part); O's curvature is 2 at z = 0.
 
   A match of weight a at window pose k pulls k + 1 increments: its Hessian has norm
   2 a (sigma_tr^2 (k + 1) + sigma_theta^2 sum_j ||p_k - p_{j-1}||^2) for the translation and
@@ -243,7 +258,7 @@ def calibrate(increments, log_scale, yaw_rate):
 
 
 def block_update(state: SolverState, increments, targets, weights, params: FusionParams, H,
-                 certainty=None):
+                 certainty=None, failed=None):
   """Slides the window by `s = params.stride` new frames and re-solves it.
 
   Args:
@@ -252,6 +267,8 @@ def block_update(state: SolverState, increments, targets, weights, params: Fusio
     targets: `[s, 3]` their match targets; weights: `[s]` match weights (0: no match).
     H: the window's LOESS matrix (`cost.window_smoother`).
     certainty: `[s]` how sure the matches are (re-localization); the weights by default.
+    failed: `[s]` whether each increment replaced a VO tracking failure (`tracking`); none by
+      default.
 
   Returns:
     `(state, out)` with out a dict: `finalized` `[s, 3]` the poses leaving the window (the
@@ -269,8 +286,10 @@ def block_update(state: SolverState, increments, targets, weights, params: Fusio
   cal = calibrate(increments.astype(dtype), state.log_scale, state.yaw_rate)
   predicted = cost.chain(state.poses[-1], cal)
   shift = lambda old, new: jnp.concatenate([old[s:], new.astype(dtype)], axis=0)
+  failed = jnp.zeros((s,), dtype) if failed is None else failed.astype(dtype)
   window = Window(anchor, shift(w.increments, cal), shift(w.targets, targets),
-                  shift(w.weights, weights), shift(w.valid, jnp.ones((s,), dtype)))
+                  shift(w.weights, weights), shift(w.valid, jnp.ones((s,), dtype)),
+                  shift(w.failed, failed))
   z0 = shift(state.z, jnp.zeros((s, 3), dtype))
   kept = state.poses[s:]
   sure = weights if certainty is None else certainty.astype(dtype) * (weights > 0)
@@ -328,7 +347,7 @@ def _check_mode(mode: str):
 
 @functools.partial(jax.jit, static_argnames=("mode",))
 def fuse_matches(increments, targets, has_match, origin, params: FusionParams,
-                 mode: str = "default", certainty=None) -> FusionResult:
+                 mode: str = "default", certainty=None, failed=None) -> FusionResult:
   """Offline fusion of one sequence from per-frame matches (jitted; vmap it for many).
 
   Args:
@@ -341,6 +360,8 @@ def fuse_matches(increments, targets, has_match, origin, params: FusionParams,
     params: `FusionParams`; mode: "default" or "paper".
     certainty: optional `[N]` how sure each match is (the place filter's belief mass), for the
       re-localization rule; the weights by default.
+    failed: optional `[N - 1]` bool, the increments that replaced VO tracking failures
+      (`tracking.fix_increments`): a window holding one may re-localize by a large turn.
 
   Returns:
     `FusionResult` with `[N, 3]` poses and filtered poses, `[N]` accepted flags, `[N - 1, 3]`
@@ -370,12 +391,14 @@ def fuse_matches(increments, targets, has_match, origin, params: FusionParams,
   tgt_b = jnp.concatenate([targets, jnp.zeros((pad, 3), dtype)]).reshape(num_blocks, s, 3)
   w_b = jnp.concatenate([weights, jnp.zeros((pad,), dtype)]).reshape(num_blocks, s)
   c_b = jnp.concatenate([sure, jnp.zeros((pad,), dtype)]).reshape(num_blocks, s)
+  failed = jnp.zeros((m,), dtype) if failed is None else jnp.asarray(failed).astype(dtype)
+  f_b = jnp.concatenate([failed, jnp.zeros((pad,), dtype)]).reshape(num_blocks, s)
 
   def step(state, xs):
-    inc, tgt, w, c = xs
-    return block_update(state, inc, tgt, w, params, H, c)
+    inc, tgt, w, c, f = xs
+    return block_update(state, inc, tgt, w, params, H, c, f)
 
-  state, out = jax.lax.scan(step, init_state(origin, params), (inc_b, tgt_b, w_b, c_b))
+  state, out = jax.lax.scan(step, init_state(origin, params), (inc_b, tgt_b, w_b, c_b, f_b))
   finalized = jnp.concatenate([out["finalized"].reshape(-1, 3),
                                window_trajectory(state, params)], axis=0)
   finalized = finalized[params.window:params.window + m]
@@ -420,11 +443,12 @@ def fuse_places(increments, obs_nodes, obs_probs, graph: placefilter.PlaceGraph,
     has = ok & (p >= params.delta)
     m = matching.Matches(graph.poses[node], has, p, jnp.where(has, node, -1), has.astype(p.dtype))
     return fuse_matches(increments, m.targets, has, origin, params, mode), m
-  else:
-    m = placefilter.filter_places(increments, obs_nodes, obs_probs, graph, origin, params,
-                                  smooth=params.filter_smooth)
+  # The odometry's tracking failures are replaced before the filter and the solver see them.
+  increments, failed = tracking.fix_increments(increments, params)
+  m = placefilter.filter_places(increments, obs_nodes, obs_probs, graph, origin, params,
+                                smooth=params.filter_smooth)
   return fuse_matches(increments, m.targets, m.weight, origin, params, mode,
-                      certainty=m.probability), m
+                      certainty=m.probability, failed=failed), m
 
 
 def prepare_inputs(increments, node_poses, *, place_probs=None, detections=None, origin=None,
@@ -494,7 +518,8 @@ def fuse_offline(increments, node_poses, *, place_probs=None, detections=None, o
       indices into frames and nodes). Exactly one of the two, or neither (pure VO).
     origin: `[3]` the pose of frame 0 in the map's frame (zeros by default). It is fixed.
     params: `FusionParams` (the defaults are the default mode's values).
-    mode: "default" (place filter, robust cost, calibration, re-localization) or "paper".
+    mode: "default" (tracking-failure check, place filter, robust cost, calibration,
+      re-localization) or "paper".
 
   Returns:
     `FusionResult` of numpy arrays: `poses` `[N, 3]` float64 (the VO increments plus the

@@ -31,7 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jtopo import geometry
-from jtopo.topometric import cost, inputs, paper, placefilter, solver
+from jtopo.topometric import cost, inputs, paper, placefilter, solver, tracking
 from jtopo.topometric.cost import FusionParams
 
 Array = jax.Array
@@ -46,9 +46,10 @@ class StreamState:
     places: `placefilter.FilterState` (default mode; carried unused in the paper mode).
     pending_increments, pending_targets: `[stride, 3]` the frames since the last solve.
     pending_weights: `[stride]` their match weights; pending_certainty: `[stride]` their
-      belief mass.
+      belief mass; pending_failed: `[stride]` their VO tracking failures.
     count: int32, frames pending (0 .. stride - 1).
     pose: `[3]` the current corrected pose (what `step` returned last).
+    steps: `tracking.StepState`, the odometry's typical step (default mode).
   """
   core: solver.SolverState | paper.PaperState
   places: placefilter.FilterState
@@ -56,8 +57,10 @@ class StreamState:
   pending_targets: Array
   pending_weights: Array
   pending_certainty: Array
+  pending_failed: Array
   count: Array
   pose: Array
+  steps: tracking.StepState
 
 
 def init(origin, graph: placefilter.PlaceGraph, params: FusionParams,
@@ -72,7 +75,8 @@ def init(origin, graph: placefilter.PlaceGraph, params: FusionParams,
   return StreamState(core, placefilter.init(graph, origin, params),
                      jnp.zeros((s, 3), origin.dtype), jnp.zeros((s, 3), origin.dtype),
                      jnp.zeros((s,), origin.dtype), jnp.zeros((s,), origin.dtype),
-                     jnp.zeros((), jnp.int32), origin)
+                     jnp.zeros((s,), origin.dtype), jnp.zeros((), jnp.int32), origin,
+                     tracking.init(origin.dtype))
 
 
 def step(state: StreamState, increment, obs_nodes, obs_probs, graph: placefilter.PlaceGraph,
@@ -100,6 +104,7 @@ def step(state: StreamState, increment, obs_nodes, obs_probs, graph: placefilter
                                   params, H)
     return (state.replace(core=core, pose=out["filtered"]), out["filtered"],
             out["finalized"][None])
+  steps, increment, failed = tracking.step(state.steps, increment, params)
   places, fout = placefilter.step(state.places, increment, obs_nodes, obs_probs, graph, params)
   target, confident, mass, _ = placefilter.match_from_belief(fout["belief"], obs_nodes,
                                                              obs_probs, graph, params)
@@ -109,11 +114,12 @@ def step(state: StreamState, increment, obs_nodes, obs_probs, graph: placefilter
   wts = state.pending_weights.at[k].set(
       jnp.where(confident, mass * fout["weight"], 0.0).astype(dtype))
   sure = state.pending_certainty.at[k].set(jnp.where(confident, mass, 0.0).astype(dtype))
+  fail = state.pending_failed.at[k].set(failed.astype(dtype))
   predicted = geometry.compose(state.pose, solver.calibrate(increment[None], state.core.log_scale,
                                                             state.core.yaw_rate)[0])
 
   def solve(core):
-    core, out = solver.block_update(core, inc, tgt, wts, params, H, sure)
+    core, out = solver.block_update(core, inc, tgt, wts, params, H, sure, fail)
     return core, out["filtered"][-1], out["finalized_increments"]
 
   def wait(core):
@@ -122,7 +128,7 @@ def step(state: StreamState, increment, obs_nodes, obs_probs, graph: placefilter
   full = k == params.stride - 1
   core, pose, finalized = jax.lax.cond(full, solve, wait, state.core)
   count = jnp.where(full, 0, k + 1).astype(jnp.int32)
-  state = StreamState(core, places, inc, tgt, wts, sure, count, pose)
+  state = StreamState(core, places, inc, tgt, wts, sure, fail, count, pose, steps)
   return state, pose, finalized
 
 
@@ -141,7 +147,9 @@ def flush(state: StreamState, params: FusionParams, mode: str = "default"):
   inc = jnp.where(keep[:, None], state.pending_increments, 0.0)
   wts = jnp.where(keep, state.pending_weights, 0.0)
   sure = jnp.where(keep, state.pending_certainty, 0.0)
-  core, out = solver.block_update(state.core, inc, state.pending_targets, wts, params, H, sure)
+  fail = jnp.where(keep, state.pending_failed, 0.0)
+  core, out = solver.block_update(state.core, inc, state.pending_targets, wts, params, H, sure,
+                                  fail)
   return jnp.concatenate([out["finalized_increments"], solver.window_increments(core, params)],
                          axis=0)
 
