@@ -3,12 +3,17 @@ r"""Results tables in Markdown from the runs' JSON, written into the docs' table
   python -m experiments.report table5 runs/topometric_quick/results.json [--update docs/results.md]
   python -m experiments.report fusion-routes runs/fusion_routes.json [MORE.json ...] \
       [--places hog seqslam] [--maps freedoom1:E1M6 ...] [--block NAME] [--update docs/results.md]
+  python -m experiments.report fusion-summary --rows "defaults=a.json,b.json" \
+      --rows "ablation=c.json,d.json" [--places hog seqslam] [--block NAME] [--update FILE]
 
 `table5` lays out the `table5` rows of `python -m experiments.topometric`'s `results.json`;
 `fusion-routes` the rows of `python -m experiments.benchmarks.fusion_routes --json` (of several
-files, one after the other), optionally only some recognisers or maps. The table is printed; with `--update FILE` it also replaces the
+files, one after the other), optionally only some recognisers or maps; `fusion-summary` one row
+per `--rows LABEL=FILES` (comma-separated JSON of that benchmark): for each odometry and query
+condition, the geometric mean of the improvement and the mean share of frames within 2 m over
+the files' rows (of `--places`). The table is printed; with `--update FILE` it also replaces the
 lines between `<!-- report:NAME -->` and `<!-- /report:NAME -->` in FILE (NAME: `--block`, by
-default `table5` or `fusion_routes`), so the numbers in the docs are the runs' own. The file is
+default the sub-command's name with `_` for `-`), so the numbers in the docs are the runs' own. The file is
 rewritten atomically: a failure leaves it as it was. Bad input (a missing or malformed JSON
 file, rows without the fields of their table, a file without the block) prints one line
 `error: ...` and exits with status 2.
@@ -131,6 +136,39 @@ def fusion_routes_rows(rows: Sequence[tuple[str, int, dict]], places: Sequence[s
   return _markdown(ROUTES_HEADER, cells)
 
 
+def fusion_summary(runs: Sequence[tuple[str, Sequence[tuple[str, int, dict]]]],
+                   places: Sequence[str] = ()) -> str:
+  """One row per `(label, rows)`: per odometry and condition, `geo-mean improvement x / mean
+  within 2 m %` over the rows (of `places`), the columns in the order the rows first show them."""
+  columns, cells = [], []
+  for label, rows in runs:
+    groups = {}
+    for source, i, r in rows:
+      f = lambda path: _field(r, path, source, i)  # pylint: disable=cell-var-from-loop
+      if places and f("places") not in places:
+        continue
+      key = (str(f("odometry")), str(f("condition")))
+      if key not in columns:
+        columns.append(key)
+      groups.setdefault(key, []).append((float(f("default_improvement")),
+                                         float(f("default_within_2m_percent"))))
+    if not groups:
+      raise ReportError(f"{label}: no rows for places {list(places) or 'any'}")
+    cells.append((label, groups))
+  out = []
+  for label, groups in cells:
+    row = [label]
+    for key in columns:
+      vals = groups.get(key)
+      if not vals:
+        row.append("-")
+        continue
+      geo = math.exp(sum(math.log(v) for v, _ in vals) / len(vals))
+      row.append(f"{geo:.2f}x / {sum(w for _, w in vals) / len(vals):.1f} % ({len(vals)} rows)")
+    out.append(row)
+  return _markdown(["rows", *(f"{o}, {c}" for o, c in columns)], out)
+
+
 def update_block(text: str, name: str, table: str, source: str = "the file") -> str:
   """`text` with the lines between `<!-- report:name -->` and `<!-- /report:name -->` replaced.
 
@@ -171,13 +209,31 @@ def main(argv=None) -> int:
                   help="the JSON of python -m experiments.benchmarks.fusion_routes (one or more)")
   fr.add_argument("--places", nargs="+", default=[], help="only these recognisers' rows")
   fr.add_argument("--maps", nargs="+", default=[], metavar="WAD:MAP", help="only these maps")
-  for sp in (t5, fr):
+  fs = sub.add_parser("fusion-summary", help="geometric means over fusion_routes JSON files")
+  fs.add_argument("--rows", action="append", required=True, metavar="LABEL=A.json,B.json",
+                  help="one table row: its label and the benchmark JSON files it sums up")
+  fs.add_argument("--places", nargs="+", default=[], help="only these recognisers' rows")
+  for sp in (t5, fr, fs):
     sp.add_argument("--update", metavar="FILE", help="replace the table's block in FILE")
     sp.add_argument("--block", help="the block's name (default: table5 or fusion_routes)")
   args = p.parse_args(argv)
   try:
     if args.table == "table5":
       table, block = table5(_load_json(args.json), args.json), args.block or "table5"
+    elif args.table == "fusion-summary":
+      runs = []
+      for spec in args.rows:
+        label, sep, files = spec.partition("=")
+        if not sep or not label or not files:
+          raise ReportError(f"--rows: expected LABEL=A.json,B.json, got {spec!r}")
+        rows = []
+        for path in files.split(","):
+          results = _load_json(path)
+          if not isinstance(results, dict) or not isinstance(results.get("rows"), list):
+            raise ReportError(f"{path}: no 'rows' (is it the JSON of benchmarks.fusion_routes?)")
+          rows += [(path, i, r) for i, r in enumerate(results["rows"])]
+        runs.append((label, rows))
+      table, block = fusion_summary(runs, args.places), args.block or "fusion_summary"
     else:
       rows = []
       for path in args.json:

@@ -89,11 +89,24 @@ def test_cli_reuses_the_inputs_of_its_workdir(inputs, tmp_path, capsys):
       "accuracy_1m_percent"]
   table = capsys.readouterr().out
   assert "VO t %" in table and "paper x" in table and "default used" in table
+  # An ablation: the same rows with other fusion parameters, recorded in the JSON.
+  assert fusion_routes.main(["--maps", "freedoom1:E1M6", "--conditions", "both", "--frames",
+                             "24", "--places", "seqslam", "--odometry", "truth_scale1.5",
+                             "--workdir", str(tmp_path / "wd"), "--json", str(out),
+                             "--set", "odo_robust_scale=inf", "window=16", "stride=4"]) == 0
+  ablation = json.loads(out.read_text())
+  assert ablation["params"] == ["odo_robust_scale=inf", "window=16", "stride=4"]
+  assert ablation["rows"][0]["default_t_err_percent"] != row["default_t_err_percent"]
+  assert "odo_robust_scale=inf window=16 stride=4" in capsys.readouterr().out
 
 
 @pytest.mark.parametrize("argv,message", [
     (["--maps", "freedoom1E1M6"], "error: [--maps]: 'freedoom1E1M6' is not WAD:MAP"),
     (["--conditions", "night"], "error: [--conditions]: unknown condition 'night'"),
+    (["--set", "windw=64"], "error: [--set]: expected NAME=VALUE with NAME a FusionParams "
+     "field, got 'windw=64'"),
+    (["--set", "window=6.5"], "error: [--set]: window: expected a int, got '6.5'"),
+    (["--set", "window=64", "stride=5"], "error: [--set]: stride: must divide window 64"),
 ])
 def test_bad_arguments_are_one_line_errors(argv, message, tmp_path, capsys):
   assert fusion_routes.main([*argv, "--workdir", str(tmp_path), "--json",

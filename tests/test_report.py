@@ -97,3 +97,23 @@ def test_fusion_routes_of_several_files_in_their_order(tmp_path, capsys):
   assert len(lines) == 4
   assert report.main(["fusion-routes", str(tmp_path / "a.json"), "--places", "hog"]) == 2
   assert "a.json: no rows for places ['hog']" in capsys.readouterr().err
+
+
+def test_fusion_summary_by_hand(tmp_path, capsys):
+  """Geometric means of the improvement and mean shares within 2 m, one row per --rows."""
+  a = [_routes_row("freedoom1:E1M6", "hog", 2.7), _routes_row("freedoom1:E1M9", "hog", 1.35),
+       _routes_row("freedoom1:E1M9", "oracle", 1.0)]
+  a[1]["condition"] = "both"
+  a[1]["default_within_2m_percent"] = 50.0
+  b = [_routes_row("freedoom1:E1M6", "hog", 5.4)]
+  for name, rows in (("a.json", a), ("b.json", b)):
+    (tmp_path / name).write_text(json.dumps({"rows": rows}))
+  assert report.main(["fusion-summary", "--rows", f"new={tmp_path / 'a.json'}",
+                      "--rows", f"old={tmp_path / 'b.json'}", "--places", "hog"]) == 0
+  lines = capsys.readouterr().out.splitlines()
+  assert lines[0] == "| rows | orb_rgbd, clean | orb_rgbd, both |"
+  # 5.4 / 2.7 = 2x and 5.4 / 1.35 = 4x; the oracle row is left out by --places.
+  assert lines[2] == "| new | 2.00x / 97.0 % (1 rows) | 4.00x / 50.0 % (1 rows) |"
+  assert lines[3] == "| old | 1.00x / 97.0 % (1 rows) | - |"
+  assert report.main(["fusion-summary", "--rows", "new"]) == 2
+  assert capsys.readouterr().err == "error: --rows: expected LABEL=A.json,B.json, got 'new'\n"

@@ -123,9 +123,40 @@ def write_oracle_places(path: pathlib.Path, frames, node_ids, nearest) -> pathli
   return path
 
 
+def parse_params(items=()):
+  """`FusionParams` from `NAME=VALUE` strings (`--set`), the defaults elsewhere.
+
+  Raises:
+    ConfigError naming `--set` for an unknown field, a value of the wrong type, or one that
+    `FusionParams.validate` refuses.
+  """
+  from experiments import fuse
+  from jtopo import topometric
+
+  kinds = {f.name: kind for f, kind, _ in fuse._param_fields()}
+  values = {}
+  for item in items:
+    name, sep, text = item.partition("=")
+    if not sep or name not in kinds:
+      raise ConfigError(None, f"expected NAME=VALUE with NAME a FusionParams field, got "
+                        f"{item!r}", key="--set")
+    kind = kinds[name]
+    try:
+      values[name] = fuse._bool(text) if kind is bool else kind(text)
+    except (ValueError, argparse.ArgumentTypeError):
+      raise ConfigError(None, f"{name}: expected a {kind.__name__}, got {text!r}",
+                        key="--set") from None
+  try:
+    return topometric.FusionParams(**values).validate()
+  except ValueError as e:
+    raise ConfigError(None, str(e), key="--set") from None
+
+
 def evaluate_workload(inputs_dir, fused_dir, odometry=tuple(ODOMETRY), places=tuple(PLACES),
-                      modes=MODES) -> list[dict]:
+                      modes=MODES, params=None) -> list[dict]:
   """Fuses every odometry x places of one inputs folder in every mode; one row each.
+
+  `params` (`FusionParams`, the defaults if None) is used by every mode.
 
   Row fields: `odometry`, `places`, `frames`, `nodes`, `nodes_within_1m_percent` (frames
   with a node within 1 m: a perfect recogniser's accuracy), `path_length_m`, `lengths_m`,
@@ -169,7 +200,7 @@ def evaluate_workload(inputs_dir, fused_dir, odometry=tuple(ODOMETRY), places=tu
       for mode in modes:
         out = fused_dir / f"{odo}_{place}_{mode}.csv"
         result = fuse.fuse_files(vo_path, inputs_dir / "nodes.csv", places_path, out,
-                                 mode=mode)
+                                 mode=mode, params=params or topometric.FusionParams())
         fused = metrics.error_row(gt, poses.read_route_csv(out).poses, lengths,
                                        within_m=(1, 2))
         row.update({f"{mode}_{k}": v for k, v in fused.items()})
@@ -180,7 +211,7 @@ def evaluate_workload(inputs_dir, fused_dir, odometry=tuple(ODOMETRY), places=tu
 
 
 def run(maps, conditions, workdir, frames=None, odometry=tuple(ODOMETRY),
-        places=tuple(PLACES), say=print) -> dict:
+        places=tuple(PLACES), say=print, params=None) -> dict:
   """Every row of the benchmark, and each workload's `inputs.json` summary."""
   workdir = pathlib.Path(workdir)
   rows, inputs = [], {}
@@ -192,7 +223,7 @@ def run(maps, conditions, workdir, frames=None, odometry=tuple(ODOMETRY),
                               wad, map_name, cond, frames, say=say)
       inputs[key] = summary
       for row in evaluate_workload(workdir / "fusion_workloads" / key, workdir / "fused" / key,
-                                   odometry, places):
+                                   odometry, places, params=params):
         if row["places"] == "oracle":
           place_acc = row["nodes_within_1m_percent"]
         else:
@@ -231,6 +262,9 @@ def main(argv=None) -> int:
                  help="routes, inputs and fused trajectories (default: %(default)s)")
   p.add_argument("--json", default=str(common.DEFAULT_DIR / "fusion_routes.json"),
                  help="where to write the results (default: %(default)s)")
+  p.add_argument("--set", nargs="+", default=[], metavar="NAME=VALUE",
+                 help="fusion parameters other than the defaults (FusionParams fields, e.g. "
+                 "window=64 odo_robust_scale=inf): for ablations")
   p.add_argument("--quick", action="store_true",
                  help=f"{QUICK['maps'][0]}, {QUICK['frames']} frames, clean, HOG only")
   args = p.parse_args(argv)
@@ -239,20 +273,24 @@ def main(argv=None) -> int:
     args.frames, args.places = QUICK["frames"], list(QUICK["places"])
   try:
     maps = [parse_map(m) for m in args.maps]
+    params = parse_params(args.set)
     from jtopo import sim
     for cond in args.conditions:
       if cond not in sim.CONDITIONS:
         raise ConfigError(None, f"unknown condition {cond!r}; known: "
                           f"{', '.join(sim.CONDITIONS)}", key="--conditions")
-    out = run(maps, args.conditions, args.workdir, args.frames, args.odometry, args.places)
+    out = run(maps, args.conditions, args.workdir, args.frames, args.odometry, args.places,
+              params=params)
   except JtopoError as e:
     print(f"error: {e}", file=sys.stderr)
     return 2
   print()
-  common.print_table(out["rows"], COLUMNS, title="topometric fusion on rendered routes "
-                     "(default parameters; KITTI errors at lengths scaled to each route)")
+  which = " ".join(args.set) if args.set else "default parameters"
+  common.print_table(out["rows"], COLUMNS, title=f"topometric fusion on rendered routes "
+                     f"({which}; KITTI errors at lengths scaled to each route)")
   path = common.write_json(args.json, {
       "benchmark": "fusion_routes", "maps": args.maps, "conditions": args.conditions,
+      "params": args.set,
       "frames": args.frames, "workdir": os.path.abspath(args.workdir), **out})
   print(f"wrote {path}")
   return 0
