@@ -600,3 +600,23 @@ def test_cli_interrupted_says_so_and_leaves_an_incomplete_route(tmp_path, signum
   finally:
     if _group_members(proc.pid):
       os.killpg(proc.pid, signal.SIGKILL)
+
+
+def test_an_episode_that_ends_is_a_route_error():
+  """When the engine ends the episode under the camera (the player died or left the map), the
+  render stops with one RouteError naming the map, not an engine traceback."""
+  class Ended:  # the engine with its episode over: no state to read
+    def __init__(self, game):
+      self._game = game
+
+    def get_state(self):
+      return None
+
+    def __getattr__(self, name):
+      return getattr(self._game, name)
+
+  with sim.DoomCamera("freedoom2", "MAP01", size=SIZE) as cam:
+    cam.game = Ended(cam.game)
+    with pytest.raises(RouteError, match=r"^\[map\]: the ViZDoom episode on "
+                       r"freedoom2:MAP01 ended while rendering"):
+      cam.settle()

@@ -28,7 +28,7 @@ import cv2
 import numpy as np
 import vizdoom as vzd
 
-from jtopo.errors import ConfigError
+from jtopo.errors import ConfigError, RouteError
 from jtopo.sim.planner import FreeSpace, floors_under
 from jtopo.sim.wad import (EYE_HEIGHT_UNITS, METRES_PER_UNIT, MapGeometry, check_map,
                            open_doors_wad, wad_path)
@@ -137,6 +137,7 @@ class DoomCamera:
                open_doors: bool = False):
     self.size = parse_size(size)
     self.map_name = check_map(wad, map_name)
+    self.wad = wad
     self.depth = depth
     self.monsters = monsters
     self._res = _engine_resolution(self.size[0])
@@ -235,7 +236,9 @@ class DoomCamera:
     g = self.game
     st = g.get_state()
     if st is None:
-      raise RuntimeError("the ViZDoom episode ended unexpectedly")
+      raise RouteError(None, f"the ViZDoom episode on {self.wad}:{self.map_name} ended while "
+                       "rendering (the player died or left the map); try another map or seed",
+                       key="map")
     x, y, z, a, vh, cz = (float(v) for v in st.game_variables)
     self._angle = a
     rgb = st.screen_buffer
