@@ -884,3 +884,10 @@ def test_kitti00_fusion_reaches_target():
     assert conf["default"][key] < conf["odometry"][key], (key, conf)
   assert conf["paper"]["t_err_percent"] > conf["odometry"]["t_err_percent"]
   assert results["low"]["paper"]["t_err_percent"] <= 1.5
+
+
+def test_kitti_benchmark_refuses_a_bad_parameter(capsys):
+  from experiments.benchmarks import fusion_kitti
+
+  assert fusion_kitti.main(["--set", "window=1"]) == 2
+  assert capsys.readouterr().err == "error: [--set]: window: must be in [2, inf), got 1\n"

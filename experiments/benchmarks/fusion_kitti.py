@@ -132,14 +132,18 @@ def paper_params():
   return topometric.FusionParams()
 
 
-def run(gt, seed: int = 0, variants=VARIANTS, lengths=metrics.KITTI_LENGTHS_M) -> dict:
-  """All rows of the table: {variant: {"odometry"|"default"|"paper": metrics dict}}."""
+def run(gt, seed: int = 0, variants=VARIANTS, lengths=metrics.KITTI_LENGTHS_M,
+        params=None) -> dict:
+  """All rows of the table: {variant: {"odometry"|"default"|"paper": metrics dict}}.
+
+  `params` (`FusionParams`; the defaults if None) is used by both modes.
+  """
   results = {}
   for variant in variants:
     w = make_workload(gt, variant, seed)
     rows = {"odometry": metrics.error_row(w.gt, w.vo, lengths)}
     for mode in ("default", "paper"):
-      est, accepted, secs = fuse(w, mode)
+      est, accepted, secs = fuse(w, mode, params)
       row = metrics.error_row(w.gt, est, lengths)
       row["accepted"] = int(accepted.sum())
       row["accepted_wrong"] = int(np.isin(w.det_frames[w.det_wrong],
@@ -168,15 +172,26 @@ def main(argv=None):
   ap.add_argument("--gt", default=str(DEFAULT_GT), help="KITTI ground-truth pose file")
   ap.add_argument("--seed", type=int, default=0)
   ap.add_argument("--json", default=None, help="write the results here")
+  ap.add_argument("--set", nargs="+", default=[], metavar="NAME=VALUE",
+                  help="fusion parameters other than the defaults (FusionParams fields, e.g. "
+                  "lambda_smooth=10): for ablations")
   args = ap.parse_args(argv)
+  from experiments.benchmarks import fusion_routes
+  from jtopo.errors import JtopoError
+  try:
+    params = fusion_routes.parse_params(args.set) if args.set else None
+  except JtopoError as e:
+    print(f"error: {e}", file=sys.stderr)
+    return 2
   if not pathlib.Path(args.gt).exists():
     print(f"error: {args.gt} not found (set JTOPO_SHARED or pass --gt)", file=sys.stderr)
     return 2
-  results = run(load_gt(args.gt), args.seed)
+  results = run(load_gt(args.gt), args.seed, params=params)
   print(format_table(results))
   if args.json:
     pathlib.Path(args.json).write_text(json.dumps({"gt": args.gt, "seed": args.seed,
-                                                   "results": results}, indent=2))
+                                                   "params": args.set, "results": results},
+                                                  indent=2))
   return 0
 
 
