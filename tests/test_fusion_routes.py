@@ -105,7 +105,7 @@ def test_cli_reuses_the_inputs_of_its_workdir(inputs, tmp_path, capsys):
     (["--conditions", "night"], "error: [--conditions]: unknown condition 'night'"),
     (["--set", "windw=64"], "error: [--set]: expected NAME=VALUE with NAME a FusionParams "
      "field, got 'windw=64'"),
-    (["--set", "window=6.5"], "error: [--set]: window: expected a int, got '6.5'"),
+    (["--set", "window=6.5"], "error: [--set]: window: expected an integer, got '6.5'"),
     (["--set", "window=64", "stride=5"], "error: [--set]: stride: must divide window 64"),
 ])
 def test_bad_arguments_are_one_line_errors(argv, message, tmp_path, capsys):

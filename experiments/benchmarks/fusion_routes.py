@@ -144,8 +144,8 @@ def parse_params(items=()):
     try:
       values[name] = fuse._bool(text) if kind is bool else kind(text)
     except (ValueError, argparse.ArgumentTypeError):
-      raise ConfigError(None, f"{name}: expected a {kind.__name__}, got {text!r}",
-                        key="--set") from None
+      what = {int: "an integer", float: "a number", bool: "true or false"}.get(kind, "a word")
+      raise ConfigError(None, f"{name}: expected {what}, got {text!r}", key="--set") from None
   try:
     return topometric.FusionParams(**values).validate()
   except ValueError as e:
