@@ -26,7 +26,7 @@ import sys
 
 
 from jtopo import geometry, poses, topometric
-from jtopo.errors import FusionInputError, JtopoError
+from jtopo.errors import ConfigError, FusionInputError, JtopoError
 
 _DEFAULTS = topometric.FusionParams()
 _SCALARS = {"int": int, "float": float, "str": str, "bool": bool}
@@ -100,6 +100,32 @@ def params_from_args(args) -> topometric.FusionParams:
     return topometric.FusionParams(**values).validate()
   except ValueError as e:
     raise FusionInputError(None, _flag_message(str(e))) from None
+
+
+def params_from_settings(items=(), key: str = "--set") -> topometric.FusionParams:
+  """`FusionParams` from `NAME=VALUE` strings (the benchmarks' `--set`), the defaults elsewhere.
+
+  Raises:
+    ConfigError naming `key` for an unknown field, a value of the wrong type, or one that
+    `FusionParams.validate` refuses.
+  """
+  kinds = {f.name: kind for f, kind, _ in _param_fields()}
+  values = {}
+  for item in items:
+    name, sep, text = item.partition("=")
+    if not sep or name not in kinds:
+      raise ConfigError(None, f"expected NAME=VALUE with NAME a FusionParams field, got "
+                        f"{item!r}", key=key)
+    kind = kinds[name]
+    try:
+      values[name] = _bool(text) if kind is bool else kind(text)
+    except (ValueError, argparse.ArgumentTypeError):
+      what = {int: "an integer", float: "a number", bool: "true or false"}.get(kind, "a word")
+      raise ConfigError(None, f"{name}: expected {what}, got {text!r}", key=key) from None
+  try:
+    return topometric.FusionParams(**values).validate()
+  except ValueError as e:
+    raise ConfigError(None, str(e), key=key) from None
 
 
 def check_output(out, inputs: dict) -> None:

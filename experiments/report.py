@@ -13,10 +13,10 @@ per `--rows LABEL=FILES` (comma-separated JSON of that benchmark): for each odom
 condition, the geometric mean of the improvement and the mean share of frames within 2 m over
 the files' rows (of `--places`). The table is printed; with `--update FILE` it also replaces the
 lines between `<!-- report:NAME -->` and `<!-- /report:NAME -->` in FILE (NAME: `--block`, by
-default the sub-command's name with `_` for `-`), so the numbers in the docs are the runs' own. The file is
-rewritten atomically: a failure leaves it as it was. Bad input (a missing or malformed JSON
-file, rows without the fields of their table, a file without the block) prints one line
-`error: ...` and exits with status 2.
+default the sub-command's name with `_` for `-`), so the numbers in the docs are the runs' own.
+The file is rewritten atomically: a failure leaves it as it was. Bad input (a missing or
+malformed JSON file, rows without the fields of their table, a file without the block) prints
+one line `error: ...` and exits with status 2.
 """
 
 from __future__ import annotations
@@ -197,6 +197,17 @@ def _load_json(path: str):
     raise ReportError(f"{path}: not JSON ({e})") from None
 
 
+def _routes_rows(paths: Sequence[str]) -> list[tuple[str, int, dict]]:
+  """The `(source, index, row)` triples of `fusion_routes` JSON files, one after the other."""
+  rows = []
+  for path in paths:
+    results = _load_json(path)
+    if not isinstance(results, dict) or not isinstance(results.get("rows"), list):
+      raise ReportError(f"{path}: no 'rows' (is it the JSON of benchmarks.fusion_routes?)")
+    rows += [(path, i, r) for i, r in enumerate(results["rows"])]
+  return rows
+
+
 def main(argv=None) -> int:
   p = argparse.ArgumentParser(prog="python -m experiments.report",
                               description=__doc__.split("\n\n")[1].strip(),
@@ -215,7 +226,7 @@ def main(argv=None) -> int:
   fs.add_argument("--places", nargs="+", default=[], help="only these recognisers' rows")
   for sp in (t5, fr, fs):
     sp.add_argument("--update", metavar="FILE", help="replace the table's block in FILE")
-    sp.add_argument("--block", help="the block's name (default: table5 or fusion_routes)")
+    sp.add_argument("--block", help="the block's name (default: the sub-command's, _ for -)")
   args = p.parse_args(argv)
   try:
     if args.table == "table5":
@@ -226,22 +237,10 @@ def main(argv=None) -> int:
         label, sep, files = spec.partition("=")
         if not sep or not label or not files:
           raise ReportError(f"--rows: expected LABEL=A.json,B.json, got {spec!r}")
-        rows = []
-        for path in files.split(","):
-          results = _load_json(path)
-          if not isinstance(results, dict) or not isinstance(results.get("rows"), list):
-            raise ReportError(f"{path}: no 'rows' (is it the JSON of benchmarks.fusion_routes?)")
-          rows += [(path, i, r) for i, r in enumerate(results["rows"])]
-        runs.append((label, rows))
+        runs.append((label, _routes_rows(files.split(","))))
       table, block = fusion_summary(runs, args.places), args.block or "fusion_summary"
     else:
-      rows = []
-      for path in args.json:
-        results = _load_json(path)
-        if not isinstance(results, dict) or not isinstance(results.get("rows"), list):
-          raise ReportError(f"{path}: no 'rows' (is it the JSON of benchmarks.fusion_routes?)")
-        rows += [(path, i, r) for i, r in enumerate(results["rows"])]
-      table = fusion_routes_rows(rows, args.places, args.maps)
+      table = fusion_routes_rows(_routes_rows(args.json), args.places, args.maps)
       block = args.block or "fusion_routes"
     if args.update:
       path = pathlib.Path(args.update)

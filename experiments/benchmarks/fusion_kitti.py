@@ -176,10 +176,10 @@ def main(argv=None):
                   help="fusion parameters other than the defaults (FusionParams fields, e.g. "
                   "lambda_smooth=10): for ablations")
   args = ap.parse_args(argv)
-  from experiments.benchmarks import fusion_routes
+  from experiments import fuse
   from jtopo.errors import JtopoError
   try:
-    params = fusion_routes.parse_params(args.set) if args.set else None
+    params = fuse.params_from_settings(args.set) if args.set else None
   except JtopoError as e:
     print(f"error: {e}", file=sys.stderr)
     return 2

@@ -123,35 +123,6 @@ def write_oracle_places(path: pathlib.Path, frames, node_ids, nearest) -> pathli
   return path
 
 
-def parse_params(items=()):
-  """`FusionParams` from `NAME=VALUE` strings (`--set`), the defaults elsewhere.
-
-  Raises:
-    ConfigError naming `--set` for an unknown field, a value of the wrong type, or one that
-    `FusionParams.validate` refuses.
-  """
-  from experiments import fuse
-  from jtopo import topometric
-
-  kinds = {f.name: kind for f, kind, _ in fuse._param_fields()}
-  values = {}
-  for item in items:
-    name, sep, text = item.partition("=")
-    if not sep or name not in kinds:
-      raise ConfigError(None, f"expected NAME=VALUE with NAME a FusionParams field, got "
-                        f"{item!r}", key="--set")
-    kind = kinds[name]
-    try:
-      values[name] = fuse._bool(text) if kind is bool else kind(text)
-    except (ValueError, argparse.ArgumentTypeError):
-      what = {int: "an integer", float: "a number", bool: "true or false"}.get(kind, "a word")
-      raise ConfigError(None, f"{name}: expected {what}, got {text!r}", key="--set") from None
-  try:
-    return topometric.FusionParams(**values).validate()
-  except ValueError as e:
-    raise ConfigError(None, str(e), key="--set") from None
-
-
 def evaluate_workload(inputs_dir, fused_dir, odometry=tuple(ODOMETRY), places=tuple(PLACES),
                       modes=MODES, params=None) -> list[dict]:
   """Fuses every odometry x places of one inputs folder in every mode; one row each.
@@ -273,7 +244,8 @@ def main(argv=None) -> int:
     args.frames, args.places = QUICK["frames"], list(QUICK["places"])
   try:
     maps = [parse_map(m) for m in args.maps]
-    params = parse_params(args.set)
+    from experiments import fuse
+    params = fuse.params_from_settings(args.set)
     from jtopo import sim
     for cond in args.conditions:
       if cond not in sim.CONDITIONS:

@@ -2,10 +2,11 @@
 
 C = F + B + lambda * S + O over a sliding window: F and B pull matched poses to their nodes
 (robustly), S is a LOESS smoothness residual of the correction, O (ours) keeps the VO's shape.
-See `tracking` for the odometry's tracking failures, `placefilter` for the discrete filter over the map's nodes that decides the matches, `cost`
-for the terms, `solver` for the jitted sliding-window optimisation with the online odometry
-calibration, `relocalize` for the window's re-localization, `paper` for the paper's literal
-procedure, `streaming` for the per-frame localizer.
+See `tracking` for the odometry's tracking failures, `placefilter` for the discrete filter over
+the map's nodes that decides the matches, `cost` for the terms, `solver` for the jitted
+sliding-window optimisation with the online odometry calibration, `relocalize` for the
+window's re-localization, `paper` for the paper's literal procedure, `streaming` for the
+per-frame localizer.
 
 >>> import numpy as np
 >>> from jtopo import topometric

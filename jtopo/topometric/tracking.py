@@ -50,11 +50,6 @@ def init(dtype=jnp.float32) -> StepState:
   return StepState(jnp.zeros((), dtype), jnp.zeros((), dtype))
 
 
-def typical_step(state: StepState) -> Array:
-  """The typical step length (m), 0 before the first moving frame."""
-  return jnp.where(state.moving > 0, jnp.exp(state.log_typical), 0.0)
-
-
 def step(state: StepState, increment, params: FusionParams):
   """One VO increment `[3]` -> `(state, increment or its replacement, failed)`."""
   length = jnp.linalg.norm(increment[:2])
