@@ -22,6 +22,10 @@ lengths scaled to the route (Tables 1-2). Without `--route` the default ViZDoom 
   places_seqslam.csv   SeqSLAM scores of the nodes' places as probabilities, top 5 a frame
   places_hog_frames.csv  as places_hog.csv, a node's distance the smallest to the mapping
                        frames of its place (LocNet's class) instead of its key-frame's
+  places_hog_pnp.csv   places_hog.csv as metric detections (routes with depth): each candidate
+                       verified by ORB + PnP against its key-frame's depth; where at least
+                       20 keypoints agree, the query's pose in the node's frame (x_m, y_m,
+                       yaw_rad; empty where not verified)
   inputs.json          what was written, the route, its conditions and the inputs' quality
 """
 
@@ -125,6 +129,86 @@ def write_detections_csv(path, frames, nodes, probabilities):
   for f, ns, ps in zip(frames, nodes, probabilities):
     lines += [f"{int(f)},{int(n)},{float(p):.6g}" for n, p in zip(ns, ps)]
   atomic.write_text(path, "\n".join(lines) + "\n")
+
+
+def write_metric_detections_csv(path, frames, nodes, probabilities, relative):
+  """`frame,node,probability,x_m,y_m,yaw_rad`: as `write_detections_csv`, with `relative`
+  `[N, k, 3]` the frame's pose in each node's frame (NaN: not verified, empty fields)."""
+  lines = ["frame,node,probability,x_m,y_m,yaw_rad"]
+  for f, ns, ps, rs in zip(frames, nodes, probabilities, relative):
+    for n, p, r in zip(ns, ps, rs):
+      pose = ",".join(f"{v:.6f}" for v in r) if np.isfinite(r).all() else ",,"
+      lines.append(f"{int(f)},{int(n)},{float(p):.6g},{pose}")
+  atomic.write_text(path, "\n".join(lines) + "\n")
+
+
+VERIFIED_SUFFIX = "_pnp"
+
+
+def write_verified_places(route, out_dir, source: str = "hog", run_name: str = "query_run",
+                          say=print) -> dict:
+  """Geometric verification of `places_<source>.csv` in `out_dir`: `places_<source>_pnp.csv`.
+
+  Every candidate node of every frame is verified by `jtopo.models.classical.
+  orb_rgbd_relative_poses` against the node's key-frame (the mapping run needs depth). Returns
+  the summary entry of the new file: the best node's accuracy within 1 m, the share of frames
+  with a verified candidate, and the position and heading errors of the verified poses
+  (`node ⊕ relative` against the truth: what the fusion is told).
+  """
+  from jtopo import topometric
+  from jtopo.data import keyframes
+  from jtopo.models import classical
+
+  mapping, query = route.map_run, route[run_name]
+  if not mapping.has_depth:
+    raise JtopoError(f"{route.root}: the mapping run has no depth; verification needs it")
+  t0 = time.time()
+  src = os.path.join(os.fspath(out_dir), f"places_{source}.csv")
+  det = topometric.read_detections_csv(src)
+  topomap = keyframes.load_or_select(route)
+  node_map = topometric.Nodes(np.arange(topomap.num_nodes), topomap.node_poses)
+  fi, ni, p = topometric.inputs.resolve_detections(det, query.frames, node_map)
+  n = len(query)
+  top = int(np.max(np.bincount(fi, minlength=n))) if len(fi) else 1
+  cand, probs = topometric.placefilter.observations_from_detections(fi, ni, p, n, top)
+  map_frames = list(mapping.iter_rgb())
+  cand, rel, _ = classical.orb_rgbd_relative_poses(
+      list(query.iter_rgb()), [map_frames[i] for i in topomap.node_frames],
+      [mapping.load_depth_m(i) for i in topomap.node_frames], cand, _intrinsics(route),
+      axes=route.camera_se2)
+  # The tracked candidates the recogniser did not propose get probability 0 (the recogniser
+  # said nothing of them); the fusion weighs a verified detection by the verification.
+  probs = np.concatenate([probs, np.zeros((n, cand.shape[1] - probs.shape[1]), probs.dtype)], 1)
+  name = f"places_{source}{VERIFIED_SUFFIX}.csv"
+  keep = [np.nonzero(c >= 0)[0] for c in cand]
+  write_metric_detections_csv(os.path.join(os.fspath(out_dir), name), query.frames,
+                              [c[k] for c, k in zip(cand, keep)],
+                              [q[k] for q, k in zip(probs, keep)],
+                              [r[k] for r, k in zip(rel, keep)])
+  gt = np.asarray(query.poses, np.float64)
+  ok = np.isfinite(rel[..., 0]) & (cand >= 0)
+  measured = geometry.compose_np(topomap.node_poses[np.maximum(cand, 0)],
+                                 np.where(ok[..., None], rel, 0.0))[ok]
+  truth = np.broadcast_to(gt[:, None], cand.shape + (3,))[ok]
+  pos_err = np.linalg.norm(measured[:, :2] - truth[:, :2], axis=1)
+  d_yaw = measured[:, 2] - truth[:, 2]
+  yaw_err = np.degrees(np.abs(np.arctan2(np.sin(d_yaw), np.cos(d_yaw))))
+  best = np.maximum(cand[:, 0], 0)
+  acc = metrics.place_accuracy(topomap.node_poses[best, :2], gt[:, :2])
+  entry = {"method": f"{PLACES.get(source, source)}, verified by ORB RGB-D PnP",
+           "file": name, "accuracy_1m_percent": 100 * acc,
+           "verified_frames_percent": 100 * float(np.mean(ok.any(1))),
+           "verified_candidates": int(ok.sum()),
+           "verified_error_m_median": float(np.median(pos_err)) if len(pos_err) else None,
+           "verified_error_m_p90": float(np.percentile(pos_err, 90)) if len(pos_err) else None,
+           "verified_over_2m_percent": 100 * float(np.mean(pos_err > 2)) if len(pos_err)
+                                       else None,
+           "verified_yaw_error_deg_median": float(np.median(yaw_err)) if len(yaw_err) else None,
+           "time_s": time.time() - t0}
+  say(f"{entry['method']}: {entry['verified_frames_percent']:.1f} % of frames verified, "
+      f"position error median {entry['verified_error_m_median'] or float('nan'):.2f} m "
+      f"({entry['time_s']:.0f} s)")
+  return entry
 
 
 def _place_distances(name, map_frames, query_frames, topomap):
@@ -239,6 +323,15 @@ def write_fusion_inputs(route, out_dir, run_name: str = "query_run", vo: bool = 
       rows.append({**row, "time_s": time.time() - t0})
       say(f"{method}: t_err_percent {row['t_err_percent']:.2f}, r_err_deg_per_m "
           f"{row['r_err_deg_per_m']:.4f}, ATE {row['ate_m']:.2f} m ({time.time() - t0:.0f} s)")
+
+  if route.map_run.has_depth and "hog" in places:
+    key = f"hog{VERIFIED_SUFFIX}"
+    places[key] = write_verified_places(route, out, "hog", run_name, say=say)
+    files.append(places[key]["file"])
+    rows.append({"method": places[key]["method"], "task": "place",
+                 "accuracy_1m_percent": places[key]["accuracy_1m_percent"],
+                 "verified_frames_percent": places[key]["verified_frames_percent"],
+                 "time_s": places[key]["time_s"]})
 
   summary = {
       "route": os.fspath(route.root), "route_name": route.name, "run": run_name,

@@ -5,7 +5,11 @@
 
 * VO.csv: the odometry as absolute poses, route CSV `frame,timestamp_s,x_m,y_m,yaw_rad`.
 * NODES.csv: the map, `node,x_m,y_m,yaw_rad` (integer node ids).
-* DET.csv: `frame,node,probability`, zero or more rows a frame (frames as in VO.csv).
+* DET.csv: `frame,node,probability`, zero or more rows a frame (frames as in VO.csv), or
+  metric detections `frame,node,probability,x_m,y_m,yaw_rad`: the frame's pose in the node's
+  frame where the node's key-frame verified the detection (empty fields where it did not), as
+  `python -m experiments.classical --fuse-inputs` writes them (`places_hog_pnp.csv`). The
+  default mode then matches the verified pose instead of the node's.
 * FUSED.csv: route CSV with one row per odometry frame (same frames and timestamps).
 
 The first odometry pose is the fixed start. Every field of `jtopo.topometric.FusionParams` is a
@@ -170,10 +174,9 @@ def fuse_files(odometry, nodes, detections, out, mode: str = "default",
     raise FusionInputError(odometry, "needs at least 2 poses to fuse")
   node_map = topometric.read_nodes_csv(nodes)
   det = topometric.read_detections_csv(detections)
-  frame_index, node_index, probs = topometric.inputs.resolve_detections(det, vo.frames, node_map)
+  resolved = topometric.inputs.resolve_detections(det, vo.frames, node_map)
   increments = geometry.increments_np(vo.poses)
-  result = topometric.fuse_offline(increments, node_map.poses,
-                                   detections=(frame_index, node_index, probs),
+  result = topometric.fuse_offline(increments, node_map.poses, detections=resolved,
                                    origin=vo.poses[0], params=params, mode=mode)
   try:
     poses.write_route_csv(out, poses.RouteTrajectory(vo.frames, vo.timestamps_s, result.poses))

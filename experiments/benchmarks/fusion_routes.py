@@ -38,6 +38,7 @@ import tempfile
 import numpy as np
 
 from experiments.benchmarks import common
+from jtopo import atomic
 from jtopo.errors import ConfigError, JtopoError
 
 DEFAULT_MAPS = ("freedoom1:E1M6", "freedoom1:E1M9", "freedoom2:MAP29")
@@ -45,7 +46,10 @@ DEFAULT_MAPS = ("freedoom1:E1M6", "freedoom1:E1M9", "freedoom2:MAP29")
 HELD_OUT_MAPS = ("freedoom2:MAP02", "freedoom1:E1M5")
 CONDITIONS = ("clean", "both")
 ODOMETRY = {"orb_rgbd": "ORB RGB-D", "truth_scale1.5": "truth x1.5"}
-PLACES = {"hog": "HOG against the key-frames", "seqslam": "SeqSLAM",
+PLACES = {"hog": "HOG against the key-frames",
+          "hog_pnp": "HOG, each candidate verified by ORB RGB-D PnP against its key-frame "
+                     "(metric detections: the query's pose where verified)",
+          "seqslam": "SeqSLAM",
           "hog_frames": "HOG against all frames of a place",
           "oracle": "the node nearest the true position (a perfect recogniser)"}
 ORACLE_PROBABILITY = 0.9
@@ -100,7 +104,16 @@ def ensure_inputs(inputs_dir: pathlib.Path, route_dir: pathlib.Path, wad: str, m
     route = ensure_route(route_dir, wad, map_name, condition, frames)
     classical.write_fusion_inputs(route, inputs_dir, say=say)
     (inputs_dir / READY).touch()
-  return json.loads((inputs_dir / classical.INPUTS_JSON).read_text())
+  summary = json.loads((inputs_dir / classical.INPUTS_JSON).read_text())
+  key = f"hog{classical.VERIFIED_SUFFIX}"
+  if key not in summary["places"]:  # a workload written before the verified detections
+    route = ensure_route(route_dir, wad, map_name, condition, frames)
+    if route.map_run.has_depth:
+      summary["places"][key] = classical.write_verified_places(route, inputs_dir, "hog",
+                                                               say=say)
+      atomic.write_text(inputs_dir / classical.INPUTS_JSON,
+                        json.dumps(summary, indent=2) + "\n")
+  return summary
 
 
 def _ratio(vo_t: float, fused_t: float) -> float:

@@ -9,6 +9,9 @@ t-1's SE(2) frame (what `jtopo.geometry.increments` gives for the ground truth):
   * `orb_rgbd_vo`: ORB matches, the previous frame's keypoints back-projected with its depth,
     PnP + RANSAC against the current frame's keypoints: metric, no ground truth.
 
+Geometric verification of places: `orb_rgbd_relative_poses`, the same PnP between a query frame
+and a candidate key-frame with depth, gives the query's pose relative to the key-frame.
+
 Place recognition, returning the index of the predicted map frame for every query frame `[Nq]`:
   * `hog_nearest_neighbour`: HOG descriptors (Dalal & Triggs; computed here with numpy, OpenCV 5
     has no HOGDescriptor) and the nearest map frame by Euclidean distance.
@@ -179,6 +182,44 @@ def orb_mono_vo(frames: Sequence[np.ndarray], intrinsics: Sequence[float],
   return _track(frames, _OrbMatcher(n_features, ratio), estimate, axes, return_info)
 
 
+def _pnp_pose(pa, pb, depth, intrinsics, *, min_depth_m: float, max_depth_m: float,
+              ransac_px: float, max_step_m: float, min_inliers: int = 6):
+  """`(R, t, inliers)` with `X_b = R X_a + t`, from keypoints `pa` of a frame with `depth` and
+  their matches `pb` in another frame (PnP + RANSAC, refined on the inliers), or None.
+
+  None where fewer than `min_inliers` keypoints with a valid depth agree, or where the solution
+  moves farther than `max_step_m` (a degenerate PnP of a few, nearly collinear inliers).
+  """
+  need = max(6, min_inliers)
+  if len(pa) < need:
+    return None
+  K = _camera_matrix(intrinsics)
+  fx, fy, cx, cy = (float(v) for v in intrinsics)
+  d = np.asarray(depth, np.float64)
+  u = np.clip(np.round(pa[:, 0]).astype(int), 0, d.shape[1] - 1)
+  v = np.clip(np.round(pa[:, 1]).astype(int), 0, d.shape[0] - 1)
+  z = d[v, u]
+  keep = (z > min_depth_m) & (z < max_depth_m)
+  X = np.stack([(pa[keep, 0] - cx) * z[keep] / fx, (pa[keep, 1] - cy) * z[keep] / fy,
+                z[keep]], -1)
+  pb_k = pb[keep]
+  if len(X) < need:
+    return None
+  found, rvec, tvec, idx = cv2.solvePnPRansac(
+      X, pb_k, K, None, iterationsCount=200, reprojectionError=ransac_px,
+      confidence=0.999, flags=cv2.SOLVEPNP_EPNP)
+  if not found or idx is None or len(idx) < need:
+    return None
+  idx = idx.reshape(-1)
+  # Refine on the inliers (Levenberg-Marquardt from the RANSAC pose).
+  rvec, tvec = cv2.solvePnPRefineLM(X[idx], pb_k[idx], K, None, rvec, tvec)
+  R, _ = cv2.Rodrigues(rvec)
+  # A degenerate PnP solution (few, nearly collinear inliers) can jump by kilometres.
+  if not (np.all(np.isfinite(tvec)) and np.linalg.norm(tvec) <= max_step_m):
+    return None
+  return R, tvec, len(idx)
+
+
 def orb_rgbd_vo(frames: Sequence[np.ndarray], depths: Sequence[np.ndarray],
                 intrinsics: Sequence[float], *, n_features: int = 3000, ratio: float = 0.8,
                 min_depth_m: float = 0.1, max_depth_m: float = 40.0, ransac_px: float = 2.0,
@@ -201,38 +242,79 @@ def orb_rgbd_vo(frames: Sequence[np.ndarray], depths: Sequence[np.ndarray],
   frames, depths = list(frames), list(depths)
   if len(frames) != len(depths):
     raise ValueError(f"got {len(frames)} frames but {len(depths)} depth maps")
-  K = _camera_matrix(intrinsics)
-  fx, fy, cx, cy = (float(v) for v in intrinsics)
+  pnp = dict(min_depth_m=min_depth_m, max_depth_m=max_depth_m, ransac_px=ransac_px,
+             max_step_m=max_step_m)
 
   def estimate(t, pa, pb):
-    if not len(pa):
-      return None
-    d = np.asarray(depths[t - 1], np.float64)
-    u = np.clip(np.round(pa[:, 0]).astype(int), 0, d.shape[1] - 1)
-    v = np.clip(np.round(pa[:, 1]).astype(int), 0, d.shape[0] - 1)
-    z = d[v, u]
-    keep = (z > min_depth_m) & (z < max_depth_m)
-    X = np.stack([(pa[keep, 0] - cx) * z[keep] / fx, (pa[keep, 1] - cy) * z[keep] / fy,
-                  z[keep]], -1)
-    pb_k = pb[keep]
-    if len(X) < 6:
-      return None
-    found, rvec, tvec, idx = cv2.solvePnPRansac(
-        X, pb_k, K, None, iterationsCount=200, reprojectionError=ransac_px,
-        confidence=0.999, flags=cv2.SOLVEPNP_EPNP)
-    if not found or idx is None or len(idx) < 6:
-      return None
-    idx = idx.reshape(-1)
-    # Refine on the inliers (Levenberg-Marquardt from the RANSAC pose).
-    rvec, tvec = cv2.solvePnPRefineLM(X[idx], pb_k[idx], K, None, rvec, tvec)
-    R, _ = cv2.Rodrigues(rvec)
-    # A degenerate PnP solution (few, nearly collinear inliers) can jump by kilometres:
-    # a step longer than max_step_m is refused like a failed one.
-    if not (np.all(np.isfinite(tvec)) and np.linalg.norm(tvec) <= max_step_m):
-      return None
-    return R, tvec, len(idx)
+    return _pnp_pose(pa, pb, depths[t - 1], intrinsics, **pnp)
 
   return _track(frames, _OrbMatcher(n_features, ratio), estimate, axes, return_info)
+
+
+def orb_rgbd_relative_poses(query_frames: Sequence[np.ndarray],
+                            key_frames: Sequence[np.ndarray], key_depths: Sequence[np.ndarray],
+                            candidates, intrinsics: Sequence[float], *, track: int = 2,
+                            n_features: int = 3000, ratio: float = 0.8,
+                            min_depth_m: float = 0.1, max_depth_m: float = 40.0,
+                            ransac_px: float = 2.0, max_distance_m: float = 4.0,
+                            min_inliers: int = 20, axes="kitti"):
+  """Geometric verification of place candidates: each query frame's pose in a key-frame's.
+
+  For every query frame i and candidate key-frame `candidates[i, j]` (-1: none), the key-frame's
+  ORB keypoints are back-projected with its depth and PnP + RANSAC finds the query camera
+  (as `orb_rgbd_vo` does between consecutive frames). A candidate with at least `min_inliers`
+  inliers within `max_distance_m` of the key-frame is verified: the recogniser's place is
+  right, and the pose says where the query stands and looks relative to it.
+
+  Tracking: the key-frames are in the order of the mapping run, so after a frame verified
+  against key-frame k (the one with the most inliers), the next frame also tries k and the
+  `track` key-frames after it (where the recogniser does not already propose them). A place
+  that the recogniser misses for a stretch is then still verified as long as the images match.
+  Causal: frame i uses nothing of the frames after it.
+
+  Returns:
+    `(candidates [N, M + track + 1], relative [N, M + track + 1, 3], inliers [...])`: the
+    candidates tried (the given ones first, -1 where none), the SE(2) pose `(dx_m, dy_m,
+    dyaw_rad)` of the query frame in each candidate key-frame's SE(2) frame, NaN where not
+    verified, and the PnP inliers of the verified candidates (0 elsewhere).
+  """
+  given = np.asarray(candidates, np.int64)
+  if given.ndim != 2 or given.shape[0] != len(query_frames):
+    raise ValueError(f"candidates must be [{len(query_frames)}, M], got {given.shape}")
+  if len(key_frames) != len(key_depths):
+    raise ValueError(f"got {len(key_frames)} key-frames but {len(key_depths)} depth maps")
+  n, m = given.shape
+  extra = track + 1
+  cand = np.concatenate([given, np.full((n, extra), -1, np.int64)], axis=1)
+  orb = _OrbMatcher(n_features, ratio)
+  keys = {}
+  rel = np.full(cand.shape + (3,), np.nan)
+  inliers = np.zeros(cand.shape, np.int64)
+  pnp = dict(min_depth_m=min_depth_m, max_depth_m=max_depth_m, ransac_px=ransac_px,
+             max_step_m=max_distance_m, min_inliers=min_inliers)
+  last = -1  # the key-frame the previous frame verified best against
+  for i, frame in enumerate(query_frames):
+    if last >= 0:
+      follow = [k for k in range(last, min(last + extra, len(key_frames)))
+                if k not in cand[i, :m]]
+      cand[i, m:m + len(follow)] = follow
+    last = -1
+    if not np.any(cand[i] >= 0):
+      continue
+    query = orb.detect(frame)
+    for j, k in enumerate(cand[i]):
+      if k < 0:
+        continue
+      if k not in keys:
+        keys[k] = orb.detect(key_frames[k])
+      pa, pb = orb.match(keys[k], query)
+      est = _pnp_pose(pa, pb, key_depths[k], intrinsics, **pnp)
+      if est is not None:
+        R, tvec, inliers[i, j] = est
+        rel[i, j] = _increment(R, tvec, axes)
+    if inliers[i].max() > 0:
+      last = int(cand[i, np.argmax(inliers[i])])
+  return cand, rel, inliers
 
 
 def step_lengths(poses) -> np.ndarray:

@@ -9,7 +9,9 @@ a weight c_tau in (0, 1], the filter's belief mass.
   poses to their nodes, B's weights decaying as `exp(-lambda_tr (t - tau))` and
   `exp(-lambda_theta (t - tau))`. Each residual is whitened by the match's standard deviation
   (`place_sigma_m`; `place_sigma_yaw_rad` for the yaw: a node's yaw is the mapping run's
-  heading, a prior on the query's heading as good as the query's heading jitter) and passed
+  heading, a prior on the query's heading as good as the query's heading jitter; a *metric*
+  match, whose target is the query's own pose measured against the node's key-frame, has the
+  smaller `metric_sigma_m` and `metric_sigma_yaw_rad`) and passed
   through a Cauchy kernel `rho(r^2) = s^2 log(1 + r^2 / s^2)` (`s = robust_scale`): a match
   several sigmas off pulls less and less, so no gate is needed.
 * S (smoothness): `||(I - H) D||^2`, H the LOESS smoother of `jtopo.topometric.loess` (tricube,
@@ -92,6 +94,13 @@ class FusionParams:
                                 open_lo=True)
   place_sigma_yaw_rad: float = _param(0.1, "standard deviation of a node's yaw as the query's "
                                       "heading [rad]", lo=0.0, open_lo=True)
+  metric_sigma_m: float = _param(0.3, "standard deviation of a metric match's position (a "
+                                 "detection verified against its key-frame) [m]", lo=0.0,
+                                 open_lo=True)
+  metric_sigma_yaw_rad: float = _param(0.05, "standard deviation of a metric match's heading "
+                                       "[rad]", lo=0.0, open_lo=True)
+  metric_probability: float = _param(0.9, "place filter: probability a verified detection "
+                                     "counts as, at least", lo=0.0, hi=1.0)
   robust_scale: float = _param(3.0, "Cauchy kernel scale of the place terms, in standard "
                                "deviations", lo=0.0, open_lo=True)
   filter_obs_gain: float = _param(30.0, "place filter: likelihood gain of a detection "
@@ -203,6 +212,8 @@ class Window:
     valid: `[t_w]` 1 for real frames, 0 for the slots before the first frame.
     failed: `[t_w]` 1 where the VO step was a tracking failure (`jtopo.topometric.tracking`,
       replaced in `increments`), or None where the caller does not say.
+    metric: `[t_w]` 1 where the match is metric (its target is the verified pose of the query,
+      `metric_sigma_*`), 0 where it is a node's pose (`place_sigma_*`); None: all nodes.
   """
   anchor: Array
   increments: Array
@@ -210,14 +221,15 @@ class Window:
   weights: Array
   valid: Array
   failed: Array | None = None
+  metric: Array | None = None
 
   @classmethod
   def empty(cls, origin, window: int) -> "Window":
     """A window of `window` virtual slots sitting at `origin` (the start of a trajectory)."""
     origin = jnp.asarray(origin)
     zeros = jnp.zeros((window, 3), origin.dtype)
-    return cls(origin, zeros, zeros, jnp.zeros((window,), origin.dtype),
-               jnp.zeros((window,), origin.dtype), jnp.zeros((window,), origin.dtype))
+    none = jnp.zeros((window,), origin.dtype)
+    return cls(origin, zeros, zeros, none, none, none, none)
 
 
 def _cumsum(x):
@@ -271,15 +283,20 @@ def decay_weights(weights, lambda_tr, lambda_theta):
   return weights * jnp.exp(-lambda_tr * age), weights * jnp.exp(-lambda_theta * age)
 
 
-def place_terms(poses, targets, weight_tr, weight_theta, params: FusionParams):
+def place_terms(poses, targets, weight_tr, weight_theta, params: FusionParams, metric=None):
   """F + B of the default mode, robust: `[W, 3]` poses and targets, `[W]` per-pose weights.
 
   `sum_tau a_tau rho(||x_tau^tr - n_tau^tr||^2 / sigma_tr^2)
-   + b_tau rho(|x_tau^theta - n_tau^theta|^2 / sigma_theta^2)`, rho the Cauchy kernel.
+   + b_tau rho(|x_tau^theta - n_tau^theta|^2 / sigma_theta^2)`, rho the Cauchy kernel; the
+  sigmas are `metric_sigma_*` where `metric` `[W]` is 1, else `place_sigma_*`.
   """
   sq_tr, sq_theta = _node_errors(poses, targets)
-  r_tr = sq_tr / jnp.square(params.place_sigma_m)
-  r_theta = sq_theta / jnp.square(params.place_sigma_yaw_rad)
+  sigma_tr, sigma_theta = params.place_sigma_m, params.place_sigma_yaw_rad
+  if metric is not None:
+    sigma_tr = jnp.where(metric > 0, params.metric_sigma_m, sigma_tr)
+    sigma_theta = jnp.where(metric > 0, params.metric_sigma_yaw_rad, sigma_theta)
+  r_tr = sq_tr / jnp.square(sigma_tr)
+  r_theta = sq_theta / jnp.square(sigma_theta)
   return jnp.sum(weight_tr * cauchy(r_tr, params.robust_scale)
                  + weight_theta * cauchy(r_theta, params.robust_scale))
 
@@ -354,8 +371,11 @@ def cost_terms(poses, window: Window, params: FusionParams, H=None):
   if H is None:
     H = window_smoother(params, poses.dtype)
   a, b = decay_weights(window.weights, params.lambda_tr, params.lambda_theta)
-  f = place_terms(poses[-1:], window.targets[-1:], a[-1:], b[-1:], params)
-  bb = place_terms(poses[:-1], window.targets[:-1], a[:-1], b[:-1], params)
+  metric = window.metric
+  f = place_terms(poses[-1:], window.targets[-1:], a[-1:], b[-1:], params,
+                  None if metric is None else metric[-1:])
+  bb = place_terms(poses[:-1], window.targets[:-1], a[:-1], b[:-1], params,
+                   None if metric is None else metric[:-1])
   s = correction_smoothness(window, poses, H)
   o = odometry_term(window.anchor, poses, window.increments, params.odo_weight_tr,
                     params.odo_weight_theta, window.valid, params.odo_robust_scale)

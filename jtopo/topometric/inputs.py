@@ -8,7 +8,10 @@ Files:
     (`jtopo.poses.read_route_csv`).
   * nodes: `node,x_m,y_m,yaw_rad`, one row a node of the topological map, integer ids.
   * detections: `frame,node,probability`, zero or more rows a frame; frames without a row have
-    no detection.
+    no detection. A detection file may add `x_m,y_m,yaw_rad`: the query frame's pose in the
+    node's frame, measured by geometric verification against the node's key-frame
+    (`jtopo.models.classical.orb_rgbd_relative_poses`), the three fields empty where the
+    detection was not verified: a *metric* detection.
 
 >>> import os, tempfile
 >>> d = tempfile.mkdtemp()
@@ -30,6 +33,8 @@ from jtopo.errors import FusionInputError
 
 NODES_HEADER = ("node", "x_m", "y_m", "yaw_rad")
 DETECTIONS_HEADER = ("frame", "node", "probability")
+RELATIVE_COLUMNS = ("x_m", "y_m", "yaw_rad")
+METRIC_DETECTIONS_HEADER = DETECTIONS_HEADER + RELATIVE_COLUMNS
 
 
 @dataclasses.dataclass(frozen=True)
@@ -52,19 +57,23 @@ class Detections:
     probabilities: `[D]` float64 in [0, 1].
     lines: `[D]` int64 source line numbers (0 where not from a file).
     path: the file the rows came from, if any.
+    relative: `[D, 3]` float64 the query's pose in the node's frame where the detection was
+      verified, NaN rows where not; None for a file without these columns.
   """
   frames: np.ndarray
   nodes: np.ndarray
   probabilities: np.ndarray
   lines: np.ndarray | None = None
   path: str | None = None
+  relative: np.ndarray | None = None
 
   def __len__(self):
     return len(self.frames)
 
 
-def _rows(path, header):
-  """Yields (line number, fields) after checking the header; blank and `#` lines skipped."""
+def _rows(path, header, *others):
+  """Yields (line number, fields) after checking the header (`header` or one of `others`, which
+  the fields then follow); blank and `#` lines skipped."""
   try:
     # utf-8-sig: a byte-order mark (as spreadsheet programs write) is not part of the header.
     f = open(path, "r", encoding="utf-8-sig")
@@ -81,8 +90,11 @@ def _rows(path, header):
           continue
         fields = [c.strip() for c in text.split(",")]
         if not seen:
-          if tuple(fields) != header:
-            raise FusionInputError(path, f"expected the header {','.join(header)!r}, got "
+          if tuple(fields) in others:
+            header = tuple(fields)
+          elif tuple(fields) != header:
+            expected = " or ".join(repr(",".join(h)) for h in (header, *others))
+            raise FusionInputError(path, f"expected the header {expected}, got "
                                    f"{text[:80]!r}", line=lineno)
           seen = True
           continue
@@ -132,20 +144,31 @@ def read_nodes_csv(path) -> Nodes:
 
 
 def read_detections_csv(path) -> Detections:
-  """Reads `frame,node,probability` (zero or more rows a frame; probabilities in [0, 1])."""
-  frames, nodes, probs, lines = [], [], [], []
-  for lineno, fields in _rows(path, DETECTIONS_HEADER):
+  """Reads `frame,node,probability[,x_m,y_m,yaw_rad]` (zero or more rows a frame;
+  probabilities in [0, 1]; the relative pose all three fields or none)."""
+  frames, nodes, probs, lines, rel = [], [], [], [], []
+  metric = False
+  for lineno, fields in _rows(path, DETECTIONS_HEADER, METRIC_DETECTIONS_HEADER):
     frame = _int(path, lineno, "frame", fields[0])
     node = _int(path, lineno, "node", fields[1])
     p = _float(path, lineno, "probability", fields[2])
     if not 0.0 <= p <= 1.0:
       raise FusionInputError(path, f"probability {p} is outside [0, 1]", line=lineno)
+    if len(fields) > 3:
+      metric = True
+      given = [bool(t) for t in fields[3:]]
+      if any(given) and not all(given):
+        raise FusionInputError(path, "x_m,y_m,yaw_rad: give all three or none", line=lineno)
+      rel.append([_float(path, lineno, name, t) for name, t in zip(RELATIVE_COLUMNS,
+                                                                  fields[3:])]
+                 if all(given) else [math.nan] * 3)
     frames.append(frame)
     nodes.append(node)
     probs.append(p)
     lines.append(lineno)
   return Detections(np.asarray(frames, np.int64), np.asarray(nodes, np.int64),
-                    np.asarray(probs, np.float64), np.asarray(lines, np.int64), str(path))
+                    np.asarray(probs, np.float64), np.asarray(lines, np.int64), str(path),
+                    np.asarray(rel, np.float64).reshape(-1, 3) if metric else None)
 
 
 def _where(det: Detections, i: int) -> dict:
@@ -162,7 +185,8 @@ def resolve_detections(det: Detections, frame_numbers, nodes: Nodes):
     nodes: the map.
 
   Returns:
-    `(frame_index [D], node_index [D], probabilities [D])`.
+    `(frame_index [D], node_index [D], probabilities [D])`, and `relative [D, 3]` after them
+    for metric detections (`det.relative` not None).
   """
   frame_numbers = np.asarray(frame_numbers, np.int64)
   node_index = nodes.index_of()
@@ -188,7 +212,8 @@ def resolve_detections(det: Detections, frame_numbers, nodes: Nodes):
     i = int(np.nonzero(pairs == dup)[0][1])
     raise FusionInputError(det.path, f"frame {int(det.frames[i])} lists node "
                            f"{int(det.nodes[i])} twice", **_where(det, i))
-  return fi, ni, np.asarray(det.probabilities, np.float64)
+  out = (fi, ni, np.asarray(det.probabilities, np.float64))
+  return out if det.relative is None else out + (np.asarray(det.relative, np.float64),)
 
 
 def check_increments(increments, name: str = "increments") -> np.ndarray:
@@ -236,6 +261,24 @@ def check_probabilities(probs, num_frames: int, num_nodes: int, name: str = "pla
     f, k = (int(v) for v in np.argwhere(bad)[0])
     raise FusionInputError(None, f"probability of node {k} is {a[f, k]}, not in [0, 1]",
                            key=name, frame=f)
+  return a
+
+
+def check_relative(relative, num_detections: int) -> np.ndarray:
+  """Metric detections' relative poses `[D, 3]` float64: finite rows, or all-NaN rows for the
+  detections that were not verified; else FusionInputError."""
+  a = np.asarray(relative)
+  if a.shape != (num_detections, 3) or not np.issubdtype(a.dtype, np.number) or \
+      np.issubdtype(a.dtype, np.complexfloating):
+    raise FusionInputError(None, f"must be real poses of shape [D, 3] = ({num_detections}, 3), "
+                           f"got {a.shape} {a.dtype}", key="relative")
+  a = a.astype(np.float64)
+  fin = np.isfinite(a)
+  bad = ~(fin.all(axis=1) | np.isnan(a).all(axis=1))
+  if bad.any():
+    i = int(np.nonzero(bad)[0][0])
+    raise FusionInputError(None, f"detection {i}: {a[i]} is neither a finite pose nor NaN "
+                           "(not verified)", key="relative")
   return a
 
 

@@ -40,12 +40,15 @@ class Matches:
     weight: `[N]` the match's weight in the cost: 1 for a confident match by the paper rule;
       the belief mass times the detection's share of evidence (`placefilter.evidence_weight`)
       for the place filter.
+    metric: `[N]` bool, the target is the query's verified pose rather than a node's
+      (`placefilter.match_from_belief`), or None (never).
   """
   targets: Array
   has_match: Array
   probability: Array
   node: Array
   weight: Array
+  metric: Array | None = None
 
 
 def matches_from_probs(probs, node_poses, params: FusionParams = FusionParams()) -> Matches:

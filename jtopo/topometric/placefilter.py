@@ -298,14 +298,17 @@ def step(state: FilterState, increment, obs_nodes, obs_probs, graph: PlaceGraph,
                  "travel": travel, "expected": expected}
 
 
-def match_from_belief(belief, obs_nodes, obs_probs, graph: PlaceGraph, params: FusionParams):
-  """The frame's match from its posterior: `(target [3], confident bool, mass, state)`.
+def match_from_belief(belief, obs_nodes, obs_probs, graph: PlaceGraph, params: FusionParams,
+                      obs_relative=None):
+  """The frame's match from its posterior: `(target [3], confident bool, mass, state, metric)`.
 
   The candidates are the frame's detected nodes (its top `M`), each in both directions; a
   candidate's mass is the posterior of the states within `filter_radius` node spacings of it
   that face its way. The best candidate is the match: its node's position, with the node's yaw
   or its reverse, as the belief says the robot travels. The recogniser says where, the filter
-  says whether (and which way).
+  says whether (and which way). Where the best candidate's detection is verified
+  (`obs_relative` `[M, 3]` finite: the query's pose in the node's frame), the target is that
+  pose, `node ⊕ relative`, and `metric` is True.
   """
   k = graph.num_nodes
   ok = (obs_nodes >= 0) & (obs_probs > 0)
@@ -318,17 +321,27 @@ def match_from_belief(belief, obs_nodes, obs_probs, graph: PlaceGraph, params: F
   j = jnp.argmax(mass)
   state = states[j]
   confident = jnp.any(ok) & (mass[j] >= params.filter_confidence)
-  return graph.poses[state], confident, jnp.maximum(mass[j], 0.0), state.astype(jnp.int32)
+  target = graph.poses[state]
+  metric = jnp.zeros((), bool)
+  if obs_relative is not None:
+    slot = j % obs_nodes.shape[0]
+    rel = obs_relative[slot]
+    metric = ok[slot] & jnp.isfinite(rel[0])
+    measured = geometry.compose(graph.poses[nodes[slot]], jnp.where(metric, rel, 0.0))
+    target = jnp.where(metric, measured, target)
+  return target, confident, jnp.maximum(mass[j], 0.0), state.astype(jnp.int32), metric
 
 
 def filter_places(increments, obs_nodes, obs_probs, graph: PlaceGraph, origin,
-                  params: FusionParams, smooth: bool = False) -> Matches:
+                  params: FusionParams, smooth: bool = False, obs_relative=None) -> Matches:
   """Per-frame matches of an `N`-frame sequence from VO and detections (jit/vmap-safe).
 
   Args:
     increments: `[N - 1, 3]` VO increments; obs_nodes: `[N, M]` int node indices (-1: none);
     obs_probs: `[N, M]` their probabilities; graph: `build_graph` of the nodes (same frame as
-    `origin`); origin: `[3]` the pose of frame 0; smooth: forward-backward (offline).
+    `origin`); origin: `[3]` the pose of frame 0; smooth: forward-backward (offline);
+    obs_relative: optional `[N, M, 3]` relative poses of verified detections (NaN where not):
+    they count as `metric_probability` at least and make metric matches.
 
   Returns:
     `Matches` with `[N]` fields; `probability` is the belief mass of the match (its weight).
@@ -336,16 +349,21 @@ def filter_places(increments, obs_nodes, obs_probs, graph: PlaceGraph, origin,
   increments = jnp.asarray(increments, jnp.float32)
   obs_nodes = jnp.asarray(obs_nodes, jnp.int32)
   obs_probs = jnp.asarray(obs_probs, jnp.float32)
+  if obs_relative is not None:
+    obs_relative = jnp.asarray(obs_relative, jnp.float32)
+    obs_probs = verified_probabilities(obs_probs, obs_relative, params)
+  else:
+    obs_relative = jnp.full(obs_nodes.shape + (3,), jnp.nan, jnp.float32)
   state0 = init(graph, origin, params)
   # Frame 0 is the fixed origin: the filter starts there and its detections are not used (so
   # the streaming localizer, which starts at the origin, runs the same updates).
   score0 = jnp.zeros_like(state0.belief)
 
-  match = lambda b, on, op: match_from_belief(b, on, op, graph, params)
-  xs = (increments, obs_nodes[1:], obs_probs[1:])
+  match = lambda b, on, op, rel: match_from_belief(b, on, op, graph, params, rel)
+  xs = (increments, obs_nodes[1:], obs_probs[1:], obs_relative[1:])
   if smooth:  # the backward pass needs every frame's posterior and score: [N, 2K] each
     def fwd(state, xs):
-      inc, on, op = xs
+      inc, on, op, _ = xs
       state, out = step(state, inc, on, op, graph, params)
       return state, (out["belief"], out["score"], out["weight"], out["moved"], out["travel"],
                      out["expected"])
@@ -354,22 +372,23 @@ def filter_places(increments, obs_nodes, obs_probs, graph: PlaceGraph, origin,
     beliefs = jnp.concatenate([state0.belief[None], beliefs], axis=0)
     scores = jnp.concatenate([score0[None], scores], axis=0)
     beliefs = _smooth(beliefs, scores, weights, moved, travel, expected, graph, params)
-    target, confident, mass, node = jax.vmap(match)(beliefs, obs_nodes, obs_probs)
+    target, confident, mass, node, metric = jax.vmap(match)(beliefs, obs_nodes, obs_probs,
+                                                             obs_relative)
   else:  # forward only: each frame's match as it is filtered, O(N) memory
     def fwd_match(state, xs):
-      inc, on, op = xs
+      inc, on, op, rel = xs
       state, out = step(state, inc, on, op, graph, params)
-      return state, (match(out["belief"], on, op), out["weight"])
+      return state, (match(out["belief"], on, op, rel), out["weight"])
 
     _, (found, weights) = jax.lax.scan(fwd_match, state0, xs)
-    first = match(state0.belief, obs_nodes[0], obs_probs[0])
-    target, confident, mass, node = (jnp.concatenate([a[None], b], axis=0)
-                                     for a, b in zip(first, found))
+    first = match(state0.belief, obs_nodes[0], obs_probs[0], obs_relative[0])
+    target, confident, mass, node, metric = (jnp.concatenate([a[None], b], axis=0)
+                                             for a, b in zip(first, found))
   confident = confident.at[0].set(False)
   share = jnp.concatenate([jnp.zeros((1,), weights.dtype), weights])
   return Matches(target, confident, jnp.where(confident, mass, 0.0),
                  jnp.where(confident, node % graph.num_nodes, -1),
-                 jnp.where(confident, mass * share, 0.0))
+                 jnp.where(confident, mass * share, 0.0), confident & metric)
 
 
 def _smooth(beliefs, scores, weights, moved, travel, expected, graph, params):
@@ -405,22 +424,39 @@ def observations_from_probs(probs, top: int = 8):
 
 
 def observations_from_detections(frame_index, node_index, probabilities, num_frames: int,
-                                 top: int = 8):
+                                 top: int = 8, relative=None):
   """Sparse `(frame, node, p)` rows (numpy) -> `[N, top]` node indices (-1: none), probabilities.
 
-  A frame keeps its `top` most probable rows (ties to the lower node index).
+  A frame keeps its `top` most probable rows (ties to the lower node index). With `relative`
+  `[D, 3]` (metric detections, NaN rows where not verified) the verified rows come first, and
+  their `[N, top, 3]` float32 relative poses are returned too, NaN in the empty slots.
   """
   fi = np.asarray(frame_index, np.int64)
   ni = np.asarray(node_index, np.int64)
   p = np.asarray(probabilities, np.float64)
+  rel = None if relative is None else np.asarray(relative, np.float64).reshape(-1, 3)
   nodes = np.full((num_frames, top), -1, np.int32)
   probs = np.zeros((num_frames, top), np.float32)
+  rel_out = np.full((num_frames, top, 3), np.nan, np.float32)
   if len(fi):
-    order = np.lexsort((ni, -p, fi))
+    verified = np.zeros(len(fi), bool) if rel is None else np.isfinite(rel[:, 0])
+    order = np.lexsort((ni, -p, ~verified, fi))
     fi, ni, p = fi[order], ni[order], p[order]
     starts = np.r_[0, np.nonzero(np.diff(fi))[0] + 1]
     rank = np.arange(len(fi)) - np.repeat(starts, np.diff(np.r_[starts, len(fi)]))
     keep = rank < top
     nodes[fi[keep], rank[keep]] = ni[keep]
     probs[fi[keep], rank[keep]] = p[keep]
-  return nodes, probs
+    if rel is not None:
+      rel_out[fi[keep], rank[keep]] = rel[order][keep]
+  return (nodes, probs) if rel is None else (nodes, probs, rel_out)
+
+
+def verified_probabilities(obs_probs, obs_relative, params: FusionParams):
+  """The detections' probabilities with the verified ones (a finite `obs_relative` `[..., 3]`)
+  raised to `metric_probability`: a place that the key-frame's geometry confirms is a strong
+  detection whatever the recogniser's score."""
+  if obs_relative is None:
+    return obs_probs
+  verified = jnp.isfinite(obs_relative[..., 0])
+  return jnp.where(verified, jnp.maximum(obs_probs, params.metric_probability), obs_probs)

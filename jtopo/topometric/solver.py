@@ -131,7 +131,7 @@ def objective(z, window: Window, params: FusionParams, H, match_weights=None, vo
   if vo is None:
     vo = cost.chain(window.anchor, window.increments)
   poses = window_poses(window, z, params)
-  fb = cost.place_terms(poses, window.targets, *match_weights, params)
+  fb = cost.place_terms(poses, window.targets, *match_weights, params, window.metric)
   dev = jnp.concatenate([jnp.zeros((1, 2), poses.dtype), poses[:, :2] - vo[:, :2]], axis=0)
   s_mask = jnp.concatenate([jnp.ones((1,), poses.dtype), window.valid])
   s = cost.smoothness_term(dev, H, s_mask)
@@ -179,8 +179,12 @@ def curvature_bound(window: Window, z, params: FusionParams, poses=None):
     poses = window_poses(window, z, params)
   dtype = poses.dtype
   a, b = cost.decay_weights(window.weights, params.lambda_tr, params.lambda_theta)
-  a = a / jnp.square(params.place_sigma_m)
-  b = b / jnp.square(params.place_sigma_yaw_rad)
+  sigma_tr, sigma_theta = params.place_sigma_m, params.place_sigma_yaw_rad
+  if window.metric is not None:
+    sigma_tr = jnp.where(window.metric > 0, params.metric_sigma_m, sigma_tr)
+    sigma_theta = jnp.where(window.metric > 0, params.metric_sigma_yaw_rad, sigma_theta)
+  a = a / jnp.square(sigma_tr)
+  b = b / jnp.square(sigma_theta)
   # sum_{j <= k} ||p_k - p_{j-1}||^2 by prefix sums (O(t_w), no [t_w, t_w] array), positions
   # taken relative to the anchor.
   rel = poses[:, :2] - window.anchor[:2]
@@ -258,7 +262,7 @@ def calibrate(increments, log_scale, yaw_rate):
 
 
 def block_update(state: SolverState, increments, targets, weights, params: FusionParams, H,
-                 certainty=None, failed=None):
+                 certainty=None, failed=None, metric=None):
   """Slides the window by `s = params.stride` new frames and re-solves it.
 
   Args:
@@ -269,6 +273,7 @@ def block_update(state: SolverState, increments, targets, weights, params: Fusio
     certainty: `[s]` how sure the matches are (re-localization); the weights by default.
     failed: `[s]` whether each increment replaced a VO tracking failure (`tracking`); none by
       default.
+    metric: `[s]` whether each match is metric (`cost.Window.metric`); none by default.
 
   Returns:
     `(state, out)` with out a dict: `finalized` `[s, 3]` the poses leaving the window (the
@@ -287,9 +292,10 @@ def block_update(state: SolverState, increments, targets, weights, params: Fusio
   predicted = cost.chain(state.poses[-1], cal)
   shift = lambda old, new: jnp.concatenate([old[s:], new.astype(dtype)], axis=0)
   failed = jnp.zeros((s,), dtype) if failed is None else failed.astype(dtype)
+  metric = jnp.zeros((s,), dtype) if metric is None else metric.astype(dtype)
   window = Window(anchor, shift(w.increments, cal), shift(w.targets, targets),
                   shift(w.weights, weights), shift(w.valid, jnp.ones((s,), dtype)),
-                  shift(w.failed, failed))
+                  shift(w.failed, failed), shift(w.metric, metric))
   z0 = shift(state.z, jnp.zeros((s, 3), dtype))
   kept = state.poses[s:]
   sure = weights if certainty is None else certainty.astype(dtype) * (weights > 0)
@@ -347,7 +353,8 @@ def _check_mode(mode: str):
 
 @functools.partial(jax.jit, static_argnames=("mode",))
 def fuse_matches(increments, targets, has_match, origin, params: FusionParams,
-                 mode: str = "default", certainty=None, failed=None) -> FusionResult:
+                 mode: str = "default", certainty=None, failed=None,
+                 metric=None) -> FusionResult:
   """Offline fusion of one sequence from per-frame matches (jitted; vmap it for many).
 
   Args:
@@ -362,6 +369,8 @@ def fuse_matches(increments, targets, has_match, origin, params: FusionParams,
       re-localization rule; the weights by default.
     failed: optional `[N - 1]` bool, the increments that replaced VO tracking failures
       (`tracking.fix_increments`): a window holding one may re-localize by a large turn.
+    metric: optional `[N]` bool, the matches whose target is a metric pose of the query
+      (`placefilter.match_from_belief`), weighed with `metric_sigma_*`.
 
   Returns:
     `FusionResult` with `[N, 3]` poses and filtered poses, `[N]` accepted flags, `[N - 1, 3]`
@@ -393,12 +402,16 @@ def fuse_matches(increments, targets, has_match, origin, params: FusionParams,
   c_b = jnp.concatenate([sure, jnp.zeros((pad,), dtype)]).reshape(num_blocks, s)
   failed = jnp.zeros((m,), dtype) if failed is None else jnp.asarray(failed).astype(dtype)
   f_b = jnp.concatenate([failed, jnp.zeros((pad,), dtype)]).reshape(num_blocks, s)
+  metric = (jnp.zeros((m,), dtype) if metric is None
+            else jnp.asarray(metric).astype(dtype)[1:])
+  mt_b = jnp.concatenate([metric, jnp.zeros((pad,), dtype)]).reshape(num_blocks, s)
 
   def step(state, xs):
-    inc, tgt, w, c, f = xs
-    return block_update(state, inc, tgt, w, params, H, c, f)
+    inc, tgt, w, c, f, mt = xs
+    return block_update(state, inc, tgt, w, params, H, c, f, mt)
 
-  state, out = jax.lax.scan(step, init_state(origin, params), (inc_b, tgt_b, w_b, c_b, f_b))
+  state, out = jax.lax.scan(step, init_state(origin, params),
+                            (inc_b, tgt_b, w_b, c_b, f_b, mt_b))
   finalized = jnp.concatenate([out["finalized"].reshape(-1, 3),
                                window_trajectory(state, params)], axis=0)
   finalized = finalized[params.window:params.window + m]
@@ -424,14 +437,16 @@ def fuse_batch(increments, targets, has_match, origin, params: FusionParams,
 
 @functools.partial(jax.jit, static_argnames=("mode",))
 def fuse_places(increments, obs_nodes, obs_probs, graph: placefilter.PlaceGraph, origin,
-                params: FusionParams, mode: str = "default") -> tuple[FusionResult,
-                                                                      matching.Matches]:
+                params: FusionParams, mode: str = "default",
+                obs_relative=None) -> tuple[FusionResult, matching.Matches]:
   """The whole fusion from detections, jitted: place filter (default mode) or delta, then solve.
 
   Args:
     increments: `[N - 1, 3]`; obs_nodes: `[N, M]` int node indices (-1: none); obs_probs:
       `[N, M]` (see `placefilter.observations_from_probs` / `observations_from_detections`);
     graph: `placefilter.build_graph` of the nodes (in the frame of `origin`); origin: `[3]`.
+    obs_relative: optional `[N, M, 3]` the query's pose in each detected node's frame where the
+      detection was verified, NaN where not (metric detections; default mode only).
 
   Returns:
     `(FusionResult, Matches)`: the fused trajectory and the per-frame matches it used.
@@ -446,9 +461,9 @@ def fuse_places(increments, obs_nodes, obs_probs, graph: placefilter.PlaceGraph,
   # The odometry's tracking failures are replaced before the filter and the solver see them.
   increments, failed = tracking.fix_increments(increments, params)
   m = placefilter.filter_places(increments, obs_nodes, obs_probs, graph, origin, params,
-                                smooth=params.filter_smooth)
+                                smooth=params.filter_smooth, obs_relative=obs_relative)
   return fuse_matches(increments, m.targets, m.weight, origin, params, mode,
-                      certainty=m.probability, failed=failed), m
+                      certainty=m.probability, failed=failed, metric=m.metric), m
 
 
 def prepare_inputs(increments, node_poses, *, place_probs=None, detections=None, origin=None,
@@ -457,8 +472,9 @@ def prepare_inputs(increments, node_poses, *, place_probs=None, detections=None,
 
   Returns:
     `(increments [N - 1, 3] float64, nodes [K, 3] float64, obs_nodes [N, M] int32,
-    obs_probs [N, M] float32, origin [3] float64)`; `M = params.filter_top` (1 in the paper
-    mode: its rule looks at the best node only).
+    obs_probs [N, M] float32, origin [3] float64, obs_relative)`; `M = params.filter_top` (1 in
+    the paper mode: its rule looks at the best node only); `obs_relative` `[N, M, 3]` float32
+    for metric detections (NaN where not verified), else None.
 
   Raises:
     FusionInputError: for any malformed input (never another exception for array inputs).
@@ -483,6 +499,7 @@ def prepare_inputs(increments, node_poses, *, place_probs=None, detections=None,
   if place_probs is not None and detections is not None:
     raise FusionInputError(None, "pass place_probs or detections, not both", key="place_probs")
   top = 1 if mode == "paper" else params.filter_top
+  obs_relative = None
   if place_probs is not None:
     probs = inputs.check_probabilities(place_probs, n, nodes.shape[0])
     obs_nodes, obs_probs = placefilter.observations_from_probs(probs, top)
@@ -491,12 +508,16 @@ def prepare_inputs(increments, node_poses, *, place_probs=None, detections=None,
     if detections is None:
       fi, ni, p = np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0)
     else:
-      if not isinstance(detections, (tuple, list)) or len(detections) != 3:
-        raise FusionInputError(None, "must be (frame_index, node_index, probabilities)",
-                               key="detections")
-      fi, ni, p = inputs.check_detections(*detections, n, nodes.shape[0])
-    obs_nodes, obs_probs = placefilter.observations_from_detections(fi, ni, p, n, top)
-  return inc, nodes, obs_nodes, obs_probs, origin
+      if not isinstance(detections, (tuple, list)) or len(detections) not in (3, 4):
+        raise FusionInputError(None, "must be (frame_index, node_index, probabilities[, "
+                               "relative])", key="detections")
+      fi, ni, p = inputs.check_detections(*detections[:3], n, nodes.shape[0])
+      if len(detections) == 4 and mode == "default":
+        obs_relative = inputs.check_relative(detections[3], len(fi))
+    obs = placefilter.observations_from_detections(fi, ni, p, n, top, relative=obs_relative)
+    obs_nodes, obs_probs = obs[:2]
+    obs_relative = obs[2] if obs_relative is not None else None
+  return inc, nodes, obs_nodes, obs_probs, origin, obs_relative
 
 
 def to_local(poses, origin):
@@ -515,7 +536,10 @@ def fuse_offline(increments, node_poses, *, place_probs=None, detections=None, o
     node_poses: `[K, 3]` poses of the topological map's nodes (LocNet's classes), world frame.
     place_probs: `[N, K]` per-frame node probabilities in [0, 1] (LocNet's softmax), or
     detections: `(frame_index [D], node_index [D], probabilities [D])`, sparse rows (row
-      indices into frames and nodes). Exactly one of the two, or neither (pure VO).
+      indices into frames and nodes), optionally with `relative [D, 3]` after them: metric
+      detections, the query's pose in the node's frame where the detection was verified
+      against the node's key-frame, NaN rows where not (the default mode's match target is
+      then that pose). Exactly one of the two, or neither (pure VO).
     origin: `[3]` the pose of frame 0 in the map's frame (zeros by default). It is fixed.
     params: `FusionParams` (the defaults are the default mode's values).
     mode: "default" (tracking-failure check, place filter, robust cost, calibration,
@@ -538,17 +562,19 @@ def fuse_offline(increments, node_poses, *, place_probs=None, detections=None, o
   >>> r.poses.shape, bool(r.accepted[5]), bool(0.0 < r.poses[5, 1] < 1.0)
   ((10, 3), True, True)
   """
-  inc, nodes, obs_nodes, obs_probs, origin = prepare_inputs(
+  inc, nodes, obs_nodes, obs_probs, origin, obs_relative = prepare_inputs(
       increments, node_poses, place_probs=place_probs, detections=detections, origin=origin,
       params=params, mode=mode)
   n = inc.shape[0] + 1
   if len(nodes) == 0:
     nodes = np.zeros((1, 3))
     obs_nodes = np.full_like(obs_nodes, -1)
+    obs_relative = None
   graph = placefilter.build_graph(to_local(nodes, origin), params.filter_neighbours)
   inc32 = jnp.asarray(inc, jnp.float32)
   out, _ = fuse_places(inc32, jnp.asarray(obs_nodes), jnp.asarray(obs_probs), graph,
-                       jnp.zeros(3, jnp.float32), params, mode)
+                       jnp.zeros(3, jnp.float32), params, mode,
+                       None if obs_relative is None else jnp.asarray(obs_relative))
   fused_inc = np.asarray(out.increments)
   if not np.isfinite(fused_inc).all() or not np.isfinite(np.asarray(out.filtered)).all():
     raise NumericalError("the fusion produced non-finite poses; check the odometry weights "

@@ -46,7 +46,8 @@ class StreamState:
     places: `placefilter.FilterState` (default mode; carried unused in the paper mode).
     pending_increments, pending_targets: `[stride, 3]` the frames since the last solve.
     pending_weights: `[stride]` their match weights; pending_certainty: `[stride]` their
-      belief mass; pending_failed: `[stride]` their VO tracking failures.
+      belief mass; pending_failed: `[stride]` their VO tracking failures; pending_metric:
+      `[stride]` whether their matches are metric.
     count: int32, frames pending (0 .. stride - 1).
     pose: `[3]` the current corrected pose (what `step` returned last).
     steps: `tracking.StepState`, the odometry's typical step (default mode).
@@ -58,6 +59,7 @@ class StreamState:
   pending_weights: Array
   pending_certainty: Array
   pending_failed: Array
+  pending_metric: Array
   count: Array
   pose: Array
   steps: tracking.StepState
@@ -75,18 +77,20 @@ def init(origin, graph: placefilter.PlaceGraph, params: FusionParams,
   return StreamState(core, placefilter.init(graph, origin, params),
                      jnp.zeros((s, 3), origin.dtype), jnp.zeros((s, 3), origin.dtype),
                      jnp.zeros((s,), origin.dtype), jnp.zeros((s,), origin.dtype),
-                     jnp.zeros((s,), origin.dtype), jnp.zeros((), jnp.int32), origin,
-                     tracking.init(origin.dtype))
+                     jnp.zeros((s,), origin.dtype), jnp.zeros((s,), origin.dtype),
+                     jnp.zeros((), jnp.int32), origin, tracking.init(origin.dtype))
 
 
 def step(state: StreamState, increment, obs_nodes, obs_probs, graph: placefilter.PlaceGraph,
-         params: FusionParams, mode: str = "default"):
+         params: FusionParams, mode: str = "default", obs_relative=None):
   """Advances by one frame.
 
   Args:
     state: the localizer state.
     increment: `[3]` the VO increment from the previous frame to this one.
     obs_nodes, obs_probs: `[M]` this frame's detections (node indices, -1 for none).
+    obs_relative: optional `[M, 3]` the query's pose in each detected node's frame where the
+      detection was verified, NaN where not (metric detections, default mode).
 
   Returns:
     `(state, pose [3], finalized)`: the corrected pose of this frame, and the increments of the
@@ -105,9 +109,14 @@ def step(state: StreamState, increment, obs_nodes, obs_probs, graph: placefilter
     return (state.replace(core=core, pose=out["filtered"]), out["filtered"],
             out["finalized"][None])
   steps, increment, failed = tracking.step(state.steps, increment, params)
+  if obs_relative is None:
+    obs_relative = jnp.full(obs_nodes.shape + (3,), jnp.nan, jnp.float32)
+  else:
+    obs_relative = jnp.asarray(obs_relative, jnp.float32)
+    obs_probs = placefilter.verified_probabilities(obs_probs, obs_relative, params)
   places, fout = placefilter.step(state.places, increment, obs_nodes, obs_probs, graph, params)
-  target, confident, mass, _ = placefilter.match_from_belief(fout["belief"], obs_nodes,
-                                                             obs_probs, graph, params)
+  target, confident, mass, _, metric = placefilter.match_from_belief(
+      fout["belief"], obs_nodes, obs_probs, graph, params, obs_relative)
   k = state.count
   inc = state.pending_increments.at[k].set(increment)
   tgt = state.pending_targets.at[k].set(target.astype(dtype))
@@ -115,11 +124,12 @@ def step(state: StreamState, increment, obs_nodes, obs_probs, graph: placefilter
       jnp.where(confident, mass * fout["weight"], 0.0).astype(dtype))
   sure = state.pending_certainty.at[k].set(jnp.where(confident, mass, 0.0).astype(dtype))
   fail = state.pending_failed.at[k].set(failed.astype(dtype))
+  met = state.pending_metric.at[k].set((confident & metric).astype(dtype))
   predicted = geometry.compose(state.pose, solver.calibrate(increment[None], state.core.log_scale,
                                                             state.core.yaw_rate)[0])
 
   def solve(core):
-    core, out = solver.block_update(core, inc, tgt, wts, params, H, sure, fail)
+    core, out = solver.block_update(core, inc, tgt, wts, params, H, sure, fail, met)
     return core, out["filtered"][-1], out["finalized_increments"]
 
   def wait(core):
@@ -128,7 +138,7 @@ def step(state: StreamState, increment, obs_nodes, obs_probs, graph: placefilter
   full = k == params.stride - 1
   core, pose, finalized = jax.lax.cond(full, solve, wait, state.core)
   count = jnp.where(full, 0, k + 1).astype(jnp.int32)
-  state = StreamState(core, places, inc, tgt, wts, sure, fail, count, pose, steps)
+  state = StreamState(core, places, inc, tgt, wts, sure, fail, met, count, pose, steps)
   return state, pose, finalized
 
 
@@ -148,8 +158,9 @@ def flush(state: StreamState, params: FusionParams, mode: str = "default"):
   wts = jnp.where(keep, state.pending_weights, 0.0)
   sure = jnp.where(keep, state.pending_certainty, 0.0)
   fail = jnp.where(keep, state.pending_failed, 0.0)
+  met = jnp.where(keep, state.pending_metric, 0.0)
   core, out = solver.block_update(state.core, inc, state.pending_targets, wts, params, H, sure,
-                                  fail)
+                                  fail, met)
   return jnp.concatenate([out["finalized_increments"], solver.window_increments(core, params)],
                          axis=0)
 
@@ -183,8 +194,12 @@ class StreamingLocalizer:
                                            top=self._top))
     self._flush = jax.jit(functools.partial(flush, params=params, mode=mode))
 
-  def step(self, increment, place_probs=None) -> np.ndarray:
+  def step(self, increment, place_probs=None, relative_poses=None) -> np.ndarray:
     """One frame: `increment` `[3]` VO motion since the last frame, `place_probs` `[K]` or None.
+
+    `relative_poses` `[K, 3]` (optional, with `place_probs`): the frame's pose in each node's
+    frame where the node's key-frame verified the detection, NaN rows elsewhere (metric
+    detections; see `fuse_offline`).
 
     Returns the corrected pose `[3]` of this frame (a numpy float64 array, world frame).
     """
@@ -193,9 +208,13 @@ class StreamingLocalizer:
     probs = (inputs.check_probabilities(np.reshape(np.asarray(place_probs), (1, -1)), 1,
                                         self.num_nodes)[0]
              if observed else np.zeros(self.num_nodes))
+    if relative_poses is None or not observed:
+      rel = np.full((self.num_nodes, 3), np.nan)
+    else:
+      rel = inputs.check_relative(relative_poses, self.num_nodes)
     self.state, pose, finalized = self._step(self.state, jnp.asarray(inc, jnp.float32),
                                              jnp.asarray(probs, jnp.float32), observed,
-                                             self.graph)
+                                             self.graph, jnp.asarray(rel, jnp.float32))
     self._increments.append(inc)
     if self.mode == "paper" or len(self._increments) % self.params.stride == 0:
       self._finalized.append(finalized)
@@ -218,8 +237,10 @@ class StreamingLocalizer:
     return geometry.accumulate_np(inc + delta, self._origin)
 
 
-def _step_probs(state, increment, probs, observed, graph, *, params, mode, top):
+def _step_probs(state, increment, probs, observed, graph, relative, *, params, mode, top):
   obs_nodes, obs_probs = placefilter.observations_from_probs(probs[None], top)
   obs_nodes = jnp.where(observed, obs_nodes[0], -1)
   obs_probs = jnp.where(observed, obs_probs[0], 0.0)
-  return step(state, increment, obs_nodes, obs_probs, graph, params, mode)
+  obs_relative = jnp.where((obs_nodes >= 0)[:, None], relative[jnp.maximum(obs_nodes, 0)],
+                           jnp.nan)
+  return step(state, increment, obs_nodes, obs_probs, graph, params, mode, obs_relative)
