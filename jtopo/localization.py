@@ -160,11 +160,12 @@ def _fuse_row(label, gt, origin, inc, nodes, params, lengths, *, place_probs=Non
 
 
 def write_fuse_inputs(folder, run, vo_poses: dict, node_poses, place_probs: dict,
-                      top_k: int = 8) -> list[str]:
+                      top_k: int = 8, verified: dict | None = None) -> list[str]:
   """Writes a run's fusion inputs in `experiments.fuse`'s formats, so the CLI can re-fuse them.
 
   `vo_<name>.csv` (absolute route CSVs), `places_<name>.csv` (the `top_k` most probable nodes
-  of every frame), `nodes.csv` and `gt.csv`. Returns the file names.
+  of every frame), `places_<name>_pnp.csv` for the metric detections `verified[name]`
+  (`verified_detections`), `nodes.csv` and `gt.csv`. Returns the file names.
   """
   from jtopo import poses as poses_lib
   folder = pathlib.Path(folder)
@@ -188,7 +189,35 @@ def write_fuse_inputs(folder, run, vo_poses: dict, node_poses, place_probs: dict
     rows = [f"{frames[i]},{j},{probs[i, j]:.6g}\n" for i in range(len(frames)) for j in idx[i]
             if probs[i, j] > 0]
     put(f"places_{name}.csv", "frame,node,probability\n" + "".join(rows))
+  for name, (fi, ni, p, rel) in (verified or {}).items():
+    rows = [f"{frames[i]},{j},{q:.6g}," + (",".join(f"{v:.6f}" for v in r)
+                                          if np.isfinite(r).all() else ",,") + "\n"
+            for i, j, q, r in zip(fi, ni, p, rel)]
+    put(f"places_{name}_pnp.csv", "frame,node,probability,x_m,y_m,yaw_rad\n" + "".join(rows))
   return names
+
+
+def verified_detections(route, run, topomap, probs, top_k: int = 5, say=print):
+  """Metric detections of `run`: each frame's `top_k` most probable nodes of `probs` `[N, K]`
+  verified by ORB RGB-D PnP against the nodes' key-frames
+  (`jtopo.models.classical.orb_rgbd_relative_poses`, with its tracking of the last verified
+  key-frame); `(frame_index, node_index, probabilities, relative)` for `fuse_offline`."""
+  from jtopo.models import classical
+  t0 = time.time()
+  k = min(top_k, probs.shape[1])
+  cand = np.argsort(-probs, axis=1, kind="stable")[:, :k]
+  cand = np.where(np.take_along_axis(probs, cand, 1) > 0, cand, -1)
+  map_frames = list(route.map_run.iter_rgb())
+  intr = route.intrinsics
+  cand, rel, _ = classical.orb_rgbd_relative_poses(
+      list(run.iter_rgb()), [map_frames[i] for i in topomap.node_frames],
+      [route.map_run.load_depth_m(i) for i in topomap.node_frames], cand,
+      (intr["fx"], intr["fy"], intr["cx"], intr["cy"]), axes=route.camera_se2)
+  fi, j = np.nonzero(cand >= 0)
+  ni = cand[fi, j]
+  say(f"verified {100 * np.mean(np.isfinite(rel[..., 0]).any(1)):.1f} % of the frames "
+      f"({time.time() - t0:.0f} s)")
+  return fi, ni, probs[fi, ni], rel[fi, j]
 
 
 def _classical_inputs(route, run, topomap, say):
@@ -273,12 +302,28 @@ def run_topometric(config: ml_collections.ConfigDict, workdir, say=print) -> dic
                           place_probs=places)
     rows.append(row)
     trajectories[key] = traj
+  # Metric detections: the place candidates verified against their key-frames' depth.
+  verified = {}
+  if route.intrinsics and route.map_run.has_depth and config.verify_places:
+    say("LocNet's candidates:")
+    verified["locnet"] = verified_detections(route, run, topomap, probs, say=say)
+    say("HOG's candidates:")
+    verified["hog"] = verified_detections(route, run, topomap, hog_probs, say=say)
+    more = [(f"{nets['vonet'].method} + LocNet, verified", "vonet+locnet_pnp",
+             vo_inc["vonet"], verified["locnet"])]
+    if orb_inc is not None:
+      more.append(("ORB RGB-D + HOG, verified", "orb_rgbd+hog_pnp", orb_inc, verified["hog"]))
+    for label, key, inc, det in more:
+      row, traj = _fuse_row(label, gt, origin, inc, topomap.node_poses, params, lengths,
+                            detections=det)
+      rows.append(row)
+      trajectories[key] = traj
   vo_abs = {name: geometry.accumulate_np(inc, origin) for name, inc in vo_inc.items()}
   if orb_inc is not None:
     vo_abs["orb_rgbd"] = geometry.accumulate_np(orb_inc, origin)
   fuse_dir = workdir / f"fuse_inputs_{run.name}"
   write_fuse_inputs(fuse_dir, run, vo_abs, topomap.node_poses,
-                    {"locnet": probs, "hog": hog_probs})
+                    {"locnet": probs, "hog": hog_probs}, verified=verified)
   v = trajectories["vonet"]
   accepted = v["accepted"]
   _save_csv(workdir / f"topometric_{run.name}.csv", run.frames, run.trajectory.timestamps_s,

@@ -210,3 +210,31 @@ def test_verification_finds_the_relative_pose_in_a_rendered_room():
   _, rel, inl = C.orb_rgbd_relative_poses([noise], [keys[0][0]], [keys[0][1]], [[0]],
                                           intrinsics)
   assert np.isnan(rel).all() and not inl.any()
+
+
+def test_main_job_verifies_the_candidates_of_a_recogniser():
+  """`localization.verified_detections` (Table 5's verified rows) on a clean rendered route:
+  with the nearest node as the only candidate, the verified rows give the query's pose."""
+  from experiments.configs import vonet
+  from jtopo import localization, sim
+  from jtopo.data import keyframes
+  kw = {**dict(vonet.get_config("smoke").route_kwargs), "size": (128, 96)}
+  route = sim.default_route(**kw, depth=True, query_conditions="clean", progress=False)
+  run = route.query_run
+  topomap = keyframes.TopologicalMap.load(route)
+  gt = np.asarray(run.poses)
+  nearest = np.argmin(np.linalg.norm(topomap.node_poses[None, :, :2] - gt[:, None, :2],
+                                     axis=-1), axis=1)
+  probs = np.zeros((len(run), topomap.num_nodes))
+  probs[np.arange(len(run)), nearest] = 0.8
+  fi, ni, p, rel = localization.verified_detections(route, run, topomap, probs,
+                                                    say=lambda *a: None)
+  # The recogniser's candidates keep their probability, the tracked key-frames get 0.
+  assert set(np.unique(p).tolist()) <= {0.0, 0.8}
+  ok = np.isfinite(rel[:, 0])
+  assert ok.sum() >= len(run) // 3
+  measured = geometry.compose_np(topomap.node_poses[ni[ok]], rel[ok])
+  assert np.median(np.linalg.norm(measured[:, :2] - gt[fi[ok], :2], axis=1)) < 0.3
+  out = solver.fuse_offline(geometry.increments_np(gt), topomap.node_poses,
+                            detections=(fi, ni, p, rel), origin=gt[0], params=P)
+  assert np.median(_err(out.poses, gt)) < 0.3

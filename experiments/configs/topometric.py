@@ -42,6 +42,9 @@ def get_config(arg: str = "quick"):
   c.workdirs = ml_collections.ConfigDict({name: "" for name in ("vonet", "locnet") +
                                           VO_BASELINES})
   c.eval_lengths_m = ()
+  # Table 5's "verified" rows (routes with depth): LocNet's and HOG's candidates verified by
+  # ORB RGB-D PnP against their key-frames, the fusion matching the measured poses.
+  c.verify_places = True
   # jtopo.topometric.FusionParams, starting from its tuned default-mode values.
   c.fusion = ml_collections.ConfigDict(
       {f.name: f.default for f in dataclasses.fields(topometric.FusionParams)})
