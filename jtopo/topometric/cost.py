@@ -101,6 +101,9 @@ class FusionParams:
                                        "[rad]", lo=0.0, open_lo=True)
   metric_probability: float = _param(0.9, "place filter: probability a verified detection "
                                      "counts as, at least", lo=0.0, hi=1.0)
+  metric_node_weight: float = _param(0.3, "factor on the weight of a match that is not "
+                                     "verified where the detections are metric (their "
+                                     "verification failed)", lo=0.0, hi=1.0)
   robust_scale: float = _param(3.0, "Cauchy kernel scale of the place terms, in standard "
                                "deviations", lo=0.0, open_lo=True)
   filter_obs_gain: float = _param(30.0, "place filter: likelihood gain of a detection "

@@ -349,9 +349,11 @@ def filter_places(increments, obs_nodes, obs_probs, graph: PlaceGraph, origin,
   increments = jnp.asarray(increments, jnp.float32)
   obs_nodes = jnp.asarray(obs_nodes, jnp.int32)
   obs_probs = jnp.asarray(obs_probs, jnp.float32)
+  node_weight = 1.0
   if obs_relative is not None:
     obs_relative = jnp.asarray(obs_relative, jnp.float32)
     obs_probs = verified_probabilities(obs_probs, obs_relative, params)
+    node_weight = params.metric_node_weight
   else:
     obs_relative = jnp.full(obs_nodes.shape + (3,), jnp.nan, jnp.float32)
   state0 = init(graph, origin, params)
@@ -386,6 +388,7 @@ def filter_places(increments, obs_nodes, obs_probs, graph: PlaceGraph, origin,
                                              for a, b in zip(first, found))
   confident = confident.at[0].set(False)
   share = jnp.concatenate([jnp.zeros((1,), weights.dtype), weights])
+  share = share * jnp.where(metric, 1.0, node_weight)
   return Matches(target, confident, jnp.where(confident, mass, 0.0),
                  jnp.where(confident, node % graph.num_nodes, -1),
                  jnp.where(confident, mass * share, 0.0), confident & metric)
