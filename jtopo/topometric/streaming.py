@@ -82,7 +82,7 @@ def init(origin, graph: placefilter.PlaceGraph, params: FusionParams,
 
 
 def step(state: StreamState, increment, obs_nodes, obs_probs, graph: placefilter.PlaceGraph,
-         params: FusionParams, mode: str = "default", obs_relative=None):
+         params: FusionParams, mode: str = "default", obs_relative=None, checked=None):
   """Advances by one frame.
 
   Args:
@@ -91,6 +91,8 @@ def step(state: StreamState, increment, obs_nodes, obs_probs, graph: placefilter
     obs_nodes, obs_probs: `[M]` this frame's detections (node indices, -1 for none).
     obs_relative: optional `[M, 3]` the query's pose in each detected node's frame where the
       detection was verified, NaN where not (metric detections, default mode).
+    checked: whether this frame's detections went through verification (a match that is not
+      verified then weighs `metric_node_weight`); by default, whether `obs_relative` is given.
 
   Returns:
     `(state, pose [3], finalized)`: the corrected pose of this frame, and the increments of the
@@ -109,6 +111,8 @@ def step(state: StreamState, increment, obs_nodes, obs_probs, graph: placefilter
     return (state.replace(core=core, pose=out["filtered"]), out["filtered"],
             out["finalized"][None])
   steps, increment, failed = tracking.step(state.steps, increment, params)
+  if checked is None:
+    checked = obs_relative is not None
   if obs_relative is None:
     obs_relative = jnp.full(obs_nodes.shape + (3,), jnp.nan, jnp.float32)
   else:
@@ -120,8 +124,9 @@ def step(state: StreamState, increment, obs_nodes, obs_probs, graph: placefilter
   k = state.count
   inc = state.pending_increments.at[k].set(increment)
   tgt = state.pending_targets.at[k].set(target.astype(dtype))
+  node_weight = jnp.where(checked & ~metric, params.metric_node_weight, 1.0)
   wts = state.pending_weights.at[k].set(
-      jnp.where(confident, mass * fout["weight"], 0.0).astype(dtype))
+      jnp.where(confident, mass * fout["weight"] * node_weight, 0.0).astype(dtype))
   sure = state.pending_certainty.at[k].set(jnp.where(confident, mass, 0.0).astype(dtype))
   fail = state.pending_failed.at[k].set(failed.astype(dtype))
   met = state.pending_metric.at[k].set((confident & metric).astype(dtype))
@@ -199,7 +204,9 @@ class StreamingLocalizer:
 
     `relative_poses` `[K, 3]` (optional, with `place_probs`): the frame's pose in each node's
     frame where the node's key-frame verified the detection, NaN rows elsewhere (metric
-    detections; see `fuse_offline`).
+    detections; see `fuse_offline`). Give it (all NaN if need be) on every frame whose
+    detections went through verification: there a match that is not verified weighs
+    `metric_node_weight`, as offline.
 
     Returns the corrected pose `[3]` of this frame (a numpy float64 array, world frame).
     """
@@ -214,7 +221,8 @@ class StreamingLocalizer:
       rel = inputs.check_relative(relative_poses, self.num_nodes)
     self.state, pose, finalized = self._step(self.state, jnp.asarray(inc, jnp.float32),
                                              jnp.asarray(probs, jnp.float32), observed,
-                                             self.graph, jnp.asarray(rel, jnp.float32))
+                                             self.graph, jnp.asarray(rel, jnp.float32),
+                                             relative_poses is not None)
     self._increments.append(inc)
     if self.mode == "paper" or len(self._increments) % self.params.stride == 0:
       self._finalized.append(finalized)
@@ -237,10 +245,12 @@ class StreamingLocalizer:
     return geometry.accumulate_np(inc + delta, self._origin)
 
 
-def _step_probs(state, increment, probs, observed, graph, relative, *, params, mode, top):
+def _step_probs(state, increment, probs, observed, graph, relative, checked, *, params, mode,
+                top):
   obs_nodes, obs_probs = placefilter.observations_from_probs(probs[None], top)
   obs_nodes = jnp.where(observed, obs_nodes[0], -1)
   obs_probs = jnp.where(observed, obs_probs[0], 0.0)
   obs_relative = jnp.where((obs_nodes >= 0)[:, None], relative[jnp.maximum(obs_nodes, 0)],
                            jnp.nan)
-  return step(state, increment, obs_nodes, obs_probs, graph, params, mode, obs_relative)
+  return step(state, increment, obs_nodes, obs_probs, graph, params, mode, obs_relative,
+              checked)
