@@ -116,9 +116,10 @@ def time_streaming(mode: str, params, steps: int = 2000) -> dict:
   state = loc.state
   inc = jnp.array([0.8, 0.0, 0.001], jnp.float32)
   pj = jnp.asarray(probs, jnp.float32)
+  rel = jnp.full((k, 3), jnp.nan, jnp.float32)  # no metric detections
   for i in range(steps):
     t0 = time.perf_counter()
-    state, pose, _ = loc._step(state, inc, pj, i % 10 == 0, loc.graph)
+    state, pose, _ = loc._step(state, inc, pj, i % 10 == 0, loc.graph, rel, False)
     pose.block_until_ready()
     raw.append(time.perf_counter() - t0)
   raw, cls = np.asarray(raw[100:]) * 1e3, np.asarray(cls[100:]) * 1e3
