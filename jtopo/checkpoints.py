@@ -41,6 +41,7 @@ import os
 import pathlib
 import shutil
 import threading
+import time
 from typing import Any
 
 import jax
@@ -265,7 +266,7 @@ class Checkpoints:
     # The first failing item raises while Orbax's threads still write the others: let them
     # end before deleting what they wrote, else they recreate the half-written step.
     for t in set(threading.enumerate()) - before:
-      t.join(timeout=30)
+      _join_thread(t, timeout_s=30.0)
     _remove_partial_steps(self.directory, step)
     raise CheckpointError(self.directory / str(step), f"writing the checkpoint failed: "
                           f"{e.strerror or e}; the earlier checkpoints "
@@ -478,3 +479,17 @@ def load(workdir, *, step: int | None = None) -> Loaded:
   finally:
     ckpts.close()
   return Loaded(model_def, params, model_state, meta, int(step))
+
+
+def _join_thread(t: threading.Thread, timeout_s: float) -> None:
+  """`t.join(timeout_s)`, also for a thread that `threading.enumerate` lists while it is still
+  starting (its `join` raises until it runs)."""
+  deadline = time.monotonic() + timeout_s
+  while True:
+    try:
+      t.join(timeout=max(0.0, deadline - time.monotonic()))
+      return
+    except RuntimeError:  # started by Orbax but not yet running
+      if time.monotonic() >= deadline:
+        return
+      time.sleep(0.01)

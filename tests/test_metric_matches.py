@@ -238,3 +238,30 @@ def test_main_job_verifies_the_candidates_of_a_recogniser():
   out = solver.fuse_offline(geometry.increments_np(gt), topomap.node_poses,
                             detections=(fi, ni, p, rel), origin=gt[0], params=P)
   assert np.median(_err(out.poses, gt)) < 0.3
+
+
+def test_main_job_writes_the_verified_detections_for_the_cli(tmp_path):
+  """`localization.write_fuse_inputs` with metric detections: `places_<name>_pnp.csv`, which
+  `experiments.fuse` fuses to the array call's result."""
+  from jtopo import localization
+  truth, inc, nodes, (fi, ni, p, rel) = _metric_workload()
+
+  class Run:  # what write_fuse_inputs reads of a route's run
+    frames = np.arange(N) + 7
+
+    class trajectory:
+      timestamps_s = np.arange(N) * 0.1
+
+    poses = truth
+
+  vo = geometry.accumulate_np(inc, truth[0])
+  names = localization.write_fuse_inputs(tmp_path, Run, {"vo": vo}, nodes, {},
+                                         verified={"hog": (fi, ni, p, rel)})
+  assert {"nodes.csv", "gt.csv", "vo_vo.csv", "places_hog_pnp.csv"} <= set(names)
+  det = inputs.read_detections_csv(tmp_path / "places_hog_pnp.csv")
+  np.testing.assert_array_equal(det.frames, Run.frames[fi])
+  np.testing.assert_allclose(det.relative, rel, atol=1e-6)
+  got = fuse.fuse_files(tmp_path / "vo_vo.csv", tmp_path / "nodes.csv",
+                        tmp_path / "places_hog_pnp.csv", tmp_path / "out.csv", params=P)
+  want = solver.fuse_offline(inc, nodes, detections=(fi, ni, p, rel), origin=truth[0], params=P)
+  np.testing.assert_allclose(got.poses, want.poses, atol=1e-3)
