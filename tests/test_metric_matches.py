@@ -212,6 +212,22 @@ def test_verification_finds_the_relative_pose_in_a_rendered_room():
   assert np.isnan(rel).all() and not inl.any()
 
 
+def test_verification_equalises_a_dark_foggy_query():
+  intrinsics = (250.0, 250.0, 160.0, 120.0)
+  key_pose, query_pose = np.array([-6.0, 0.0, 0.0]), np.array([-5.6, 0.3, 0.05])
+  key, depth = _render_room(key_pose, intrinsics)
+  # Dusk and fog: an eighth of the contrast, lifted towards a grey haze.
+  query = (0.12 * _render_room(query_pose, intrinsics)[0] + 30).astype(np.uint8)
+  want = geometry.between_np(key_pose, query_pose)
+  _, rel, inl = C.orb_rgbd_relative_poses([query], [key], [depth], [[0]], intrinsics)
+  np.testing.assert_allclose(rel[0, 0, :2], want[:2], atol=0.05)
+  np.testing.assert_allclose(rel[0, 0, 2], want[2], atol=np.radians(0.5))
+  # Without the equalisation too few keypoints are found to verify the place.
+  _, raw, _ = C.orb_rgbd_relative_poses([query], [key], [depth], [[0]], intrinsics,
+                                        contrast_clip=None)
+  assert np.isnan(raw).all()
+
+
 def test_main_job_verifies_the_candidates_of_a_recogniser():
   """`localization.verified_detections` (Table 5's verified rows) on a clean rendered route:
   with the nearest node as the only candidate, the verified rows give the query's pose."""

@@ -63,13 +63,20 @@ def _camera_matrix(intrinsics: Sequence[float]) -> np.ndarray:
 
 
 class _OrbMatcher:
-  """ORB keypoints with Lowe's ratio test on Hamming distances."""
+  """ORB keypoints with Lowe's ratio test on Hamming distances.
 
-  def __init__(self, n_features: int, ratio: float):
+  `contrast_clip`: where not None, each frame's grey levels are first equalised by CLAHE
+  (contrast-limited adaptive histogram equalisation, 4x4 tiles, this clip limit), so a dark or
+  foggy frame yields keypoints and descriptors comparable with a clean one's.
+  """
+
+  def __init__(self, n_features: int, ratio: float, contrast_clip: float | None = None):
     self.n_features = n_features
     self._orbs = {}
     self.matcher = cv2.BFMatcher(cv2.NORM_HAMMING)
     self.ratio = ratio
+    self._clahe = (None if contrast_clip is None else
+                   cv2.createCLAHE(clipLimit=float(contrast_clip), tileGridSize=(4, 4)))
 
   def _orb(self, shape):
     # ORB's default 31-pixel patch and border leave almost no detection area in small frames
@@ -83,6 +90,8 @@ class _OrbMatcher:
 
   def detect(self, img):
     gray = _gray(_as_uint8(img))
+    if self._clahe is not None:
+      gray = self._clahe.apply(np.ascontiguousarray(gray))
     kps, desc = self._orb(gray.shape).detectAndCompute(gray, None)
     pts = np.array([k.pt for k in kps], np.float64).reshape(-1, 2)
     return pts, desc
@@ -257,14 +266,17 @@ def orb_rgbd_relative_poses(query_frames: Sequence[np.ndarray],
                             n_features: int = 3000, ratio: float = 0.8,
                             min_depth_m: float = 0.1, max_depth_m: float = 40.0,
                             ransac_px: float = 2.0, max_distance_m: float = 4.0,
-                            min_inliers: int = 20, axes="kitti"):
+                            min_inliers: int = 20, contrast_clip: float | None = 2.0,
+                            axes="kitti"):
   """Geometric verification of place candidates: each query frame's pose in a key-frame's.
 
   For every query frame i and candidate key-frame `candidates[i, j]` (-1: none), the key-frame's
   ORB keypoints are back-projected with its depth and PnP + RANSAC finds the query camera
   (as `orb_rgbd_vo` does between consecutive frames). A candidate with at least `min_inliers`
   inliers within `max_distance_m` of the key-frame is verified: the recogniser's place is
-  right, and the pose says where the query stands and looks relative to it.
+  right, and the pose says where the query stands and looks relative to it. Both frames are
+  equalised by CLAHE first (`contrast_clip`; None: not), since a query run at dusk or in fog
+  has a third of the mapping run's contrast and otherwise yields too few keypoints to verify.
 
   Tracking: the key-frames are in the order of the mapping run, so after a frame verified
   against key-frame k (the one with the most inliers), the next frame also tries k and the
@@ -286,7 +298,7 @@ def orb_rgbd_relative_poses(query_frames: Sequence[np.ndarray],
   n, m = given.shape
   extra = track + 1
   cand = np.concatenate([given, np.full((n, extra), -1, np.int64)], axis=1)
-  orb = _OrbMatcher(n_features, ratio)
+  orb = _OrbMatcher(n_features, ratio, contrast_clip)
   keys = {}
   rel = np.full(cand.shape + (3,), np.nan)
   inliers = np.zeros(cand.shape, np.int64)
