@@ -26,6 +26,7 @@ lengths scaled to the route (Tables 1-2). Without `--route` the default ViZDoom 
                        verified by ORB + PnP against its key-frame's depth; where at least
                        20 keypoints agree, the query's pose in the node's frame (x_m, y_m,
                        yaw_rad; empty where not verified)
+  places_seqslam_pnp.csv  places_seqslam.csv verified in the same way
   inputs.json          what was written, the route, its conditions and the inputs' quality
 """
 
@@ -143,6 +144,8 @@ def write_metric_detections_csv(path, frames, nodes, probabilities, relative):
 
 
 VERIFIED_SUFFIX = "_pnp"
+# The recognisers whose candidates `write_fusion_inputs` verifies (routes with depth).
+VERIFIED_SOURCES = ("hog", "seqslam")
 
 
 def write_verified_places(route, out_dir, source: str = "hog", run_name: str = "query_run",
@@ -324,9 +327,11 @@ def write_fusion_inputs(route, out_dir, run_name: str = "query_run", vo: bool = 
       say(f"{method}: t_err_percent {row['t_err_percent']:.2f}, r_err_deg_per_m "
           f"{row['r_err_deg_per_m']:.4f}, ATE {row['ate_m']:.2f} m ({time.time() - t0:.0f} s)")
 
-  if route.map_run.has_depth and "hog" in places:
-    key = f"hog{VERIFIED_SUFFIX}"
-    places[key] = write_verified_places(route, out, "hog", run_name, say=say)
+  for source in VERIFIED_SOURCES:
+    if not (route.map_run.has_depth and source in places):
+      continue
+    key = f"{source}{VERIFIED_SUFFIX}"
+    places[key] = write_verified_places(route, out, source, run_name, say=say)
     files.append(places[key]["file"])
     rows.append({"method": places[key]["method"], "task": "place",
                  "accuracy_1m_percent": places[key]["accuracy_1m_percent"],

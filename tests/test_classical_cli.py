@@ -62,7 +62,7 @@ def test_fuse_inputs_writes_every_file(fuse_inputs):
   assert sorted(p.name for p in fuse_inputs.iterdir()) == sorted(summary["files"]) == sorted([
       "nodes.csv", "gt.csv", "vo_orb_rgbd.csv", "vo_orb_mono.csv", "vo_truth_scale1.5.csv",
       "places_hog.csv", "places_seqslam.csv", "places_hog_frames.csv", "places_hog_pnp.csv",
-      "inputs.json"])
+      "places_seqslam_pnp.csv", "inputs.json"])
   # --json gets the same summary.
   assert json.loads((fuse_inputs.parent / "summary.json").read_text()) == summary
 
@@ -148,7 +148,8 @@ def test_fuse_inputs_summary_states_the_quality(depth_route, fuse_inputs):
   assert summary["route"] == str(depth_route.root) and summary["run"] == "query_run"
   assert summary["conditions"]["monsters"] is True  # the `both` query conditions
   assert summary["frames"] == len(depth_route.query_run)
-  assert sorted(summary["places"]) == ["hog", "hog_frames", "hog_pnp", "seqslam"]
+  assert sorted(summary["places"]) == ["hog", "hog_frames", "hog_pnp", "seqslam",
+                                      "seqslam_pnp"]
   for row in summary["places"].values():
     assert 0 <= row["accuracy_1m_percent"] <= 100
   assert sorted(summary["odometry"]) == ["orb_mono", "orb_rgbd", "truth_scale1.5"]

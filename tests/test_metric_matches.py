@@ -237,7 +237,7 @@ def test_main_job_verifies_the_candidates_of_a_recogniser():
   kw = {**dict(vonet.get_config("smoke").route_kwargs), "size": (128, 96)}
   route = sim.default_route(**kw, depth=True, query_conditions="clean", progress=False)
   run = route.query_run
-  topomap = keyframes.TopologicalMap.load(route)
+  topomap = keyframes.load_or_select(route)
   gt = np.asarray(run.poses)
   nearest = np.argmin(np.linalg.norm(topomap.node_poses[None, :, :2] - gt[:, None, :2],
                                      axis=-1), axis=1)

@@ -50,6 +50,7 @@ PLACES = {"hog": "HOG against the key-frames",
           "hog_pnp": "HOG, each candidate verified by ORB RGB-D PnP against its key-frame "
                      "(metric detections: the query's pose where verified)",
           "seqslam": "SeqSLAM",
+          "seqslam_pnp": "SeqSLAM, each candidate verified as hog_pnp's",
           "hog_frames": "HOG against all frames of a place",
           "oracle": "the node nearest the true position (a perfect recogniser)"}
 ORACLE_PROBABILITY = 0.9
@@ -105,11 +106,14 @@ def ensure_inputs(inputs_dir: pathlib.Path, route_dir: pathlib.Path, wad: str, m
     classical.write_fusion_inputs(route, inputs_dir, say=say)
     (inputs_dir / READY).touch()
   summary = json.loads((inputs_dir / classical.INPUTS_JSON).read_text())
-  key = f"hog{classical.VERIFIED_SUFFIX}"
-  if key not in summary["places"]:  # a workload written before the verified detections
+  for source in classical.VERIFIED_SOURCES:
+    key = f"{source}{classical.VERIFIED_SUFFIX}"
+    if key in summary["places"] or source not in summary["places"]:
+      continue
+    # A workload written before these verified detections.
     route = ensure_route(route_dir, wad, map_name, condition, frames)
     if route.map_run.has_depth:
-      summary["places"][key] = classical.write_verified_places(route, inputs_dir, "hog",
+      summary["places"][key] = classical.write_verified_places(route, inputs_dir, source,
                                                                say=say)
       atomic.write_text(inputs_dir / classical.INPUTS_JSON,
                         json.dumps(summary, indent=2) + "\n")
