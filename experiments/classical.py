@@ -44,14 +44,8 @@ from jtopo import atomic, geometry, metrics
 from jtopo.errors import JtopoError
 
 
-def _intrinsics(route):
-  k = route.intrinsics
-  if not k:
-    raise JtopoError(f"{route.root}/route.json: no camera intrinsics; ORB VO needs fx, fy, cx, cy")
-  return (k["fx"], k["fy"], k["cx"], k["cy"])
-
-
 def run(route, run_name: str = "query_run", vo: bool = True, say=print) -> dict:
+  from jtopo import localization
   from jtopo.models import classical
   from jtopo.train import evaluation
 
@@ -69,7 +63,7 @@ def run(route, run_name: str = "query_run", vo: bool = True, say=print) -> dict:
     say(f"{name}: {100 * acc:.1f} % within 1 m ({time.time() - t0:.0f} s)")
   if vo:
     lengths = evaluation.segment_lengths(float(metrics.trajectory_distances(gt)[-1]))
-    K = _intrinsics(route)
+    K = localization.camera_intrinsics(route)
     runs = [("ORB mono (GT scale, optimistic)",
              lambda: classical.orb_mono_vo(query_frames, K, classical.step_lengths(gt),
                                            axes=route.camera_se2))]
@@ -117,30 +111,12 @@ def _absolute(gt: np.ndarray, inc: np.ndarray) -> np.ndarray:
   return np.array(geometry.compose(gt[0], geometry.accumulate(inc)), np.float64)
 
 
-def write_nodes_csv(path, node_poses):
-  """`node,x_m,y_m,yaw_rad` with ids 0..K-1 (the format of `topometric.read_nodes_csv`)."""
-  lines = ["node,x_m,y_m,yaw_rad"]
-  lines += [f"{k},{x:.6f},{y:.6f},{yaw:.9f}" for k, (x, y, yaw) in enumerate(node_poses)]
-  atomic.write_text(path, "\n".join(lines) + "\n")
-
-
 def write_detections_csv(path, frames, nodes, probabilities):
   """`frame,node,probability`, `nodes`/`probabilities` `[N, k]` for the N `frames`."""
-  lines = ["frame,node,probability"]
-  for f, ns, ps in zip(frames, nodes, probabilities):
-    lines += [f"{int(f)},{int(n)},{float(p):.6g}" for n, p in zip(ns, ps)]
-  atomic.write_text(path, "\n".join(lines) + "\n")
-
-
-def write_metric_detections_csv(path, frames, nodes, probabilities, relative):
-  """`frame,node,probability,x_m,y_m,yaw_rad`: as `write_detections_csv`, with `relative`
-  `[N, k, 3]` the frame's pose in each node's frame (NaN: not verified, empty fields)."""
-  lines = ["frame,node,probability,x_m,y_m,yaw_rad"]
-  for f, ns, ps, rs in zip(frames, nodes, probabilities, relative):
-    for n, p, r in zip(ns, ps, rs):
-      pose = ",".join(f"{v:.6f}" for v in r) if np.isfinite(r).all() else ",,"
-      lines.append(f"{int(f)},{int(n)},{float(p):.6g},{pose}")
-  atomic.write_text(path, "\n".join(lines) + "\n")
+  from jtopo import topometric
+  nodes = np.asarray(nodes)
+  topometric.write_detections_csv(path, np.repeat(np.asarray(frames), nodes.shape[1]), nodes,
+                                  probabilities)
 
 
 VERIFIED_SUFFIX = "_pnp"
@@ -158,13 +134,10 @@ def write_verified_places(route, out_dir, source: str = "hog", run_name: str = "
   with a verified candidate, and the position and heading errors of the verified poses
   (`node ⊕ relative` against the truth: what the fusion is told).
   """
-  from jtopo import topometric
+  from jtopo import localization, topometric
   from jtopo.data import keyframes
-  from jtopo.models import classical
 
-  mapping, query = route.map_run, route[run_name]
-  if not mapping.has_depth:
-    raise JtopoError(f"{route.root}: the mapping run has no depth; verification needs it")
+  query = route[run_name]
   t0 = time.time()
   src = os.path.join(os.fspath(out_dir), f"places_{source}.csv")
   det = topometric.read_detections_csv(src)
@@ -174,20 +147,15 @@ def write_verified_places(route, out_dir, source: str = "hog", run_name: str = "
   n = len(query)
   top = int(np.max(np.bincount(fi, minlength=n))) if len(fi) else 1
   cand, probs = topometric.placefilter.observations_from_detections(fi, ni, p, n, top)
-  map_frames = list(mapping.iter_rgb())
-  cand, rel, _ = classical.orb_rgbd_relative_poses(
-      list(query.iter_rgb()), [map_frames[i] for i in topomap.node_frames],
-      [mapping.load_depth_m(i) for i in topomap.node_frames], cand, _intrinsics(route),
-      axes=route.camera_se2)
+  cand, rel, _ = localization.verify_candidates(route, query, topomap, cand)
   # The tracked candidates the recogniser did not propose get probability 0 (the recogniser
   # said nothing of them); the fusion weighs a verified detection by the verification.
   probs = np.concatenate([probs, np.zeros((n, cand.shape[1] - probs.shape[1]), probs.dtype)], 1)
   name = f"places_{source}{VERIFIED_SUFFIX}.csv"
-  keep = [np.nonzero(c >= 0)[0] for c in cand]
-  write_metric_detections_csv(os.path.join(os.fspath(out_dir), name), query.frames,
-                              [c[k] for c, k in zip(cand, keep)],
-                              [q[k] for q, k in zip(probs, keep)],
-                              [r[k] for r, k in zip(rel, keep)])
+  fi, j = np.nonzero(cand >= 0)
+  topometric.write_detections_csv(os.path.join(os.fspath(out_dir), name),
+                                  np.asarray(query.frames)[fi], cand[fi, j], probs[fi, j],
+                                  rel[fi, j])
   gt = np.asarray(query.poses, np.float64)
   ok = np.isfinite(rel[..., 0]) & (cand >= 0)
   measured = geometry.compose_np(topomap.node_poses[np.maximum(cand, 0)],
@@ -251,7 +219,7 @@ def write_fusion_inputs(route, out_dir, run_name: str = "query_run", vo: bool = 
     The `inputs.json` summary: files, route, conditions, the place accuracy within 1 m of each
     recogniser's best node and the KITTI errors of each odometry; `rows` as `run` gives them.
   """
-  from jtopo import poses
+  from jtopo import localization, poses, topometric
   from jtopo.data import keyframes
   from jtopo.models import classical
   from jtopo.train import evaluation
@@ -282,7 +250,7 @@ def write_fusion_inputs(route, out_dir, run_name: str = "query_run", vo: bool = 
       raise JtopoError(f"{path}: cannot write ({e.strerror})") from None
     files.append(name)
 
-  put("nodes.csv", write_nodes_csv, topomap.node_poses)
+  put("nodes.csv", topometric.write_nodes_csv, topomap.node_poses)
   put("gt.csv", poses.write_route_csv, poses.RouteTrajectory(frames, stamps, gt))
   say(f"{len(topomap.node_poses)} nodes, {len(gt)} {run_name} frames -> {out}")
 
@@ -305,7 +273,7 @@ def write_fusion_inputs(route, out_dir, run_name: str = "query_run", vo: bool = 
 
   if vo:
     lengths = evaluation.segment_lengths(float(metrics.trajectory_distances(gt)[-1]))
-    K = _intrinsics(route)
+    K = localization.camera_intrinsics(route)
     runs = []
     if query.has_depth:
       runs.append(("orb_rgbd", "ORB RGB-D + PnP", lambda: classical.orb_rgbd_vo(

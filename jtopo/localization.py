@@ -168,17 +168,12 @@ def write_fuse_inputs(folder, run, vo_poses: dict, node_poses, place_probs: dict
   (`verified_detections`), `nodes.csv` and `gt.csv`. Returns the file names.
   """
   from jtopo import poses as poses_lib
+  from jtopo import topometric
   folder = pathlib.Path(folder)
   folder.mkdir(parents=True, exist_ok=True)
   frames, stamps = np.asarray(run.frames), np.asarray(run.trajectory.timestamps_s)
-  names = []
-
-  def put(name, text):
-    atomic.write_text(folder / name, text)
-    names.append(name)
-
-  put("nodes.csv", "node,x_m,y_m,yaw_rad\n" + "".join(
-      f"{k},{x:.6f},{y:.6f},{t:.9f}\n" for k, (x, y, t) in enumerate(node_poses)))
+  names = ["nodes.csv"]
+  topometric.write_nodes_csv(folder / "nodes.csv", node_poses)
   for name, p in {"gt": np.asarray(run.poses, np.float64), **vo_poses}.items():
     fname = "gt.csv" if name == "gt" else f"vo_{name}.csv"
     poses_lib.write_route_csv(folder / fname, poses_lib.RouteTrajectory(frames, stamps, p))
@@ -186,15 +181,38 @@ def write_fuse_inputs(folder, run, vo_poses: dict, node_poses, place_probs: dict
   for name, probs in place_probs.items():
     k = min(top_k, probs.shape[1])
     idx = np.argsort(-probs, axis=1, kind="stable")[:, :k]
-    rows = [f"{frames[i]},{j},{probs[i, j]:.6g}\n" for i in range(len(frames)) for j in idx[i]
-            if probs[i, j] > 0]
-    put(f"places_{name}.csv", "frame,node,probability\n" + "".join(rows))
+    fi, j = np.nonzero(np.take_along_axis(probs, idx, 1) > 0)
+    ni = idx[fi, j]
+    topometric.write_detections_csv(folder / f"places_{name}.csv", frames[fi], ni,
+                                    probs[fi, ni])
+    names.append(f"places_{name}.csv")
   for name, (fi, ni, p, rel) in (verified or {}).items():
-    rows = [f"{frames[i]},{j},{q:.6g}," + (",".join(f"{v:.6f}" for v in r)
-                                          if np.isfinite(r).all() else ",,") + "\n"
-            for i, j, q, r in zip(fi, ni, p, rel)]
-    put(f"places_{name}_pnp.csv", "frame,node,probability,x_m,y_m,yaw_rad\n" + "".join(rows))
+    topometric.write_detections_csv(folder / f"places_{name}_pnp.csv", frames[fi], ni, p, rel)
+    names.append(f"places_{name}_pnp.csv")
   return names
+
+
+def camera_intrinsics(route) -> tuple[float, float, float, float]:
+  """`(fx, fy, cx, cy)` of a route's camera, for the ORB methods."""
+  k = route.intrinsics
+  if not k:
+    raise RouteError(os.path.join(os.fspath(route.root), "route.json"),
+                     "no camera intrinsics; the ORB methods need fx, fy, cx, cy")
+  return (k["fx"], k["fy"], k["cx"], k["cy"])
+
+
+def verify_candidates(route, run, topomap, candidates):
+  """`jtopo.models.classical.orb_rgbd_relative_poses` of `run`'s frames against the key-frames
+  of `topomap` (the mapping run's frames and depth): `(candidates, relative, inliers)` for the
+  candidate node indices `[N, M]` (-1: none)."""
+  from jtopo.models import classical
+  if not route.map_run.has_depth:
+    raise RouteError(route.root, "the mapping run has no depth; verification needs it")
+  map_frames = list(route.map_run.iter_rgb())
+  return classical.orb_rgbd_relative_poses(
+      list(run.iter_rgb()), [map_frames[i] for i in topomap.node_frames],
+      [route.map_run.load_depth_m(i) for i in topomap.node_frames], candidates,
+      camera_intrinsics(route), axes=route.camera_se2)
 
 
 def verified_detections(route, run, topomap, probs, top_k: int = 5, say=print):
@@ -202,17 +220,11 @@ def verified_detections(route, run, topomap, probs, top_k: int = 5, say=print):
   verified by ORB RGB-D PnP against the nodes' key-frames
   (`jtopo.models.classical.orb_rgbd_relative_poses`, with its tracking of the last verified
   key-frame); `(frame_index, node_index, probabilities, relative)` for `fuse_offline`."""
-  from jtopo.models import classical
   t0 = time.time()
   k = min(top_k, probs.shape[1])
   cand = np.argsort(-probs, axis=1, kind="stable")[:, :k]
   cand = np.where(np.take_along_axis(probs, cand, 1) > 0, cand, -1)
-  map_frames = list(route.map_run.iter_rgb())
-  intr = route.intrinsics
-  cand, rel, _ = classical.orb_rgbd_relative_poses(
-      list(run.iter_rgb()), [map_frames[i] for i in topomap.node_frames],
-      [route.map_run.load_depth_m(i) for i in topomap.node_frames], cand,
-      (intr["fx"], intr["fy"], intr["cx"], intr["cy"]), axes=route.camera_se2)
+  cand, rel, _ = verify_candidates(route, run, topomap, cand)
   fi, j = np.nonzero(cand >= 0)
   ni = cand[fi, j]
   say(f"verified {100 * np.mean(np.isfinite(rel[..., 0]).any(1)):.1f} % of the frames "
@@ -235,10 +247,9 @@ def _classical_inputs(route, run, topomap, say):
   inc = None
   if run.has_depth and route.intrinsics:
     t0 = time.time()
-    k = route.intrinsics
     inc = np.asarray(classical.orb_rgbd_vo(
-        query_frames, [run.load_depth_m(i) for i in range(len(run))],
-        (k["fx"], k["fy"], k["cx"], k["cy"]), axes=route.camera_se2), np.float64)
+        query_frames, [run.load_depth_m(i) for i in range(len(run))], camera_intrinsics(route),
+        axes=route.camera_se2), np.float64)
     say(f"ORB RGB-D odometry ({time.time() - t0:.0f} s)")
   return probs, inc
 

@@ -158,6 +158,23 @@ def test_metric_detection_files(tmp_path):
       inputs.read_detections_csv(path)
 
 
+def test_detection_and_node_files_round_trip(tmp_path):
+  rel = np.array([[0.1, -0.2, 0.05], [np.nan] * 3, [1.5, 0.25, -0.3]])
+  inputs.write_detections_csv(tmp_path / "det.csv", [3, 3, 7], [1, 2, 0], [0.5, 0.2, 1.0], rel)
+  det = inputs.read_detections_csv(tmp_path / "det.csv")
+  assert det.frames.tolist() == [3, 3, 7] and det.nodes.tolist() == [1, 2, 0]
+  np.testing.assert_allclose(det.probabilities, [0.5, 0.2, 1.0])
+  np.testing.assert_allclose(det.relative, rel, atol=1e-6)
+  inputs.write_detections_csv(tmp_path / "plain.csv", [4], [9], [0.25])
+  det = inputs.read_detections_csv(tmp_path / "plain.csv")
+  assert det.relative is None and det.nodes.tolist() == [9]
+  nodes = np.array([[1.0, -2.0, 0.5], [3.25, 4.0, -3.0]])
+  inputs.write_nodes_csv(tmp_path / "nodes.csv", nodes)
+  got = inputs.read_nodes_csv(tmp_path / "nodes.csv")
+  assert got.ids.tolist() == [0, 1]
+  np.testing.assert_allclose(got.poses, nodes, atol=1e-6)
+
+
 def _plain(tmp_path):
   path = tmp_path / "plain.csv"
   path.write_text("frame,node,probability\n3,1,0.5\n")

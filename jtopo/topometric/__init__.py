@@ -20,7 +20,8 @@ per-frame localizer.
 from jtopo.topometric import (cost, inputs, loess, matching, paper, placefilter, relocalize,
                               solver, streaming, tracking)
 from jtopo.topometric.cost import FusionParams, Window, cost_terms, topometric_cost
-from jtopo.topometric.inputs import Detections, Nodes, read_detections_csv, read_nodes_csv
+from jtopo.topometric.inputs import (Detections, Nodes, read_detections_csv, read_nodes_csv,
+                                     write_detections_csv, write_nodes_csv)
 from jtopo.topometric.loess import loess_smooth, smoother_matrix
 from jtopo.topometric.matching import Matches, matches_from_detections, matches_from_probs
 from jtopo.topometric.placefilter import (PlaceGraph, build_graph, filter_places,
@@ -33,7 +34,8 @@ __all__ = [
     "cost", "inputs", "loess", "matching", "paper", "placefilter", "relocalize", "solver",
     "streaming", "tracking",
     "FusionParams", "Window", "cost_terms", "topometric_cost",
-    "Detections", "Nodes", "read_detections_csv", "read_nodes_csv",
+    "Detections", "Nodes", "read_detections_csv", "read_nodes_csv", "write_detections_csv",
+    "write_nodes_csv",
     "loess_smooth", "smoother_matrix",
     "Matches", "matches_from_detections", "matches_from_probs",
     "PlaceGraph", "build_graph", "filter_places", "observations_from_detections",

@@ -28,7 +28,7 @@ import math
 
 import numpy as np
 
-from jtopo import poses
+from jtopo import atomic, poses
 from jtopo.errors import FusionInputError
 
 NODES_HEADER = ("node", "x_m", "y_m", "yaw_rad")
@@ -169,6 +169,33 @@ def read_detections_csv(path) -> Detections:
   return Detections(np.asarray(frames, np.int64), np.asarray(nodes, np.int64),
                     np.asarray(probs, np.float64), np.asarray(lines, np.int64), str(path),
                     np.asarray(rel, np.float64).reshape(-1, 3) if metric else None)
+
+
+def write_nodes_csv(path, node_poses) -> None:
+  """Writes `node,x_m,y_m,yaw_rad` with ids 0..K-1 for `node_poses` `[K, 3]`, the file
+  `read_nodes_csv` reads back. Atomic."""
+  lines = [",".join(NODES_HEADER)]
+  lines += [f"{k},{x:.6f},{y:.6f},{yaw:.9f}"
+            for k, (x, y, yaw) in enumerate(np.asarray(node_poses, np.float64))]
+  atomic.write_text(path, "\n".join(lines) + "\n")
+
+
+def write_detections_csv(path, frames, nodes, probabilities, relative=None) -> None:
+  """Writes a detection file that `read_detections_csv` reads back: one row a detection,
+  `frames[i], nodes[i], probabilities[i]` (flat arrays of equal length), and with `relative`
+  `[D, 3]` the metric form (a NaN row: not verified, its fields empty). Atomic."""
+  from jtopo import atomic
+  frames, nodes = np.asarray(frames).reshape(-1), np.asarray(nodes).reshape(-1)
+  probabilities = np.asarray(probabilities, np.float64).reshape(-1)
+  header = DETECTIONS_HEADER if relative is None else METRIC_DETECTIONS_HEADER
+  lines = [",".join(header)]
+  rel = None if relative is None else np.asarray(relative, np.float64).reshape(-1, 3)
+  for i, (f, n, p) in enumerate(zip(frames, nodes, probabilities)):
+    row = f"{int(f)},{int(n)},{float(p):.6g}"
+    if rel is not None:
+      row += "," + ",".join(f"{v:.6f}" if np.isfinite(rel[i]).all() else "" for v in rel[i])
+    lines.append(row)
+  atomic.write_text(path, "\n".join(lines) + "\n")
 
 
 def _where(det: Detections, i: int) -> dict:
