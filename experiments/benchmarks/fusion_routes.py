@@ -10,12 +10,13 @@ and fuses every odometry (ORB RGB-D, true steps x1.5 with yaw noise) with every 
 recogniser (HOG against the nodes' key-frames; as extras SeqSLAM, HOG against all mapping
 frames of a node's place, `hog_pnp` and `seqslam_pnp`, HOG's and SeqSLAM's candidates verified
 by ORB RGB-D PnP against their key-frames (metric detections), and `oracle`, the node nearest
-the true position: the bound of any recogniser of these key-frames) by `experiments.fuse.fuse_files` in the default and the
-paper mode, with the default parameters (no per-route tuning). The table and the JSON give, per
-row: the odometry's KITTI errors, each mode's fused KITTI errors, the improvement (VO t % over
-fused t %), the share of frames within 1 m and 2 m of the truth, the ATE and the matches used.
-KITTI errors are at segment lengths scaled to the route (`jtopo.train.evaluation.segment_lengths`
-of its path length, as Table 5), the ATE is `jtopo.metrics.ate` without alignment.
+the true position: the bound of any recogniser of these key-frames) by
+`experiments.fuse.fuse_files` in the default and the paper mode, with the default parameters
+(no per-route tuning). The table and the JSON give, per row: the odometry's KITTI errors, each
+mode's fused KITTI errors, the improvement (VO t % over fused t %), the share of frames within
+1 m and 2 m of the truth, the ATE and the matches used. KITTI errors are at segment lengths
+scaled to the route (`jtopo.train.evaluation.segment_lengths` of its path length, as Table 5),
+the ATE is `jtopo.metrics.ate` without alignment.
 
 The work folder holds `routes/<wad>_<map>_<condition>` (the rendered routes),
 `fusion_workloads/<...>` (the inputs, complete when `READY` is there) and `fused/<...>` (the

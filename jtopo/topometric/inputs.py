@@ -184,7 +184,6 @@ def write_detections_csv(path, frames, nodes, probabilities, relative=None) -> N
   """Writes a detection file that `read_detections_csv` reads back: one row a detection,
   `frames[i], nodes[i], probabilities[i]` (flat arrays of equal length), and with `relative`
   `[D, 3]` the metric form (a NaN row: not verified, its fields empty). Atomic."""
-  from jtopo import atomic
   frames, nodes = np.asarray(frames).reshape(-1), np.asarray(nodes).reshape(-1)
   probabilities = np.asarray(probabilities, np.float64).reshape(-1)
   header = DETECTIONS_HEADER if relative is None else METRIC_DETECTIONS_HEADER
@@ -193,7 +192,7 @@ def write_detections_csv(path, frames, nodes, probabilities, relative=None) -> N
   for i, (f, n, p) in enumerate(zip(frames, nodes, probabilities)):
     row = f"{int(f)},{int(n)},{float(p):.6g}"
     if rel is not None:
-      row += "," + ",".join(f"{v:.6f}" if np.isfinite(rel[i]).all() else "" for v in rel[i])
+      row += "," + (",".join(f"{v:.6f}" for v in rel[i]) if np.isfinite(rel[i]).all() else ",,")
     lines.append(row)
   atomic.write_text(path, "\n".join(lines) + "\n")
 
