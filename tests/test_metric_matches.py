@@ -92,6 +92,27 @@ def test_a_verified_match_targets_the_measured_pose():
   np.testing.assert_allclose(np.asarray(target), nodes[3], atol=1e-6)
 
 
+def test_the_nearest_verified_key_frame_of_the_place_gives_the_pose():
+  nodes = np.stack([np.arange(10) * 2.0, np.zeros(10), np.zeros(10)], 1)
+  graph = placefilter.build_graph(nodes, 8)
+  belief = jnp.zeros(20).at[3].set(1.0)
+  # Node 3 is the best candidate; node 4 (2 m on, within filter_radius) and node 8 (far) are
+  # verified too. Node 4's key-frame is nearer the query (0.4 m against 1.9 m), so its
+  # measurement gives the pose, not node 3's; node 8 is another place and is never used.
+  obs_nodes = jnp.array([3, 4, 8], jnp.int32)
+  obs_probs = jnp.array([0.8, 0.1, 0.1])
+  rel = jnp.array([[1.9, 0.3, 0.1], [-0.4, 0.1, 0.05], [0.0, 0.0, 0.0]])
+  target, confident, _, state, metric = placefilter.match_from_belief(
+      belief, obs_nodes, obs_probs, graph, P, rel)
+  assert bool(confident) and bool(metric) and int(state) == 3
+  np.testing.assert_allclose(np.asarray(target), [7.6, 0.1, 0.05], atol=1e-6)
+  # Where the best candidate itself is not verified the match stays the node's.
+  target, _, _, _, metric = placefilter.match_from_belief(
+      belief, obs_nodes, obs_probs, graph, P, rel.at[0].set(jnp.nan))
+  assert not bool(metric)
+  np.testing.assert_allclose(np.asarray(target), nodes[3], atol=1e-6)
+
+
 def test_metric_matches_remove_the_offset_of_the_nodes():
   """The nodes lie 0.3 m off the route: node matches leave that offset, metric ones do not."""
   truth, inc, nodes, det = _metric_workload()

@@ -308,7 +308,9 @@ def match_from_belief(belief, obs_nodes, obs_probs, graph: PlaceGraph, params: F
   or its reverse, as the belief says the robot travels. The recogniser says where, the filter
   says whether (and which way). Where the best candidate's detection is verified
   (`obs_relative` `[M, 3]` finite: the query's pose in the node's frame), the target is that
-  pose, `node ⊕ relative`, and `metric` is True.
+  pose, `node ⊕ relative`, and `metric` is True; where other candidates within
+  `filter_radius` node spacings of it are verified too, the one the query stands nearest
+  (the smallest measured offset) gives the pose.
   """
   k = graph.num_nodes
   ok = (obs_nodes >= 0) & (obs_probs > 0)
@@ -325,6 +327,15 @@ def match_from_belief(belief, obs_nodes, obs_probs, graph: PlaceGraph, params: F
   metric = jnp.zeros((), bool)
   if obs_relative is not None:
     slot = j % obs_nodes.shape[0]
+    # Of the verified candidates at the best one's place, the one with the smallest measured
+    # offset gives the pose: PnP against distant features places the query the worse the
+    # farther it stands from the key-frame.
+    verified = ok & jnp.isfinite(obs_relative[:, 0])
+    d2 = jnp.sum((graph.poses[nodes, :2] - graph.poses[nodes[slot], :2]) ** 2, axis=-1)
+    same_place = verified & (d2 <= radius_m ** 2) & verified[slot]
+    offset2 = jnp.sum(jnp.where(verified[:, None], obs_relative[:, :2], 0.0) ** 2, axis=-1)
+    slot = jnp.where(jnp.any(same_place),
+                     jnp.argmin(jnp.where(same_place, offset2, jnp.inf)), slot)
     rel = obs_relative[slot]
     metric = ok[slot] & jnp.isfinite(rel[0])
     measured = geometry.compose(graph.poses[nodes[slot]], jnp.where(metric, rel, 0.0))
