@@ -3,6 +3,7 @@
 import json
 import math
 
+import numpy as np
 import pytest
 
 from experiments.benchmarks import verification
@@ -56,3 +57,25 @@ def test_bad_input_is_one_line_naming_it(route, tmp_path, capsys):
   assert verification.main([str(flat.root)]) == 2
   err = capsys.readouterr().err
   assert "route.json" in err and "depth" in err
+
+
+def test_detection_errors_by_offset_from_the_key_frame(tmp_path):
+  from jtopo import geometry, poses, topometric
+  truth = np.stack([np.arange(8) * 0.5, np.zeros(8), np.zeros(8)], 1)
+  nodes = np.array([[0.0, 0.0, 0.0], [3.0, 0.0, 0.0]])
+  poses.write_route_csv(tmp_path / "gt.csv", poses.RouteTrajectory(
+      np.arange(8), np.arange(8) * 0.1, truth))
+  topometric.write_nodes_csv(tmp_path / "nodes.csv", nodes)
+  # Every frame against node 0 (its offset is its x): exact poses within 1 m of the key-frame,
+  # 0.5 m off beyond; frame 0 against node 1 as well, not verified.
+  rel = geometry.between_np(np.repeat(nodes[:1], 8, 0), truth)
+  rel[truth[:, 0] >= 1.0, 1] += 0.5
+  topometric.write_detections_csv(tmp_path / "places_x_pnp.csv", np.r_[np.arange(8), 0],
+                                  np.r_[np.zeros(8, int), 1], np.full(9, 0.5),
+                                  np.r_[rel, np.full((1, 3), np.nan)])
+  (row,) = verification.detection_errors(tmp_path)
+  assert (row["workload"], row["places"], row["verified"]) == (tmp_path.name, "x_pnp", 8)
+  assert (row["n_0_1m"], row["n_1_2m"], row["n_2_3m"], row["n_3_4m"]) == (2, 2, 2, 2)
+  assert row["error_0_1m"] == pytest.approx(0.0, abs=1e-6)
+  for k in ("error_1_2m", "error_2_3m", "error_3_4m"):
+    assert row[k] == pytest.approx(0.5, abs=1e-6)

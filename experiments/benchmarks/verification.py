@@ -15,6 +15,12 @@ reports per route:
   power by contrast quartile, and by distance-to-key-frame quartile: whether a property of the
                  frame tells a frame that cannot be verified from one that is refuted
 
+With `--workdir` (a `fusion_routes` workdir) it also reads each workload's metric detection
+files (`fusion_workloads/*/places_*_pnp.csv`, a recogniser's candidates as verified) and prints
+the position error of their verified poses against `gt.csv`, by the measured offset of the
+query from the key-frame (0-1, 1-2, 2-3, 3-4 m): how far from its key-frame a pose can be
+trusted.
+
   python -m experiments.benchmarks.verification ROUTE [ROUTE ...] [--step 3] [--run query_run]
   python -m experiments.benchmarks.verification --workdir runs/fusion_routes   # its routes/*
 
@@ -34,6 +40,7 @@ from experiments.benchmarks import common
 from jtopo.errors import ConfigError, JtopoError, RouteError
 
 QUARTILES = ("q1", "q2", "q3", "q4")
+OFFSET_BINS_M = (0.0, 1.0, 2.0, 3.0, 4.0)
 
 
 def _quartile_power(values, verified) -> list[float]:
@@ -102,6 +109,32 @@ def measure(route_dir, run_name: str = "query_run", step: int = 3, far_m: float 
   return row
 
 
+def detection_errors(inputs_dir) -> list[dict]:
+  """Per metric detection file of a fusion workload (`places_*_pnp.csv` beside `gt.csv` and
+  `nodes.csv`): its verified poses' position error by the measured offset from the key-frame."""
+  from jtopo import geometry, poses, topometric
+
+  inputs_dir = pathlib.Path(inputs_dir)
+  gt = poses.read_route_csv(inputs_dir / "gt.csv")
+  nodes = topometric.read_nodes_csv(inputs_dir / "nodes.csv")
+  rows = []
+  for path in sorted(inputs_dir.glob("places_*_pnp.csv")):
+    det = topometric.read_detections_csv(path)
+    fi, ni, _, rel = topometric.inputs.resolve_detections(det, gt.frames, nodes)
+    ok = np.isfinite(rel[:, 0])
+    measured = geometry.compose_np(nodes.poses[ni[ok]], rel[ok])
+    err = np.linalg.norm(measured[:, :2] - gt.poses[fi[ok], :2], axis=1)
+    offset = np.linalg.norm(rel[ok, :2], axis=1)
+    row = {"workload": inputs_dir.name, "places": path.stem[len("places_"):],
+           "verified": int(ok.sum())}
+    for lo, hi in zip(OFFSET_BINS_M[:-1], OFFSET_BINS_M[1:]):
+      sel = (offset >= lo) & ((offset < hi) | (hi == OFFSET_BINS_M[-1]))
+      row[f"n_{lo:g}_{hi:g}m"] = int(sel.sum())
+      row[f"error_{lo:g}_{hi:g}m"] = float(np.median(err[sel])) if sel.any() else float("nan")
+    rows.append(row)
+  return rows
+
+
 COLUMNS = [("route", "route", "s"), ("frames_tested", "frames", "d"),
            ("power_percent", "power %", ".1f"), ("false_percent", "false %", ".1f"),
            ("error_median_m", "error m", ".2f"), ("error_over_2m_percent", "> 2 m %", ".1f"),
@@ -109,6 +142,11 @@ COLUMNS = [("route", "route", "s"), ("frames_tested", "frames", "d"),
            ("contrast_median", "contrast", ".1f")]
 COLUMNS += [(f"power_contrast_{q}_percent", f"power, contrast {q} %", ".1f") for q in QUARTILES]
 COLUMNS += [(f"power_distance_{q}_percent", f"power, distance {q} %", ".1f") for q in QUARTILES]
+ERROR_COLUMNS = [("workload", "workload", "s"), ("places", "places", "s"),
+                 ("verified", "verified", "d")]
+for _lo, _hi in zip(OFFSET_BINS_M[:-1], OFFSET_BINS_M[1:]):
+  ERROR_COLUMNS += [(f"n_{_lo:g}_{_hi:g}m", f"n {_lo:g}-{_hi:g} m", "d"),
+                    (f"error_{_lo:g}_{_hi:g}m", f"error m, {_lo:g}-{_hi:g} m", ".2f")]
 
 
 def main(argv=None) -> int:
@@ -129,21 +167,30 @@ def main(argv=None) -> int:
   if args.workdir is not None:
     routes += sorted(d for d in (pathlib.Path(args.workdir) / "routes").glob("*")
                      if (d / "route.json").exists())
-  rows = []
+  rows, errors = [], []
   try:
     if not routes:
       raise ConfigError(None, "no route folders given (ROUTE ... or --workdir with routes/)",
                         key="routes")
     for r in routes:
       rows.append(measure(r, args.run, args.step, args.far_m))
+    if args.workdir is not None:
+      for d in sorted((pathlib.Path(args.workdir) / "fusion_workloads").glob("*")):
+        if (d / "gt.csv").exists():
+          errors += detection_errors(d)
   except JtopoError as e:
     print(f"error: {e}", file=sys.stderr)
     return 2
   print()
   common.print_table(rows, COLUMNS, title=f"geometric verification of the nearest and a far "
                      f"key-frame (one frame in {args.step} of {args.run})")
+  if errors:
+    print()
+    common.print_table(errors, ERROR_COLUMNS, title="position error (median) of the verified "
+                       "detections by the measured offset from the key-frame")
   path = common.write_json(args.json, {"benchmark": "verification", "run": args.run,
-                                       "step": args.step, "far_m": args.far_m, "rows": rows})
+                                       "step": args.step, "far_m": args.far_m, "rows": rows,
+                                       "detection_errors": errors})
   print(f"wrote {path}")
   return 0
 
