@@ -67,7 +67,7 @@ def measure(route_dir, run_name: str = "query_run", step: int = 3, far_m: float 
   route = route_lib.Route.open(route_dir)
   if not route.map_run.has_depth:
     raise RouteError(pathlib.Path(route_dir) / "route.json",
-                      "the mapping run has no depth; render the route with --depth")
+                     "the mapping run has no depth; render the route with --depth")
   intrinsics = localization.camera_intrinsics(route)
   run = route[run_name]
   topomap = keyframes.load_or_select(route)
@@ -79,8 +79,7 @@ def measure(route_dir, run_name: str = "query_run", step: int = 3, far_m: float 
   far_ok = np.linalg.norm(topomap.node_poses[far, :2] - truth[:, :2], axis=1) >= far_m
   candidates = np.stack([right, np.where(far_ok, far, -1)], axis=1)
   images = [run.load_rgb(int(i)) for i in frames]
-  map_frames = list(route.map_run.iter_rgb())
-  keys = [map_frames[i] for i in topomap.node_frames]
+  keys = [route.map_run.load_rgb(int(i)) for i in topomap.node_frames]
   depths = [route.map_run.load_depth_m(int(i)) for i in topomap.node_frames]
   _, rel, _ = classical.orb_rgbd_relative_poses(images, keys, depths, candidates, intrinsics,
                                                 axes=route.camera_se2, track=0)
