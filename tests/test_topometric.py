@@ -401,6 +401,55 @@ def test_gradients_match_finite_differences():
     np.testing.assert_allclose(gz, _finite_diff(obj, z), rtol=1e-5, atol=1e-5)
 
 
+def test_the_gram_form_of_s_is_the_masked_smoothness_of_a_full_window():
+  """The solver's fast S (the window's Gram matrix) gives the value, gradient and Hessian of the
+  general masked S on a window with every slot valid, and is not used on a window with
+  virtual slots (the first solves of a trajectory), where the two differ."""
+  with enable_x64():
+    rng = np.random.default_rng(5)
+    params = FusionParams(window=8, stride=2)
+    w = jax.tree.map(lambda a: jnp.asarray(a, jnp.float64), _random_window(rng, 8, np.float64))
+    H = cost.window_smoother(params, jnp.float64)
+    gram = cost.window_gram(params, jnp.float64)
+    general = lambda zz: solver.objective(zz, w, params, H)
+    fast = lambda zz: solver.objective(zz, w, params, H, gram=gram)
+    z = jnp.asarray(rng.standard_normal((8, 3)))
+    assert float(fast(z)) == pytest.approx(float(general(z)), rel=1e-12)
+    np.testing.assert_allclose(np.asarray(jax.grad(fast)(z)), np.asarray(jax.grad(general)(z)),
+                               rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(jax.hessian(fast)(z)),
+                               np.asarray(jax.hessian(general)(z)), rtol=1e-10, atol=1e-12)
+    # By hand: sum over x and y of d^T G d, G = (I - H)^T (I - H) without the anchor.
+    d = np.asarray(rng.standard_normal((2, 8)))
+    a = np.eye(9) - np.asarray(H)
+    s = sum(float(np.sum((a @ np.concatenate([[0.0], row])) ** 2)) for row in d)
+    assert float(cost.gram_form(jnp.asarray(d), gram)) == pytest.approx(s, rel=1e-12)
+    # A window that still has virtual slots takes the general form in `solve_window`.
+    part = w.replace(valid=jnp.asarray([0.0] * 4 + [1.0] * 4))
+    zp = z * part.valid[:, None]
+    poses = solver.window_poses(part, zp, params)
+    dev = (poses[:, :2] - cost.chain(part.anchor, part.increments)[:, :2]).T
+    s_general = float(cost.correction_smoothness(part, poses, H))
+    assert abs(float(cost.gram_form(dev, gram)) - s_general) > 0.01 * s_general
+    z_solved = jax.jit(lambda z0: solver.solve_window(part, z0, params, H))(zp)
+    ref = _solve_general(part, zp, params, H)
+    np.testing.assert_allclose(np.asarray(z_solved), np.asarray(ref), rtol=1e-9, atol=1e-12)
+
+
+def _solve_general(window, z0, params, H):
+  """`solver.solve_window` with the general S (its sgd step size and momentum recomputed)."""
+  root_l = jnp.sqrt(solver.curvature_bound(window, z0, params))
+  root_mu = jnp.sqrt(2.0)
+  lr = params.learning_rate * 4.0 / (root_l + root_mu) ** 2
+  momentum = ((root_l - root_mu) / (root_l + root_mu)) ** 2
+  grad = jax.grad(lambda zz: solver.objective(zz, window, params, H))
+  z, v = z0, jnp.zeros_like(z0)
+  for _ in range(params.iterations):
+    v = momentum * v + grad(z)
+    z = z - lr * v
+  return z
+
+
 def test_curvature_bound_bounds_the_hessian():
   with enable_x64():
     rng = np.random.default_rng(4)

@@ -336,6 +336,41 @@ def smoothness_term(translations, H, mask=None):
   return jnp.sum(sq if mask is None else mask * sq)
 
 
+@jax.custom_jvp
+def gram_form(columns, gram):
+  """`sum_c x_c^T G x_c` over the rows x_c of `columns` `[c, n]`, `G` `[n, n]` symmetric.
+
+  The smoothness term of a window whose slots are all valid is this form of its translation
+  corrections with `window_gram` (`||(I - H) D||^2 = tr(D^T (I - H)^T (I - H) D)`): one product
+  by G instead of H's product forward and its transpose backward. The product is a fused
+  multiply-reduce over `[c, n, n]`, which XLA:CPU runs several times faster than a dot with two
+  columns; its input is materialised first, so XLA does not fuse (and repeat) the computation
+  of the corrections into each of its `n` rows.
+  """
+  return jnp.sum(columns * _gram_product(columns, gram))
+
+
+def _gram_product(columns, gram):
+  columns = jax.lax.optimization_barrier(columns)
+  return jnp.sum(columns[:, :, None] * gram[None], axis=1)
+
+
+def _gram_form_jvp(primals, tangents):
+  columns, gram = primals
+  d_columns, d_gram = tangents
+  g_cols = _gram_product(columns, gram)
+  out = jnp.sum(columns * g_cols)
+  d_out = jnp.zeros_like(out)
+  if not isinstance(d_columns, jax.custom_derivatives.SymbolicZero):
+    d_out = d_out + 2.0 * jnp.sum(g_cols * d_columns)
+  if not isinstance(d_gram, jax.custom_derivatives.SymbolicZero):
+    d_out = d_out + jnp.sum(columns * _gram_product(columns, d_gram))
+  return out, d_out
+
+
+gram_form.defjvp(_gram_form_jvp, symbolic_zeros=True)
+
+
 def odometry_term(anchor, poses, increments, weight_tr, weight_theta, mask=None,
                   robust_scale=float("inf")):
   """O = sum_tau rho(w_tr ||between(x_{tau-1}, x_tau)^tr - u_tau^tr||^2) + rho(w_theta |...|^2).
@@ -363,6 +398,21 @@ def _window_smoother_np(window: int, span: float) -> np.ndarray:
 def window_smoother(params: FusionParams, dtype=jnp.float32):
   """The LOESS matrix `[t_w + 1, t_w + 1]` over the window indices (anchor first), a constant."""
   return jnp.asarray(_window_smoother_np(params.window, params.span), dtype)
+
+
+@functools.lru_cache(maxsize=32)
+def _window_gram_np(window: int, span: float) -> np.ndarray:
+  a = np.eye(window + 1) - _window_smoother_np(window, span)
+  return (a.T @ a)[1:, 1:]
+
+
+def window_gram(params: FusionParams, dtype=jnp.float32):
+  """`[(I - H)^T (I - H)]` without the anchor's row and column, `[t_w, t_w]`, a constant.
+
+  S of a window whose slots are all valid is `gram_form(D^T, window_gram(params))`, D `[t_w, 2]`
+  the free poses' translation corrections (the anchor's is 0).
+  """
+  return jnp.asarray(_window_gram_np(params.window, params.span), dtype)
 
 
 def cost_terms(poses, window: Window, params: FusionParams, H=None):

@@ -120,11 +120,14 @@ def window_poses(window: Window, z, params: FusionParams):
   return cost.chain(window.anchor, window.increments + corrections(window, z, params))
 
 
-def objective(z, window: Window, params: FusionParams, H, match_weights=None, vo=None):
+def objective(z, window: Window, params: FusionParams, H, match_weights=None, vo=None,
+              gram=None):
   """C(z) = O(z) + F + B + lambda * S, C of `cost.topometric_cost` in the unknowns z.
 
   `match_weights` are `cost.decay_weights(window.weights, ...)` and `vo` the window's VO chain
-  `cost.chain(window.anchor, window.increments)`, both constant during a solve.
+  `cost.chain(window.anchor, window.increments)`, both constant during a solve. `gram`
+  (`cost.window_gram`) computes S faster where every slot of the window is valid; the caller
+  must know that they are (`solve_window` checks).
   """
   if match_weights is None:
     match_weights = cost.decay_weights(window.weights, params.lambda_tr, params.lambda_theta)
@@ -132,9 +135,12 @@ def objective(z, window: Window, params: FusionParams, H, match_weights=None, vo
     vo = cost.chain(window.anchor, window.increments)
   poses = window_poses(window, z, params)
   fb = cost.place_terms(poses, window.targets, *match_weights, params, window.metric)
-  dev = jnp.concatenate([jnp.zeros((1, 2), poses.dtype), poses[:, :2] - vo[:, :2]], axis=0)
-  s_mask = jnp.concatenate([jnp.ones((1,), poses.dtype), window.valid])
-  s = cost.smoothness_term(dev, H, s_mask)
+  if gram is None:
+    dev = jnp.concatenate([jnp.zeros((1, 2), poses.dtype), poses[:, :2] - vo[:, :2]], axis=0)
+    s_mask = jnp.concatenate([jnp.ones((1,), poses.dtype), window.valid])
+    s = cost.smoothness_term(dev, H, s_mask)
+  else:
+    s = cost.gram_form((poses[:, :2] - vo[:, :2]).T, gram)
   o = odometry_cost(z, window.valid, params.odo_robust_scale)
   return fb + params.lambda_smooth * s + o
 
@@ -213,33 +219,46 @@ def solve_window(window: Window, z0, params: FusionParams, H, poses0=None):
   """
   match_weights = cost.decay_weights(window.weights, params.lambda_tr, params.lambda_theta)
   vo = cost.chain(window.anchor, window.increments)
-  fun = lambda z: objective(z, window, params, H, match_weights, vo)
   if params.method == "sgd":
     root_l = jnp.sqrt(curvature_bound(window, z0, params, poses0))
     root_mu = jnp.sqrt(2.0)
     lr = params.learning_rate * 4.0 / (root_l + root_mu) ** 2
     momentum = ((root_l - root_mu) / (root_l + root_mu)) ** 2
     opt = optax.sgd(lr, momentum=momentum)
-    grad_fn = jax.grad(fun)
 
-    def body(_, carry):
-      z, opt_state = carry
-      updates, opt_state = opt.update(grad_fn(z), opt_state, z)
-      return optax.apply_updates(z, updates), opt_state
+    def run(fun, z0):
+      grad_fn = jax.grad(fun)
+
+      def body(_, carry):
+        z, opt_state = carry
+        updates, opt_state = opt.update(grad_fn(z), opt_state, z)
+        return optax.apply_updates(z, updates), opt_state
+
+      return jax.lax.fori_loop(0, params.iterations, body, (z0, opt.init(z0)))[0]
   else:
     opt = optax.lbfgs(memory_size=params.memory_size,
                       linesearch=optax.scale_by_zoom_linesearch(
                           max_linesearch_steps=params.linesearch_steps))
-    value_and_grad = optax.value_and_grad_from_state(fun)
 
-    def body(_, carry):
-      z, opt_state = carry
-      value, grad = value_and_grad(z, state=opt_state)
-      updates, opt_state = opt.update(grad, opt_state, z, value=value, grad=grad, value_fn=fun)
-      return optax.apply_updates(z, updates), opt_state
+    def run(fun, z0):
+      value_and_grad = optax.value_and_grad_from_state(fun)
 
-  z, _ = jax.lax.fori_loop(0, params.iterations, body, (z0, opt.init(z0)))
-  return z
+      def body(_, carry):
+        z, opt_state = carry
+        value, grad = value_and_grad(z, state=opt_state)
+        updates, opt_state = opt.update(grad, opt_state, z, value=value, grad=grad,
+                                        value_fn=fun)
+        return optax.apply_updates(z, updates), opt_state
+
+      return jax.lax.fori_loop(0, params.iterations, body, (z0, opt.init(z0)))[0]
+
+  # Once the trajectory fills the window (every solve but the first t_w / stride), S takes
+  # the faster form of the window's Gram matrix; the general one masks the virtual slots.
+  gram = cost.window_gram(params, z0.dtype)
+  return jax.lax.cond(
+      jnp.all(window.valid > 0),
+      lambda z: run(lambda zz: objective(zz, window, params, H, match_weights, vo, gram), z),
+      lambda z: run(lambda zz: objective(zz, window, params, H, match_weights, vo), z), z0)
 
 
 def init_state(origin, params: FusionParams) -> SolverState:
