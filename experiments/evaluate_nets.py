@@ -1,7 +1,12 @@
 r"""Evaluates trained workdirs on other runs, routes or ViZDoom conditions, printing one table:
 
   python -m experiments.evaluate_nets --workdir runs/quick/vonet --workdir runs/quick/deepvo \
-      [--conditions clean,monsters,light,both | --route ROUTE_DIR] [--run query_run]
+      [--conditions clean,monsters,light,both | --route ROUTE_DIR] [--run query_run] \
+      [--mirror_average]
+
+`--mirror_average` also evaluates each VO network with every prediction averaged with that of
+the pair mirrored left to right (`jtopo.inference.mirror_averaged`), a row beside its plain
+one.
 """
 
 import sys
@@ -14,6 +19,8 @@ flags.DEFINE_multi_string("workdir", [], "trained workdirs (repeat)")
 flags.DEFINE_string("route", None, "route folder to evaluate on (default: the training route)")
 flags.DEFINE_list("conditions", [], "ViZDoom query conditions to render and evaluate on")
 flags.DEFINE_string("run", "query_run", "traversal to evaluate on")
+flags.DEFINE_bool("mirror_average", False, "also evaluate VO networks with their predictions "
+                  "averaged with those of the mirrored pairs")
 FLAGS = flags.FLAGS
 
 
@@ -29,13 +36,19 @@ def main(_):
     for wd in FLAGS.workdir:
       for cond in (FLAGS.conditions or [None]):
         r = reevaluation.evaluate_workdir(wd, route=FLAGS.route, eval_run=FLAGS.run,
-                                  query_conditions=cond)
-        r["overrides"] = {"condition": cond or "-"}
+                                          query_conditions=cond)
+        r["overrides"] = {"condition": cond or "-", "mirror": "-"}
         rows.append(r)
+        if FLAGS.mirror_average and r["task"] == "vo":
+          r = reevaluation.evaluate_workdir(wd, route=FLAGS.route, eval_run=FLAGS.run,
+                                            query_conditions=cond, mirror_average=True)
+          r["overrides"] = {"condition": cond or "-", "mirror": "yes"}
+          rows.append(r)
   except JtopoError as e:
     print(f"error: {e}", file=sys.stderr)
     sys.exit(2)
-  print(evaluation.format_tables(rows, extra_columns=["condition"]))
+  extra = ["condition"] + (["mirror"] if FLAGS.mirror_average else [])
+  print(evaluation.format_tables(rows, extra_columns=extra))
   for r in rows:
     warning = evaluation.collapse_warning(r)
     if warning:

@@ -75,6 +75,30 @@ def make_predict_vo(model_def: pure.ModelDef) -> Callable:
   return predict_vo
 
 
+MIRROR_SIGNS = (1.0, -1.0, -1.0, 1.0)  # `[dx, dy, sin dθ, cos dθ]` of the mirrored motion
+
+
+def mirror_averaged(predict_vo: Callable) -> Callable:
+  """`predict_vo` averaged with its prediction on the pair mirrored left to right.
+
+  A mirrored pair shows the mirrored motion `[dx, -dy, -sin dθ, cos dθ]`: its prediction,
+  mirrored back, is a second estimate of the same motion, and the mean of the two is exactly
+  mirror-symmetric (a network's bias to one side cancels). Twice the compute of one prediction.
+
+  >>> biased = lambda state, a, b: jnp.array([[1.0, 0.25, 0.125, 1.0]])  # always to the left
+  >>> img = jnp.zeros((1, 8, 8, 3))
+  >>> mirror_averaged(biased)(None, img, img).tolist()
+  [[1.0, 0.0, 0.0, 1.0]]
+  """
+
+  def predict(state, *images):
+    direct = predict_vo(state, *images)
+    mirrored = predict_vo(state, *(jnp.flip(x, axis=-2) for x in images))
+    return 0.5 * (direct + mirrored * jnp.asarray(MIRROR_SIGNS, mirrored.dtype))
+
+  return predict
+
+
 def make_predict_places(model_def: pure.ModelDef) -> Callable:
   """`predict_places(state, img) -> [B, K]` softmax probabilities over the route's places."""
   if model_def.task != "place":

@@ -164,6 +164,24 @@ def test_locnet_smoke_on_three_training_runs(train_route, tmp_path):
                                 route_lib.Route.open(train_route).map_run.poses[tm.node_frames])
 
 
+def test_evaluate_nets_mirror_average_adds_a_row_for_vo_networks(route, tmp_path):
+  wd = tmp_path / "vonet"
+  r = _run(_cmd("vonet", "experiments/configs/vonet.py:smoke", wd, f"--config.route={route}"))
+  assert r.returncode == 0, r.stderr[-3000:]
+  r = _run([sys.executable, "-m", "experiments.evaluate_nets", "--workdir", str(wd),
+            "--mirror_average"])
+  assert r.returncode == 0, r.stderr[-3000:]
+  name = json.loads((wd / "results.json").read_text())["route_name"]
+  plain = json.loads((wd / f"results_{name}_query_run.json").read_text())
+  mirror = json.loads((wd / f"results_{name}_query_run_mirror.json").read_text())
+  assert not plain["mirror_average"] and mirror["mirror_average"]
+  rows = [line.split()[:3] for line in r.stdout.splitlines() if "VONet" in line.split()[2:3]]
+  assert rows == [["-", "-", "VONet"], ["-", "yes", "VONet"]], r.stdout
+  p = np.loadtxt(wd / f"vo_predictions_{name}_query_run.csv", delimiter=",", skiprows=1)
+  m = np.loadtxt(wd / f"vo_predictions_{name}_query_run_mirror.csv", delimiter=",", skiprows=1)
+  assert p.shape == m.shape and not np.allclose(p[:, 1:], m[:, 1:])
+
+
 def test_conditions_need_the_default_route(route, tmp_path):
   wd = tmp_path / "locnet"
   r = _run(_cmd("locnet", "experiments/configs/locnet.py:smoke", wd, f"--config.route={route}"))

@@ -94,6 +94,32 @@ def test_predict_vo_inside_a_users_jit_and_vmap(vo_workdir):
   np.testing.assert_array_equal(users_odometry(net.state, prev[0], cur[0])[0], out)
 
 
+def test_mirror_averaged_vo_is_mirror_symmetric(vo_workdir):
+  """The averaged prediction of a mirrored pair is the mirrored prediction of the pair, for a
+  real network; and the mirror is left to right (a predictor that reads the image's left and
+  right halves keeps its answer, one that leans to one side loses the lean)."""
+  net = inference.load(vo_workdir[0])
+  averaged = jax.jit(inference.mirror_averaged(net.predict_vo))
+  prev, cur = _images(1, seed=4)[0], _images(1, seed=5)[0]
+  out = averaged(net.state, prev, cur)
+  mirrored = averaged(net.state, prev[:, :, ::-1], cur[:, :, ::-1])
+  np.testing.assert_allclose(mirrored, out * jnp.asarray(inference.MIRROR_SIGNS), rtol=1e-5,
+                             atol=1e-6)
+  assert not np.allclose(out, net.predict_vo(net.state, prev, cur), atol=1e-6)
+
+  def sided(state, a, b):  # dy and sin dθ: the left half's brightness minus the right half's
+    lean = jnp.mean(a[:, :, :16], axis=(1, 2, 3)) - jnp.mean(a[:, :, 16:], axis=(1, 2, 3))
+    one = jnp.ones_like(lean)
+    return jnp.stack([one, lean, 0.1 * lean, one], -1)
+
+  left = jnp.zeros((1, 24, 32, 3)).at[:, :, :16].set(1.0)
+  np.testing.assert_allclose(inference.mirror_averaged(sided)(None, left, left),
+                             [[1.0, 1.0, 0.1, 1.0]], rtol=1e-6)
+  biased = lambda state, a, b: jnp.tile(jnp.array([[1.0, 0.3, 0.2, 0.9]]), (a.shape[0], 1))
+  np.testing.assert_allclose(inference.mirror_averaged(biased)(None, left, left),
+                             [[1.0, 0.0, 0.0, 0.9]], atol=1e-7)
+
+
 def test_predict_vo_is_differentiable_wrt_images(vo_workdir):
   predict_vo, state = inference.load_vo(vo_workdir[0])
   prev, cur = _images(1, seed=2), _images(1, seed=3)

@@ -25,7 +25,7 @@ from jtopo.train import workdir as workdir_lib
 
 
 def evaluate_workdir(workdir, *, route=None, eval_run: str = "query_run",
-                     query_conditions: str | None = None) -> dict:
+                     query_conditions: str | None = None, mirror_average: bool = False) -> dict:
   """Evaluates a trained workdir's latest checkpoint on another run, route or condition.
 
   Args:
@@ -35,6 +35,8 @@ def evaluate_workdir(workdir, *, route=None, eval_run: str = "query_run",
       (`"clean"`, `"monsters"`, `"light"`, `"both"`).
     eval_run: the traversal to evaluate on.
     query_conditions: see `route`.
+    mirror_average: a VO network's predictions averaged with those of the mirrored pairs
+      (`jtopo.inference.mirror_averaged`); the results' tag and file end in `_mirror`.
 
   Writes `results_<route>_<run>.json` and the predictions beside the training results; returns
   the results.
@@ -47,6 +49,9 @@ def evaluate_workdir(workdir, *, route=None, eval_run: str = "query_run",
   config.image_hw = tuple(config.image_hw)
   net = inference.load(workdir)
   task, depth = tasks.get(net.task), net.meta.get("inputs", "image") == "depth"
+  if mirror_average and net.task != "vo":
+    raise ConfigError(workdir, f"mirror averaging is for visual odometry; this is a {net.task} "
+                      "network (a mirrored place is another place)", key="mirror_average")
   trained_on = workdir_lib.read_train_route(workdir)
   if trained_on:
     train_route = route_lib.Route.open(trained_on["route"])
@@ -60,18 +65,22 @@ def evaluate_workdir(workdir, *, route=None, eval_run: str = "query_run",
   source = task.source(ds, eval_run, "eval_run")
   node_poses = task.learned_node_poses(trained_on, train_route)
   mesh = steps.make_mesh()
-  predict = steps.sharded_predict(task.predict_fn(net.model_def), net.model_def.input_keys,
-                                  mesh)
+  predict_fn = task.predict_fn(net.model_def)
+  if mirror_average:
+    predict_fn = inference.mirror_averaged(predict_fn)
+  predict = steps.sharded_predict(predict_fn, net.model_def.input_keys, mesh)
   variables = jax.device_put(net.state, jax.sharding.NamedSharding(
       mesh, jax.sharding.PartitionSpec()))
   name = "".join(c if c.isalnum() or c in "-_" else "_" for c in eval_route.name)
   tag = f"{name}_{eval_run}" + (f"_{query_conditions}" if query_conditions else "")
+  tag += "_mirror" if mirror_average else ""
   out = task.evaluate(predict, variables, source, eval_route[eval_run], config=config,
                       workdir=workdir, tag=tag, depth=depth, node_poses=node_poses)
   out.update(method=config.method, model=config.model, task=task.name,
              route=os.fspath(eval_route.root), route_name=eval_route.name, eval_run=eval_run,
              query_conditions=query_conditions or eval_route.meta.get("query_conditions"),
-             train_steps=net.step, num_params=net.meta.get("num_params", 0))
+             train_steps=net.step, num_params=net.meta.get("num_params", 0),
+             mirror_average=bool(mirror_average))
   if jax.process_index() == 0:
     workdir_lib.write_json(workdir / f"results_{tag}.json", out, indent=2, sort_keys=True,
                            default=str)
