@@ -2,7 +2,7 @@ r"""Evaluates an estimated trajectory against ground truth with the KITTI odomet
 
   python -m experiments.trajectory_error --gt ../shared/data/kitti_gt/00.txt \
       --est ../shared/data/kitti_gt/KITTI_00_ORB.txt [--format kitti|tum|route] [--se2] \
-      [--lengths 10,20,...] [--align se2|se3] [--json OUT]
+      [--lengths 10,20,...] [--align se2|se3] [--within 1,2] [--json OUT]
 
 Prints the overall and per-length errors (t_err_percent, r_err_deg_per_m) and the ATE, and
 with `--json` writes them as an object with at least `t_err_percent`, `r_err_deg_per_m`,
@@ -35,6 +35,16 @@ def _lengths(text: str) -> tuple[float, ...]:
     raise argparse.ArgumentTypeError(f"--lengths must be comma-separated metres, got {text!r}")
   if not vals or any(v <= 0 for v in vals):
     raise argparse.ArgumentTypeError(f"--lengths must be positive metres, got {text!r}")
+  return vals
+
+
+def _radii(text: str) -> tuple[float, ...]:
+  try:
+    vals = tuple(float(v) for v in text.split(",") if v.strip())
+  except ValueError:
+    raise argparse.ArgumentTypeError(f"--within must be comma-separated metres, got {text!r}")
+  if not vals or any(not (math.isfinite(v) and v > 0) for v in vals):
+    raise argparse.ArgumentTypeError(f"--within must be positive metres, got {text!r}")
   return vals
 
 
@@ -78,6 +88,9 @@ def parse_args(argv=None):
                  help="rigidly align the estimate before computing the ATE")
   p.add_argument("--max-dt", type=_seconds, default=0.02,
                  help="max timestamp difference (s) of two poses paired by timestamp")
+  p.add_argument("--within", type=_radii, default=(),
+                 help="radii in metres, comma-separated: the share of poses that close to the "
+                      "truth on the ground plane (within_<r>m_percent)")
   p.add_argument("--json", default=None, help="write the results to this JSON file")
   return p.parse_args(argv)
 
@@ -129,6 +142,11 @@ def evaluate(args) -> dict:
              gt=os.path.abspath(args.gt), est=os.path.abspath(args.est),
              space="se2" if gt.ndim == 2 else "se3", pairing=pairing,
              num_est_poses=int(num_est))
+  if args.within:
+    plane = lambda t: t if t.ndim == 2 else geometry.se3_to_se2(t, args.axes)
+    gt_xy, est_xy = plane(gt)[:, :2], plane(est)[:, :2]
+    for radius in args.within:
+      out[f"within_{radius:g}m_percent"] = 100.0 * metrics.place_accuracy(est_xy, gt_xy, radius)
   return out
 
 
@@ -195,6 +213,8 @@ def main(argv=None) -> int:
       result, out["ate_m"],
       title=f"{out['est']} vs {out['gt']} ({out['num_poses']} poses, "
       f"{out['path_length_m']:.1f} m, {out['space'].upper()})"))
+  for radius in args.within:
+    print(f"within_{radius:g}m_percent = {out[f'within_{radius:g}m_percent']:.2f}")
   if out["pairing"] == "timestamp":
     print(f"note: {out['num_poses']} of the {out['num_est_poses']} estimated poses paired with "
           f"the ground truth by timestamp (within --max-dt {args.max_dt} s)", file=sys.stderr)

@@ -172,3 +172,28 @@ def test_route_csv_with_a_byte_order_mark(tmp_path):
   assert trajectory_error.main(["--gt", str(tmp_path / "gt.csv"), "--est", str(tmp_path / "est.csv"),
                         "--lengths", "2", "--json", str(out)]) == 0
   assert json.loads(out.read_text())["t_err_percent"] == pytest.approx(0.0, abs=1e-9)
+
+
+def test_within_gives_the_share_of_poses_near_the_truth(tmp_path, capsys):
+  """10 route poses, the estimate 0.5 m off on 4 of them, 1.5 m on 3, 3 m on 3: 40 % within
+  1 m, 70 % within 2 m, in the JSON and on stdout; a bad radius is refused in one line."""
+  traj = poses.kitti_to_route(_curvy(10))
+  off = np.repeat([0.5, 1.5, 3.0], [4, 3, 3])
+  est = traj.poses.copy()
+  est[:, 1] += off
+  poses.write_route_csv(tmp_path / "gt.csv", traj)
+  poses.write_route_csv(tmp_path / "est.csv", poses.RouteTrajectory(traj.frames,
+                                                                    traj.timestamps_s, est))
+  out = tmp_path / "r.json"
+  assert trajectory_error.main(["--gt", str(tmp_path / "gt.csv"), "--est", str(tmp_path / "est.csv"),
+                                "--lengths", "2", "--within", "1,2", "--json", str(out)]) == 0
+  res = json.loads(out.read_text())
+  assert res["within_1m_percent"] == pytest.approx(40.0)
+  assert res["within_2m_percent"] == pytest.approx(70.0)
+  assert "within_2m_percent = 70.00" in capsys.readouterr().out
+  with pytest.raises(SystemExit) as e:
+    trajectory_error.main(["--gt", str(tmp_path / "gt.csv"), "--est", str(tmp_path / "est.csv"),
+                           "--within", "-1"])
+  assert e.value.code == 2
+  assert "error: argument --within: --within must be positive metres, got '-1'" in (
+      capsys.readouterr().err)
