@@ -28,24 +28,19 @@ from jtopo import atomic, geometry, metrics, poses
 from jtopo.errors import JtopoError, LocatedError, PoseFileError
 
 
-def _lengths(text: str) -> tuple[float, ...]:
-  try:
-    vals = tuple(float(v) for v in text.split(",") if v.strip())
-  except ValueError:
-    raise argparse.ArgumentTypeError(f"--lengths must be comma-separated metres, got {text!r}")
-  if not vals or any(v <= 0 for v in vals):
-    raise argparse.ArgumentTypeError(f"--lengths must be positive metres, got {text!r}")
-  return vals
+def _metres(flag: str, finite: bool = False):
+  """An argparse type: comma-separated positive metres (finite ones only if `finite`)."""
 
+  def parse(text: str) -> tuple[float, ...]:
+    try:
+      vals = tuple(float(v) for v in text.split(",") if v.strip())
+    except ValueError:
+      raise argparse.ArgumentTypeError(f"{flag} must be comma-separated metres, got {text!r}")
+    if not vals or any(v <= 0 or (finite and not math.isfinite(v)) for v in vals):
+      raise argparse.ArgumentTypeError(f"{flag} must be positive metres, got {text!r}")
+    return vals
 
-def _radii(text: str) -> tuple[float, ...]:
-  try:
-    vals = tuple(float(v) for v in text.split(",") if v.strip())
-  except ValueError:
-    raise argparse.ArgumentTypeError(f"--within must be comma-separated metres, got {text!r}")
-  if not vals or any(not (math.isfinite(v) and v > 0) for v in vals):
-    raise argparse.ArgumentTypeError(f"--within must be positive metres, got {text!r}")
-  return vals
+  return parse
 
 
 def _positive_int(text: str) -> int:
@@ -80,7 +75,7 @@ def parse_args(argv=None):
                  help="project SE(3) poses to SE(2) before evaluating (see --axes)")
   p.add_argument("--axes", choices=sorted(geometry.PROJECTIONS), default="kitti",
                  help="SE(3)->SE(2) projection: kitti (camera z forward, y down) or z_up")
-  p.add_argument("--lengths", type=_lengths, default=metrics.KITTI_LENGTHS_M,
+  p.add_argument("--lengths", type=_metres("--lengths"), default=metrics.KITTI_LENGTHS_M,
                  help="segment lengths in metres, comma-separated (default 100,...,800)")
   p.add_argument("--step", type=_positive_int, default=10,
                  help="a segment starts every STEP frames")
@@ -88,7 +83,7 @@ def parse_args(argv=None):
                  help="rigidly align the estimate before computing the ATE")
   p.add_argument("--max-dt", type=_seconds, default=0.02,
                  help="max timestamp difference (s) of two poses paired by timestamp")
-  p.add_argument("--within", type=_radii, default=(),
+  p.add_argument("--within", type=_metres("--within", finite=True), default=(),
                  help="radii in metres, comma-separated: the share of poses that close to the "
                       "truth on the ground plane (within_<r>m_percent)")
   p.add_argument("--json", default=None, help="write the results to this JSON file")
