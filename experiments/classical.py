@@ -27,6 +27,9 @@ lengths scaled to the route (Tables 1-2). Without `--route` the default ViZDoom 
                        20 keypoints agree, the query's pose in the node's frame (x_m, y_m,
                        yaw_rad; empty where not verified)
   places_seqslam_pnp.csv  places_seqslam.csv verified in the same way
+  places_hog_frames_pnp.csv  places_hog_frames.csv verified against the mapping frame of each
+                       candidate's place that HOG matched best (it may face the other way than
+                       the key-frame), the pose given in the node's frame
   inputs.json          what was written, the route, its conditions and the inputs' quality
 """
 
@@ -121,7 +124,11 @@ def write_detections_csv(path, frames, nodes, probabilities):
 
 VERIFIED_SUFFIX = "_pnp"
 # The recognisers whose candidates `write_fusion_inputs` verifies (routes with depth).
-VERIFIED_SOURCES = ("hog", "seqslam")
+VERIFIED_SOURCES = ("hog", "seqslam", "hog_frames")
+# Those verified against the mapping frame of each candidate's place that the recogniser
+# matched best, instead of the node's key-frame: a place the mapping run passed twice, in
+# opposite directions, keeps one key-frame, but its frames face both ways.
+FRAME_VERIFIED = ("hog_frames",)
 
 
 def write_verified_places(route, out_dir, source: str = "hog", run_name: str = "query_run",
@@ -146,11 +153,15 @@ def write_verified_places(route, out_dir, source: str = "hog", run_name: str = "
   fi, ni, p = topometric.inputs.resolve_detections(det, query.frames, node_map)
   n = len(query)
   top = int(np.max(np.bincount(fi, minlength=n))) if len(fi) else 1
-  cand, probs = topometric.placefilter.observations_from_detections(fi, ni, p, n, top)
-  cand, rel, _ = localization.verify_candidates(route, query, topomap, cand)
+  given, probs = topometric.placefilter.observations_from_detections(fi, ni, p, n, top)
+  if source in FRAME_VERIFIED:
+    cand, rel = _verify_against_best_frames(route, query, topomap, source, given)
+  else:
+    cand, rel, _ = localization.verify_candidates(route, query, topomap, given)
   # The tracked candidates the recogniser did not propose get probability 0 (the recogniser
   # said nothing of them); the fusion weighs a verified detection by the verification.
-  probs = np.concatenate([probs, np.zeros((n, cand.shape[1] - probs.shape[1]), probs.dtype)], 1)
+  proposed = (cand[:, :, None] == given[:, None, :]) & (given[:, None, :] >= 0)
+  probs = np.where(proposed, probs[:, None, :], 0.0).max(-1)
   name = f"places_{source}{VERIFIED_SUFFIX}.csv"
   fi, j = np.nonzero(cand >= 0)
   topometric.write_detections_csv(os.path.join(os.fspath(out_dir), name),
@@ -182,8 +193,9 @@ def write_verified_places(route, out_dir, source: str = "hog", run_name: str = "
   return entry
 
 
-def _place_distances(name, map_frames, query_frames, topomap):
-  """`[Nq, K]` distances (lower is better) of every query frame to every node.
+def _place_distances(name, map_frames, query_frames, topomap, best_frames: bool = False):
+  """`[Nq, K]` distances (lower is better) of every query frame to every node; with
+  `best_frames` also `[Nq, K]` the mapping frame each distance is to.
 
   `hog`: the Euclidean HOG distance to the node's key-frame. `hog_frames`: the HOG distance to
   every mapping frame, a node's the smallest among the frames of its place (the mapping frames
@@ -194,14 +206,66 @@ def _place_distances(name, map_frames, query_frames, topomap):
   from jtopo.models import classical
 
   if name == "hog":
-    return classical.hog_distances([map_frames[i] for i in topomap.node_frames], query_frames)
+    d = classical.hog_distances([map_frames[i] for i in topomap.node_frames], query_frames)
+    return (d, np.broadcast_to(topomap.node_frames, d.shape)) if best_frames else d
   if name == "hog_frames":
     d = classical.hog_distances(map_frames, query_frames)
   else:
     d = classical.seqslam_scores(map_frames, query_frames)
   place = np.asarray(topomap.labels["map_run"])[None, :] == np.arange(topomap.num_nodes)[:, None]
   place[np.arange(topomap.num_nodes), topomap.node_frames] = True  # the key-frame, always
-  return np.stack([d[:, cols].min(1) for cols in place], 1)
+  rows = np.arange(len(d))
+  best = np.stack([np.flatnonzero(cols)[d[:, cols].argmin(1)] for cols in place], 1)
+  dist = d[rows[:, None], best]
+  return (dist, best) if best_frames else dist
+
+
+class _Depths:
+  """A traversal's depth maps as a sequence, each read when asked for."""
+
+  def __init__(self, traversal):
+    self.traversal = traversal
+
+  def __len__(self):
+    return len(self.traversal)
+
+  def __getitem__(self, i):
+    return self.traversal.load_depth_m(int(i))
+
+
+def _verify_against_best_frames(route, query, topomap, source, candidates):
+  """`jtopo.models.classical.orb_rgbd_relative_poses` of the query frames against the mapping
+  frame of each candidate node's place that `source` matched best (and, tracking, the mapping
+  frames after the best verified one): `(nodes [N, M'], relative [N, M', 3])`, the query's pose
+  in the node's frame (NaN where not verified), each node once a frame (the pose measured
+  against the nearest mapping frame where several verify)."""
+  from jtopo import localization
+  from jtopo.models import classical
+
+  map_run = route.map_run
+  map_frames = list(map_run.iter_rgb())
+  query_frames = list(query.iter_rgb())
+  _, best = _place_distances(source, map_frames, query_frames, topomap, best_frames=True)
+  ref = np.where(candidates >= 0, np.take_along_axis(best, np.maximum(candidates, 0), 1), -1)
+  ref, rel, _ = classical.orb_rgbd_relative_poses(
+      query_frames, map_frames, _Depths(map_run), ref, localization.camera_intrinsics(route),
+      axes=route.camera_se2)
+  labels = np.asarray(topomap.labels["map_run"])
+  nodes = np.where(ref >= 0, labels[np.maximum(ref, 0)], -1)
+  m = candidates.shape[1]
+  nodes[:, :m] = candidates  # a best frame lies in its node's place (the key-frame included)
+  measured = geometry.compose_np(np.asarray(map_run.poses, np.float64)[np.maximum(ref, 0)], rel)
+  rel_node = geometry.between_np(topomap.node_poses[np.maximum(nodes, 0)], measured)
+  # One entry a node and frame, in its first column (the recogniser's rank), holding the
+  # verified pose measured against the nearest mapping frame.
+  offset = np.where(np.isfinite(rel[..., 0]), np.hypot(rel[..., 0], rel[..., 1]), np.inf)
+  for i, j in zip(*np.nonzero(nodes >= 0)):
+    same = np.flatnonzero(nodes[i] == nodes[i, j])
+    if nodes[i, j] >= 0 and len(same) > 1 and same[0] == j:
+      rel_node[i, j] = rel_node[i, same[np.argmin(offset[i, same])]]
+      nodes[i, same[1:]] = -1
+  rel_node[nodes < 0] = np.nan
+  return nodes, rel_node
 
 
 def write_fusion_inputs(route, out_dir, run_name: str = "query_run", vo: bool = True,

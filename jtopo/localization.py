@@ -88,6 +88,19 @@ def _read_vo_predictions(workdir: pathlib.Path, run: str, num_frames: int) -> np
   return data[:, 1:]
 
 
+def _vo_predictions(workdir: pathlib.Path, route, run: str, num_frames: int, *, mirror: bool,
+                    say=print) -> np.ndarray:
+  """A VO network's relative poses on `run`: those written by its training's evaluation, or
+  with `mirror` its checkpoint re-evaluated with `jtopo.inference.mirror_averaged`."""
+  if not mirror:
+    return _read_vo_predictions(workdir, run, num_frames)
+  from jtopo.train import reevaluation
+  say(f"mirror-averaged predictions of {workdir} on {run}")
+  out = reevaluation.evaluate_workdir(workdir, route=route.root, eval_run=run,
+                                      mirror_average=True)
+  return _read_vo_predictions(workdir, out["tag"], num_frames)
+
+
 def _read_place_probs(workdir: pathlib.Path, run: str, num_frames: int,
                       num_nodes: int) -> np.ndarray:
   path = workdir / PLACE_PROBABILITIES.format(run=run)
@@ -299,8 +312,9 @@ def run_topometric(config: ml_collections.ConfigDict, workdir, say=print) -> dic
   hog_probs, orb_inc = _classical_inputs(route, run, topomap, say)
   rows, trajectories = [], {}
   vo_inc = {}
+  mirror = bool(config.get("vo_mirror_average", False))
   for name in vo_names:
-    pred = _read_vo_predictions(net_dirs[name], run.name, n)
+    pred = _vo_predictions(net_dirs[name], route, run.name, n, mirror=mirror, say=say)
     vo_inc[name] = np.asarray(geometry.euler6_decode(pred.astype(np.float32)), np.float64)
   # The paper's pairing first: each learned VO with LocNet; then the classical inputs.
   pairs = [(f"{nets[name].method} + LocNet", name, vo_inc[name], probs) for name in vo_names]
@@ -355,7 +369,7 @@ def run_topometric(config: ml_collections.ConfigDict, workdir, say=print) -> dic
       "route": os.fspath(route.root), "route_name": route.name, "run": run.name,
       "num_frames": n, "path_length_m": float(metrics.trajectory_distances(gt)[-1]),
       "lengths_m": list(lengths), "num_nodes": int(topomap.num_nodes),
-      "fusion": dict(config.fusion), "table5": rows,
+      "fusion": dict(config.fusion), "table5": rows, "vo_mirror_average": mirror,
       "locnet_accuracy_1m_percent": place.get("accuracy_1m_percent"),
       "networks": {k: os.fspath(d) for k, d in net_dirs.items()},
       "fuse_inputs": os.fspath(fuse_dir),
@@ -374,7 +388,8 @@ def run_topometric(config: ml_collections.ConfigDict, workdir, say=print) -> dic
                     json.dumps(results, indent=2, sort_keys=True, default=float) + "\n")
   say(f"\nTable 5 ({route.name}, {run.name}, {results['path_length_m']:.0f} m, lengths "
       f"{', '.join(f'{x:g}' for x in lengths)} m; LocNet accuracy within 1 m: "
-      f"{place.get('accuracy_1m_percent', float('nan')):.1f} %)")
+      f"{place.get('accuracy_1m_percent', float('nan')):.1f} %"
+      f"{'; learned VO mirror-averaged' if mirror else ''})")
   say(format_table5(rows))
   say(f"\nwrote {workdir / 'results.json'}, {figs['trajectories']}, {figs['error_vs_distance']}")
   return results

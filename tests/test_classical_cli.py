@@ -62,7 +62,7 @@ def test_fuse_inputs_writes_every_file(fuse_inputs):
   assert sorted(p.name for p in fuse_inputs.iterdir()) == sorted(summary["files"]) == sorted([
       "nodes.csv", "gt.csv", "vo_orb_rgbd.csv", "vo_orb_mono.csv", "vo_truth_scale1.5.csv",
       "places_hog.csv", "places_seqslam.csv", "places_hog_frames.csv", "places_hog_pnp.csv",
-      "places_seqslam_pnp.csv", "inputs.json"])
+      "places_seqslam_pnp.csv", "places_hog_frames_pnp.csv", "inputs.json"])
   # --json gets the same summary.
   assert json.loads((fuse_inputs.parent / "summary.json").read_text()) == summary
 
@@ -96,24 +96,33 @@ def test_fuse_inputs_places_are_top5_probabilities_of_every_frame(depth_route, f
   assert all(len(set(row)) == k for row in det.nodes.reshape(-1, k).tolist())
 
 
-def test_fuse_inputs_verified_places_hold_the_query_pose(tmp_path):
-  """places_hog_pnp.csv on a clean 128x96 query run (the fusion benchmark's frames): HOG's
-  candidates of every frame and, where ORB + PnP against the key-frame's depth verified one,
-  the frame's pose in the node's frame."""
-  from jtopo import geometry, topometric
+@pytest.fixture(scope="module")
+def clean_inputs(tmp_path_factory):
+  # A clean 128x96 query run (the fusion benchmark's frames).
   kw = {**dict(vonet.get_config("smoke").route_kwargs), "size": (128, 96)}
   route = sim.default_route(**kw, depth=True, query_conditions="clean", progress=False)
-  summary = classical.write_fusion_inputs(route, tmp_path, vo=False, say=lambda *a: None)
-  det = topometric.read_detections_csv(tmp_path / "places_hog_pnp.csv")
-  hog = topometric.read_detections_csv(tmp_path / "places_hog.csv")
+  out = tmp_path_factory.mktemp("clean_inputs")
+  return route, out, classical.write_fusion_inputs(route, out, vo=False, say=lambda *a: None)
+
+
+@pytest.mark.parametrize("source", ["hog", "hog_frames"])
+def test_fuse_inputs_verified_places_hold_the_query_pose(clean_inputs, source):
+  """places_<source>_pnp.csv: the recogniser's candidates of every frame and, where ORB + PnP
+  against the key-frame's depth (`hog`) or the best-matched mapping frame of the node's place
+  (`hog_frames`) verified one, the frame's pose in the node's frame."""
+  from jtopo import geometry, topometric
+  route, tmp_path, summary = clean_inputs
+  det = topometric.read_detections_csv(tmp_path / f"places_{source}_pnp.csv")
+  hog = topometric.read_detections_csv(tmp_path / f"places_{source}.csv")
   nodes = topometric.read_nodes_csv(tmp_path / "nodes.csv").poses
   frames = route.query_run.frames
-  # Every HOG candidate is there with its probability; tracking may add nodes at 0.
+  # Every candidate is there once with its probability; tracking may add nodes at 0.
   got = {(f, n): p for f, n, p in zip(det.frames, det.nodes, det.probabilities)}
+  assert len(got) == len(det.frames)
   for f, n, p in zip(hog.frames, hog.nodes, hog.probabilities):
     assert got[(f, n)] == pytest.approx(p)
   ok = np.isfinite(det.relative[:, 0])
-  entry = summary["places"]["hog_pnp"]
+  entry = summary["places"][f"{source}_pnp"]
   assert entry["verified_candidates"] == int(ok.sum()) and ok.sum() >= len(frames) // 3
   # The verified poses are the query's true poses, to the accuracy of PnP on 128x96 frames.
   gt = route.query_run.poses[np.searchsorted(frames, det.frames[ok])]
@@ -148,8 +157,8 @@ def test_fuse_inputs_summary_states_the_quality(depth_route, fuse_inputs):
   assert summary["route"] == str(depth_route.root) and summary["run"] == "query_run"
   assert summary["conditions"]["monsters"] is True  # the `both` query conditions
   assert summary["frames"] == len(depth_route.query_run)
-  assert sorted(summary["places"]) == ["hog", "hog_frames", "hog_pnp", "seqslam",
-                                      "seqslam_pnp"]
+  assert sorted(summary["places"]) == ["hog", "hog_frames", "hog_frames_pnp", "hog_pnp",
+                                      "seqslam", "seqslam_pnp"]
   for row in summary["places"].values():
     assert 0 <= row["accuracy_1m_percent"] <= 100
   assert sorted(summary["odometry"]) == ["orb_mono", "orb_rgbd", "truth_scale1.5"]

@@ -2,6 +2,7 @@
 
 import json
 import os
+import pathlib
 import subprocess
 import sys
 
@@ -75,6 +76,20 @@ def test_changing_fusion_settings_reuses_the_networks(finished_run):
   assert b["fusion"]["delta"] == 0.2 and a["networks"] == b["networks"]
   # The metric (VO-only) rows are the same networks' predictions: identical.
   assert a["table5"][0]["metric"] == b["table5"][0]["metric"]
+
+
+def test_mirror_averaged_vo_rows_reuse_the_networks(finished_run):
+  root, _ = finished_run
+  proc = _run(root / "run_mirror", "--config.vo_mirror_average=True")
+  assert proc.stdout.count("reusing") == 3 and "training" not in proc.stdout
+  assert proc.stdout.count("mirror-averaged predictions of") == 2  # VONet and DeepVO
+  a = json.loads((root / "run" / "results.json").read_text())
+  b = json.loads((root / "run_mirror" / "results.json").read_text())
+  assert not a["vo_mirror_average"] and b["vo_mirror_average"]
+  # The learned VO rows fuse other odometry; the classical places are the same.
+  assert a["table5"][0]["metric"] != b["table5"][0]["metric"]
+  preds = sorted(p.name for p in pathlib.Path(b["networks"]["vonet"]).glob("vo_predictions_*"))
+  assert any(p.endswith("_query_run_mirror.csv") for p in preds), preds
 
 
 def test_fusion_sweep_without_retraining(finished_run):

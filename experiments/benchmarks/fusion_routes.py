@@ -9,7 +9,9 @@ map; `--frames N` shortens the mapping run to N frames), writes its fusion input
 and fuses every odometry (ORB RGB-D, true steps x1.5 with yaw noise) with every place
 recogniser (HOG against the nodes' key-frames; as extras SeqSLAM, HOG against all mapping
 frames of a node's place, `hog_pnp` and `seqslam_pnp`, HOG's and SeqSLAM's candidates verified
-by ORB RGB-D PnP against their key-frames (metric detections), and `oracle`, the node nearest
+by ORB RGB-D PnP against their key-frames (metric detections), `hog_frames_pnp`, HOG's
+candidates against all mapping frames verified against the frame of each place it matched
+best, and `oracle`, the node nearest
 the true position: the bound of any recogniser of these key-frames) by
 `experiments.fuse.fuse_files` in the default and the paper mode, with the default parameters
 (no per-route tuning). The table and the JSON give, per row: the odometry's KITTI errors, each
@@ -54,6 +56,8 @@ PLACES = {"hog": "HOG against the key-frames",
           "seqslam": "SeqSLAM",
           "seqslam_pnp": "SeqSLAM, each candidate verified as hog_pnp's",
           "hog_frames": "HOG against all frames of a place",
+          "hog_frames_pnp": "HOG against all frames of a place, each candidate verified by ORB "
+                            "RGB-D PnP against the frame of its place HOG matched best",
           "oracle": "the node nearest the true position (a perfect recogniser)"}
 ORACLE_PROBABILITY = 0.9
 MODES = ("default", "paper")

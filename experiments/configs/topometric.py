@@ -42,6 +42,9 @@ def get_config(arg: str = "quick"):
   c.workdirs = ml_collections.ConfigDict({name: "" for name in ("vonet", "locnet") +
                                           VO_BASELINES})
   c.eval_lengths_m = ()
+  # The learned VO rows from each network's predictions averaged with those of the mirrored
+  # pairs (`jtopo.inference.mirror_averaged`), evaluated from its checkpoint.
+  c.vo_mirror_average = False
   # Table 5's "verified" rows (routes with depth): LocNet's and HOG's candidates verified by
   # ORB RGB-D PnP against their key-frames, the fusion matching the measured poses.
   c.verify_places = True

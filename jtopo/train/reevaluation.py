@@ -38,8 +38,9 @@ def evaluate_workdir(workdir, *, route=None, eval_run: str = "query_run",
     mirror_average: a VO network's predictions averaged with those of the mirrored pairs
       (`jtopo.inference.mirror_averaged`); the results' tag and file end in `_mirror`.
 
-  Writes `results_<route>_<run>.json` and the predictions beside the training results; returns
-  the results.
+  Writes `results_<tag>.json` and the predictions (`vo_predictions_<tag>.csv`, ...) beside the
+  training results, `<tag>` being `<route>_<run>[_<conditions>][_mirror]`; returns the results,
+  `tag` among them.
   """
   workdir = pathlib.Path(workdir).absolute()
   recorded = workdir_lib.read_config(workdir)  # config.json with the recorded changes
@@ -80,7 +81,7 @@ def evaluate_workdir(workdir, *, route=None, eval_run: str = "query_run",
              route=os.fspath(eval_route.root), route_name=eval_route.name, eval_run=eval_run,
              query_conditions=query_conditions or eval_route.meta.get("query_conditions"),
              train_steps=net.step, num_params=net.meta.get("num_params", 0),
-             mirror_average=bool(mirror_average))
+             mirror_average=bool(mirror_average), tag=tag)
   if jax.process_index() == 0:
     workdir_lib.write_json(workdir / f"results_{tag}.json", out, indent=2, sort_keys=True,
                            default=str)
