@@ -212,60 +212,21 @@ def _place_distances(name, map_frames, query_frames, topomap, best_frames: bool 
     d = classical.hog_distances(map_frames, query_frames)
   else:
     d = classical.seqslam_scores(map_frames, query_frames)
-  place = np.asarray(topomap.labels["map_run"])[None, :] == np.arange(topomap.num_nodes)[:, None]
-  place[np.arange(topomap.num_nodes), topomap.node_frames] = True  # the key-frame, always
-  rows = np.arange(len(d))
-  best = np.stack([np.flatnonzero(cols)[d[:, cols].argmin(1)] for cols in place], 1)
-  dist = d[rows[:, None], best]
+  dist, best = topomap.best_in_place(d)
   return (dist, best) if best_frames else dist
 
 
-class _Depths:
-  """A traversal's depth maps as a sequence, each read when asked for."""
-
-  def __init__(self, traversal):
-    self.traversal = traversal
-
-  def __len__(self):
-    return len(self.traversal)
-
-  def __getitem__(self, i):
-    return self.traversal.load_depth_m(int(i))
-
-
 def _verify_against_best_frames(route, query, topomap, source, candidates):
-  """`jtopo.models.classical.orb_rgbd_relative_poses` of the query frames against the mapping
-  frame of each candidate node's place that `source` matched best (and, tracking, the mapping
-  frames after the best verified one): `(nodes [N, M'], relative [N, M', 3])`, the query's pose
-  in the node's frame (NaN where not verified), each node once a frame (the pose measured
-  against the nearest mapping frame where several verify)."""
+  """`jtopo.localization.verify_candidates` against the mapping frame of each candidate's
+  place that `source` matched best: `(nodes, relative)`."""
   from jtopo import localization
-  from jtopo.models import classical
 
-  map_run = route.map_run
-  map_frames = list(map_run.iter_rgb())
-  query_frames = list(query.iter_rgb())
-  _, best = _place_distances(source, map_frames, query_frames, topomap, best_frames=True)
+  _, best = _place_distances(source, list(route.map_run.iter_rgb()), list(query.iter_rgb()),
+                             topomap, best_frames=True)
   ref = np.where(candidates >= 0, np.take_along_axis(best, np.maximum(candidates, 0), 1), -1)
-  ref, rel, _ = classical.orb_rgbd_relative_poses(
-      query_frames, map_frames, _Depths(map_run), ref, localization.camera_intrinsics(route),
-      axes=route.camera_se2)
-  labels = np.asarray(topomap.labels["map_run"])
-  nodes = np.where(ref >= 0, labels[np.maximum(ref, 0)], -1)
-  m = candidates.shape[1]
-  nodes[:, :m] = candidates  # a best frame lies in its node's place (the key-frame included)
-  measured = geometry.compose_np(np.asarray(map_run.poses, np.float64)[np.maximum(ref, 0)], rel)
-  rel_node = geometry.between_np(topomap.node_poses[np.maximum(nodes, 0)], measured)
-  # One entry a node and frame, in its first column (the recogniser's rank), holding the
-  # verified pose measured against the nearest mapping frame.
-  offset = np.where(np.isfinite(rel[..., 0]), np.hypot(rel[..., 0], rel[..., 1]), np.inf)
-  for i, j in zip(*np.nonzero(nodes >= 0)):
-    same = np.flatnonzero(nodes[i] == nodes[i, j])
-    if nodes[i, j] >= 0 and len(same) > 1 and same[0] == j:
-      rel_node[i, j] = rel_node[i, same[np.argmin(offset[i, same])]]
-      nodes[i, same[1:]] = -1
-  rel_node[nodes < 0] = np.nan
-  return nodes, rel_node
+  nodes, rel, _ = localization.verify_candidates(route, query, topomap, candidates,
+                                                 reference_frames=ref)
+  return nodes, rel
 
 
 def write_fusion_inputs(route, out_dir, run_name: str = "query_run", vo: bool = True,

@@ -9,8 +9,11 @@
    never retrains a network;
 3. each VO method's query-run predictions (relative poses) fused with LocNet's place
    probabilities by `jtopo.topometric.fuse_offline` in the default mode and in the paper's
-   literal procedure, and beside them the classical inputs: VONet with HOG places, and ORB
-   RGB-D odometry with HOG places (on routes with depth); every input is also written to
+   literal procedure, and beside them the classical inputs: VONet with HOG places (HOG nearest
+   neighbour over the mapping frames of each place), and ORB RGB-D odometry with HOG places (on
+   routes with depth); with depth, LocNet's and HOG's candidates are also verified by ORB
+   RGB-D PnP against the mapping frame of the candidate's place nearest in HOG (metric
+   detections, the "verified" rows); every input is also written to
    `fuse_inputs_<run>/` in `experiments.fuse`'s formats, so the CLI can re-fuse it;
 4. the KITTI error of the metric (VO only) and topometric trajectories at segment lengths
    scaled to the route, the improvement factor, the shares of frames within 1 m and 2 m of the
@@ -214,30 +217,76 @@ def camera_intrinsics(route) -> tuple[float, float, float, float]:
   return (k["fx"], k["fy"], k["cx"], k["cy"])
 
 
-def verify_candidates(route, run, topomap, candidates):
+def verify_candidates(route, run, topomap, candidates, reference_frames=None):
   """`jtopo.models.classical.orb_rgbd_relative_poses` of `run`'s frames against the key-frames
   of `topomap` (the mapping run's frames and depth): `(candidates, relative, inliers)` for the
-  candidate node indices `[N, M]` (-1: none)."""
+  candidate node indices `[N, M]` (-1: none), `relative` the query's pose in the node's frame.
+
+  With `reference_frames` `[N, M]` each candidate is verified against that mapping frame of its
+  place instead (the frame a recogniser matched best: where the mapping run passed a place
+  twice, in opposite directions, its frames face both ways but its key-frame one), tracking
+  the mapping frames after the best verified one, each tracked frame a candidate of the node
+  it is labelled with. Each node is then a frame's candidate once, in its first column,
+  holding the pose measured against the nearest mapping frame.
+  """
   from jtopo.models import classical
-  if not route.map_run.has_depth:
+  map_run = route.map_run
+  if not map_run.has_depth:
     raise RouteError(route.root, "the mapping run has no depth; verification needs it")
-  map_frames = list(route.map_run.iter_rgb())
-  return classical.orb_rgbd_relative_poses(
-      list(run.iter_rgb()), [map_frames[i] for i in topomap.node_frames],
-      [route.map_run.load_depth_m(i) for i in topomap.node_frames], candidates,
-      camera_intrinsics(route), axes=route.camera_se2)
+  map_frames = list(map_run.iter_rgb())
+  K = camera_intrinsics(route)
+  if reference_frames is None:
+    return classical.orb_rgbd_relative_poses(
+        list(run.iter_rgb()), [map_frames[i] for i in topomap.node_frames],
+        [map_run.load_depth_m(i) for i in topomap.node_frames], candidates, K,
+        axes=route.camera_se2)
+  candidates = np.asarray(candidates, np.int64)
+  ref, rel, inliers = classical.orb_rgbd_relative_poses(
+      list(run.iter_rgb()), map_frames, _Depths(map_run), reference_frames, K,
+      axes=route.camera_se2)
+  nodes = np.where(ref >= 0, np.asarray(topomap.labels["map_run"])[np.maximum(ref, 0)], -1)
+  nodes[:, :candidates.shape[1]] = candidates
+  measured = geometry.compose_np(np.asarray(map_run.poses, np.float64)[np.maximum(ref, 0)], rel)
+  rel_node = geometry.between_np(topomap.node_poses[np.maximum(nodes, 0)], measured)
+  offset = np.where(np.isfinite(rel[..., 0]), np.hypot(rel[..., 0], rel[..., 1]), np.inf)
+  for i, j in zip(*np.nonzero(nodes >= 0)):
+    same = np.flatnonzero(nodes[i] == nodes[i, j])
+    if nodes[i, j] >= 0 and len(same) > 1 and same[0] == j:
+      k = same[np.argmin(offset[i, same])]
+      rel_node[i, j], inliers[i, j] = rel_node[i, k], inliers[i, k]
+      nodes[i, same[1:]] = -1
+  rel_node[nodes < 0] = np.nan
+  inliers[nodes < 0] = 0
+  return nodes, rel_node, inliers
 
 
-def verified_detections(route, run, topomap, probs, top_k: int = 5, say=print):
+class _Depths:
+  """A traversal's depth maps as a sequence, each read when asked for."""
+
+  def __init__(self, traversal):
+    self.traversal = traversal
+
+  def __len__(self):
+    return len(self.traversal)
+
+  def __getitem__(self, i):
+    return self.traversal.load_depth_m(int(i))
+
+
+def verified_detections(route, run, topomap, probs, top_k: int = 5, say=print,
+                        best_frames=None):
   """Metric detections of `run`: each frame's `top_k` most probable nodes of `probs` `[N, K]`
-  verified by ORB RGB-D PnP against the nodes' key-frames
-  (`jtopo.models.classical.orb_rgbd_relative_poses`, with its tracking of the last verified
-  key-frame); `(frame_index, node_index, probabilities, relative)` for `fuse_offline`."""
+  verified by ORB RGB-D PnP against the nodes' key-frames, or with `best_frames` `[N, K]`
+  against that mapping frame of each node's place (`verify_candidates`), with its tracking;
+  `(frame_index, node_index, probabilities, relative)` for `fuse_offline`."""
   t0 = time.time()
   k = min(top_k, probs.shape[1])
   cand = np.argsort(-probs, axis=1, kind="stable")[:, :k]
   cand = np.where(np.take_along_axis(probs, cand, 1) > 0, cand, -1)
-  cand, rel, _ = verify_candidates(route, run, topomap, cand)
+  ref = None
+  if best_frames is not None:
+    ref = np.where(cand >= 0, np.take_along_axis(best_frames, np.maximum(cand, 0), 1), -1)
+  cand, rel, _ = verify_candidates(route, run, topomap, cand, reference_frames=ref)
   fi, j = np.nonzero(cand >= 0)
   ni = cand[fi, j]
   say(f"verified {100 * np.mean(np.isfinite(rel[..., 0]).any(1)):.1f} % of the frames "
@@ -246,13 +295,15 @@ def verified_detections(route, run, topomap, probs, top_k: int = 5, say=print):
 
 
 def _classical_inputs(route, run, topomap, say):
-  """HOG place probabilities `[N, K]` (top 5 a frame) and ORB RGB-D increments (None without
-  depth) of `run`, from `jtopo.models.classical`."""
+  """HOG place probabilities `[N, K]` (top 5 a frame), the mapping frame of each node's place
+  nearest in HOG `[N, K]`, and ORB RGB-D increments (None without depth) of `run`, from
+  `jtopo.models.classical`. A node's HOG distance is the smallest to the mapping frames of its
+  place (LocNet's class), not only to its key-frame."""
   from jtopo.models import classical
   map_frames = list(route.map_run.iter_rgb())
   query_frames = list(run.iter_rgb())
   t0 = time.time()
-  d = classical.hog_distances([map_frames[i] for i in topomap.node_frames], query_frames)
+  d, best = topomap.best_in_place(classical.hog_distances(map_frames, query_frames))
   nodes, p = classical.place_probabilities(d, 5)
   probs = np.zeros((len(run), topomap.num_nodes))
   np.put_along_axis(probs, nodes, p, axis=1)
@@ -264,7 +315,7 @@ def _classical_inputs(route, run, topomap, say):
         query_frames, [run.load_depth_m(i) for i in range(len(run))], camera_intrinsics(route),
         axes=route.camera_se2), np.float64)
     say(f"ORB RGB-D odometry ({time.time() - t0:.0f} s)")
-  return probs, inc
+  return probs, best, inc
 
 
 def run_topometric(config: ml_collections.ConfigDict, workdir, say=print) -> dict:
@@ -309,7 +360,7 @@ def run_topometric(config: ml_collections.ConfigDict, workdir, say=print) -> dic
   lengths = tuple(config.eval_lengths_m) or _lengths(gt)
 
   origin = gt[0]
-  hog_probs, orb_inc = _classical_inputs(route, run, topomap, say)
+  hog_probs, hog_frames, orb_inc = _classical_inputs(route, run, topomap, say)
   rows, trajectories = [], {}
   vo_inc = {}
   mirror = bool(config.get("vo_mirror_average", False))
@@ -327,13 +378,16 @@ def run_topometric(config: ml_collections.ConfigDict, workdir, say=print) -> dic
                           place_probs=places)
     rows.append(row)
     trajectories[key] = traj
-  # Metric detections: the place candidates verified against their key-frames' depth.
+  # Metric detections: the place candidates verified against the depth of the mapping frame of
+  # each candidate's place nearest in HOG.
   verified = {}
   if route.intrinsics and route.map_run.has_depth and config.verify_places:
     say("LocNet's candidates:")
-    verified["locnet"] = verified_detections(route, run, topomap, probs, say=say)
+    verified["locnet"] = verified_detections(route, run, topomap, probs, say=say,
+                                             best_frames=hog_frames)
     say("HOG's candidates:")
-    verified["hog"] = verified_detections(route, run, topomap, hog_probs, say=say)
+    verified["hog"] = verified_detections(route, run, topomap, hog_probs, say=say,
+                                          best_frames=hog_frames)
     more = [(f"{nets['vonet'].method} + LocNet, verified", "vonet+locnet_pnp",
              vo_inc["vonet"], verified["locnet"])]
     if orb_inc is not None:

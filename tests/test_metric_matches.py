@@ -294,6 +294,37 @@ def test_main_job_verifies_the_candidates_of_a_recogniser():
   assert np.median(_err(out.poses, gt)) < 0.3
 
 
+def test_candidates_verified_against_a_mapping_frame_of_their_place():
+  """`verified_detections(..., best_frames=)`: each candidate node verified against the given
+  mapping frame of its place (here the one nearest the query's true position), the pose given
+  in the node's frame; every node once a frame."""
+  from experiments.configs import vonet
+  from jtopo import localization, sim
+  from jtopo.data import keyframes
+  kw = {**dict(vonet.get_config("smoke").route_kwargs), "size": (128, 96)}
+  route = sim.default_route(**kw, depth=True, query_conditions="clean", progress=False)
+  run = route.query_run
+  topomap = keyframes.load_or_select(route)
+  gt = np.asarray(run.poses)
+  map_poses = np.asarray(route.map_run.poses)
+  d = np.linalg.norm(gt[:, None, :2] - map_poses[None, :, :2], axis=-1)
+  _, best = topomap.best_in_place(d)
+  labels = np.asarray(topomap.labels["map_run"])
+  assert np.all((labels[best] == np.arange(topomap.num_nodes)) |
+                (best == topomap.node_frames))  # each best frame lies in its node's place
+  nearest = labels[np.argmin(d, axis=1)]
+  probs = np.zeros((len(run), topomap.num_nodes))
+  probs[np.arange(len(run)), nearest] = 0.8
+  fi, ni, p, rel = localization.verified_detections(route, run, topomap, probs,
+                                                    say=lambda *a: None, best_frames=best)
+  assert len(set(zip(fi.tolist(), ni.tolist()))) == len(fi)
+  assert set(np.unique(p).tolist()) <= {0.0, 0.8}
+  ok = np.isfinite(rel[:, 0])
+  assert ok.sum() >= len(run) // 2
+  measured = geometry.compose_np(topomap.node_poses[ni[ok]], rel[ok])
+  assert np.median(np.linalg.norm(measured[:, :2] - gt[fi[ok], :2], axis=1)) < 0.2
+
+
 def test_main_job_writes_the_verified_detections_for_the_cli(tmp_path):
   """`localization.write_fuse_inputs` with metric detections: `places_<name>_pnp.csv`, which
   `experiments.fuse` fuses to the array call's result."""

@@ -119,6 +119,25 @@ class TopologicalMap:
       ids[s:s + chunk], dist[s:s + chunk] = i, d
     return ids, dist
 
+  def best_in_place(self, distances: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Distances `[N, F]` of N frames to the F mapping frames (lower is better) -> the
+    smallest over each node's place `[N, K]` and the mapping frame it is to `int64 [N, K]`.
+
+    A node's place is its key-frame and the mapping frames labelled with it (LocNet's class).
+
+    >>> tm = TopologicalMap(node_poses=np.zeros((2, 3)), node_frames=np.array([0, 2]),
+    ...                     labels={"map_run": np.array([0, 0, 1, 1])}, fingerprint="",
+    ...                     params={})
+    >>> d, f = tm.best_in_place(np.array([[5.0, 1.0, 3.0, 4.0]]))
+    >>> d.tolist(), f.tolist()
+    ([[1.0, 3.0]], [[1, 2]])
+    """
+    d = np.asarray(distances)
+    place = np.asarray(self.labels["map_run"])[None, :] == np.arange(self.num_nodes)[:, None]
+    place[np.arange(self.num_nodes), self.node_frames] = True  # the key-frame, always
+    best = np.stack([np.flatnonzero(cols)[d[:, cols].argmin(1)] for cols in place], 1)
+    return d[np.arange(len(d))[:, None], best], best
+
   def to_json(self) -> dict:
     return {
         "format_version": TOPOMAP_VERSION,
