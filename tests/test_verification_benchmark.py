@@ -79,3 +79,29 @@ def test_detection_errors_by_offset_from_the_key_frame(tmp_path):
   assert row["error_0_1m"] == pytest.approx(0.0, abs=1e-6)
   for k in ("error_1_2m", "error_2_3m", "error_3_4m"):
     assert row[k] == pytest.approx(0.5, abs=1e-6)
+  assert row["wrong_percent"] == 0.0
+  # Two of the eight verified a wrong place: one 5 m off, one facing the other way.
+  rel[6, 0] += 5.0
+  rel[7, 2] += np.pi
+  topometric.write_detections_csv(tmp_path / "places_x_pnp.csv", np.arange(8),
+                                  np.zeros(8, int), np.full(8, 0.5), rel)
+  (row,) = verification.detection_errors(tmp_path)
+  assert row["wrong_percent"] == pytest.approx(25.0)
+
+
+def test_detections_only_reads_the_workloads_and_needs_a_workdir(tmp_path, capsys):
+  from jtopo import poses, topometric
+  d = tmp_path / "work" / "fusion_workloads" / "w"
+  d.mkdir(parents=True)
+  poses.write_route_csv(d / "gt.csv", poses.RouteTrajectory(
+      np.arange(2), np.arange(2) * 0.1, np.zeros((2, 3))))
+  topometric.write_nodes_csv(d / "nodes.csv", np.zeros((1, 3)))
+  topometric.write_detections_csv(d / "places_x_pnp.csv", np.arange(2), np.zeros(2, int),
+                                  np.full(2, 0.5), np.zeros((2, 3)))
+  out = tmp_path / "v.json"
+  assert verification.main(["--workdir", str(tmp_path / "work"), "--detections-only",
+                            "--json", str(out)]) == 0
+  res = json.loads(out.read_text())
+  assert res["rows"] == [] and [r["verified"] for r in res["detection_errors"]] == [2]
+  assert verification.main(["--detections-only", "--json", str(out)]) == 2
+  assert "--detections-only" in capsys.readouterr().err

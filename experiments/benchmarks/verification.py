@@ -19,10 +19,14 @@ With `--workdir` (a `fusion_routes` workdir) it also reads each workload's metri
 files (`fusion_workloads/*/places_*_pnp.csv`, a recogniser's candidates as verified) and prints
 the position error of their verified poses against `gt.csv`, by the measured offset of the
 query from the key-frame (0-1, 1-2, 2-3, 3-4 m): how far from its key-frame a pose can be
-trusted.
+trusted; and `wrong %`, the share of the verified poses more than 4 m from the truth or 30
+degrees off its heading: a recogniser's wrong candidates that verified (places that look alike
+and share their geometry, unlike the far key-frame above). `--detections-only` reads only
+these files.
 
   python -m experiments.benchmarks.verification ROUTE [ROUTE ...] [--step 3] [--run query_run]
   python -m experiments.benchmarks.verification --workdir runs/fusion_routes   # its routes/*
+  python -m experiments.benchmarks.verification --workdir runs/fusion_routes --detections-only
 
 Routes need depth on the mapping run (`make_routes --depth`) and camera intrinsics.
 """
@@ -41,6 +45,8 @@ from jtopo.errors import ConfigError, JtopoError, RouteError
 
 QUARTILES = ("q1", "q2", "q3", "q4")
 OFFSET_BINS_M = (0.0, 1.0, 2.0, 3.0, 4.0)
+# A verified pose this far from the truth, or this far off its heading, verified a wrong place.
+WRONG_M, WRONG_DEG = 4.0, 30.0
 
 
 def _quartile_power(values, verified) -> list[float]:
@@ -110,7 +116,9 @@ def measure(route_dir, run_name: str = "query_run", step: int = 3, far_m: float 
 
 def detection_errors(inputs_dir) -> list[dict]:
   """Per metric detection file of a fusion workload (`places_*_pnp.csv` beside `gt.csv` and
-  `nodes.csv`): its verified poses' position error by the measured offset from the key-frame."""
+  `nodes.csv`): its verified poses' position error by the measured offset from the key-frame,
+  and the share of them that verified a wrong place (`WRONG_M` from the truth or `WRONG_DEG`
+  off its heading)."""
   from jtopo import geometry, poses, topometric
 
   inputs_dir = pathlib.Path(inputs_dir)
@@ -124,8 +132,12 @@ def detection_errors(inputs_dir) -> list[dict]:
     measured = geometry.compose_np(nodes.poses[ni[ok]], rel[ok])
     err = np.linalg.norm(measured[:, :2] - gt.poses[fi[ok], :2], axis=1)
     offset = np.linalg.norm(rel[ok, :2], axis=1)
+    yaw = np.degrees(np.abs(np.asarray(geometry.angle_diff(measured[:, 2],
+                                                           gt.poses[fi[ok], 2]))))
+    wrong = (err > WRONG_M) | (yaw > WRONG_DEG)
     row = {"workload": inputs_dir.name, "places": path.stem[len("places_"):],
-           "verified": int(ok.sum())}
+           "verified": int(ok.sum()),
+           "wrong_percent": 100 * float(np.mean(wrong)) if ok.any() else float("nan")}
     for lo, hi in zip(OFFSET_BINS_M[:-1], OFFSET_BINS_M[1:]):
       sel = (offset >= lo) & ((offset < hi) | (hi == OFFSET_BINS_M[-1]))
       row[f"n_{lo:g}_{hi:g}m"] = int(sel.sum())
@@ -142,7 +154,7 @@ COLUMNS = [("route", "route", "s"), ("frames_tested", "frames", "d"),
 COLUMNS += [(f"power_contrast_{q}_percent", f"power, contrast {q} %", ".1f") for q in QUARTILES]
 COLUMNS += [(f"power_distance_{q}_percent", f"power, distance {q} %", ".1f") for q in QUARTILES]
 ERROR_COLUMNS = [("workload", "workload", "s"), ("places", "places", "s"),
-                 ("verified", "verified", "d")]
+                 ("verified", "verified", "d"), ("wrong_percent", "wrong %", ".1f")]
 for _lo, _hi in zip(OFFSET_BINS_M[:-1], OFFSET_BINS_M[1:]):
   ERROR_COLUMNS += [(f"n_{_lo:g}_{_hi:g}m", f"n {_lo:g}-{_hi:g} m", "d"),
                     (f"error_{_lo:g}_{_hi:g}m", f"error m, {_lo:g}-{_hi:g} m", ".2f")]
@@ -159,6 +171,9 @@ def main(argv=None) -> int:
   p.add_argument("--step", type=int, default=3, help="every step-th frame (default: 3)")
   p.add_argument("--far-m", type=float, default=10.0,
                  help="the wrong key-frame's least distance from the frame (default: 10)")
+  p.add_argument("--detections-only", action="store_true",
+                 help="with --workdir: only the workloads' metric detection files (no "
+                      "verification of the nearest and a far key-frame)")
   p.add_argument("--json", default=str(common.DEFAULT_DIR / "verification.json"),
                  help="where to write the results (default: %(default)s)")
   args = p.parse_args(argv)
@@ -168,10 +183,13 @@ def main(argv=None) -> int:
                      if (d / "route.json").exists())
   rows, errors = [], []
   try:
-    if not routes:
+    if args.detections_only and args.workdir is None:
+      raise ConfigError(None, "--detections-only reads a fusion_routes workdir: give --workdir",
+                        key="detections_only")
+    if not routes and not args.detections_only:
       raise ConfigError(None, "no route folders given (ROUTE ... or --workdir with routes/)",
                         key="routes")
-    for r in routes:
+    for r in ([] if args.detections_only else routes):
       rows.append(measure(r, args.run, args.step, args.far_m))
     if args.workdir is not None:
       for d in sorted((pathlib.Path(args.workdir) / "fusion_workloads").glob("*")):
@@ -180,9 +198,10 @@ def main(argv=None) -> int:
   except JtopoError as e:
     print(f"error: {e}", file=sys.stderr)
     return 2
-  print()
-  common.print_table(rows, COLUMNS, title=f"geometric verification of the nearest and a far "
-                     f"key-frame (one frame in {args.step} of {args.run})")
+  if rows:
+    print()
+    common.print_table(rows, COLUMNS, title=f"geometric verification of the nearest and a "
+                       f"far key-frame (one frame in {args.step} of {args.run})")
   if errors:
     print()
     common.print_table(errors, ERROR_COLUMNS, title="position error (median) of the verified "
