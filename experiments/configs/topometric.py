@@ -46,7 +46,8 @@ def get_config(arg: str = "quick"):
   # pairs (`jtopo.inference.mirror_averaged`), evaluated from its checkpoint.
   c.vo_mirror_average = False
   # Table 5's "verified" rows (routes with depth): LocNet's and HOG's candidates verified by
-  # ORB RGB-D PnP against their key-frames, the fusion matching the measured poses.
+  # ORB RGB-D PnP against the mapping frame of each candidate's place nearest in HOG, the
+  # fusion matching the measured poses.
   c.verify_places = True
   # jtopo.topometric.FusionParams, starting from its tuned default-mode values.
   c.fusion = ml_collections.ConfigDict(
