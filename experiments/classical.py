@@ -223,9 +223,8 @@ def _verify_against_best_frames(route, query, topomap, source, candidates):
 
   _, best = _place_distances(source, list(route.map_run.iter_rgb()), list(query.iter_rgb()),
                              topomap, best_frames=True)
-  ref = np.where(candidates >= 0, np.take_along_axis(best, np.maximum(candidates, 0), 1), -1)
   nodes, rel, _ = localization.verify_candidates(route, query, topomap, candidates,
-                                                 reference_frames=ref)
+                                                 best_frames=best)
   return nodes, rel
 
 

@@ -217,13 +217,14 @@ def camera_intrinsics(route) -> tuple[float, float, float, float]:
   return (k["fx"], k["fy"], k["cx"], k["cy"])
 
 
-def verify_candidates(route, run, topomap, candidates, reference_frames=None):
+def verify_candidates(route, run, topomap, candidates, best_frames=None):
   """`jtopo.models.classical.orb_rgbd_relative_poses` of `run`'s frames against the key-frames
   of `topomap` (the mapping run's frames and depth): `(candidates, relative, inliers)` for the
   candidate node indices `[N, M]` (-1: none), `relative` the query's pose in the node's frame.
 
-  With `reference_frames` `[N, M]` each candidate is verified against that mapping frame of its
-  place instead (the frame a recogniser matched best: where the mapping run passed a place
+  With `best_frames` `[N, K]` (a mapping frame of each node's place for each frame, e.g. the
+  second output of `TopologicalMap.best_in_place`) each candidate is verified against that
+  frame instead (the frame a recogniser matched best: where the mapping run passed a place
   twice, in opposite directions, its frames face both ways but its key-frame one), tracking
   the mapping frames after the best verified one, each tracked frame a candidate of the node
   it is labelled with. Each node is then a frame's candidate once, in its first column,
@@ -235,15 +236,16 @@ def verify_candidates(route, run, topomap, candidates, reference_frames=None):
     raise RouteError(route.root, "the mapping run has no depth; verification needs it")
   map_frames = list(map_run.iter_rgb())
   K = camera_intrinsics(route)
-  if reference_frames is None:
+  if best_frames is None:
     return classical.orb_rgbd_relative_poses(
         list(run.iter_rgb()), [map_frames[i] for i in topomap.node_frames],
         [map_run.load_depth_m(i) for i in topomap.node_frames], candidates, K,
         axes=route.camera_se2)
   candidates = np.asarray(candidates, np.int64)
+  ref = np.where(candidates >= 0,
+                 np.take_along_axis(best_frames, np.maximum(candidates, 0), 1), -1)
   ref, rel, inliers = classical.orb_rgbd_relative_poses(
-      list(run.iter_rgb()), map_frames, _Depths(map_run), reference_frames, K,
-      axes=route.camera_se2)
+      list(run.iter_rgb()), map_frames, _Depths(map_run), ref, K, axes=route.camera_se2)
   nodes = np.where(ref >= 0, np.asarray(topomap.labels["map_run"])[np.maximum(ref, 0)], -1)
   nodes[:, :candidates.shape[1]] = candidates
   measured = geometry.compose_np(np.asarray(map_run.poses, np.float64)[np.maximum(ref, 0)], rel)
@@ -283,10 +285,7 @@ def verified_detections(route, run, topomap, probs, top_k: int = 5, say=print,
   k = min(top_k, probs.shape[1])
   cand = np.argsort(-probs, axis=1, kind="stable")[:, :k]
   cand = np.where(np.take_along_axis(probs, cand, 1) > 0, cand, -1)
-  ref = None
-  if best_frames is not None:
-    ref = np.where(cand >= 0, np.take_along_axis(best_frames, np.maximum(cand, 0), 1), -1)
-  cand, rel, _ = verify_candidates(route, run, topomap, cand, reference_frames=ref)
+  cand, rel, _ = verify_candidates(route, run, topomap, cand, best_frames=best_frames)
   fi, j = np.nonzero(cand >= 0)
   ni = cand[fi, j]
   say(f"verified {100 * np.mean(np.isfinite(rel[..., 0]).any(1)):.1f} % of the frames "
