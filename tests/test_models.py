@@ -347,3 +347,40 @@ def test_fc_norm_is_a_batchnorm_before_the_first_fc_layer(name):
   plain.train()
   normed.train()
   assert not np.allclose(normed(a, b), plain(a, b), atol=1e-3)
+
+
+def test_image_input_norm_standardises_each_image_and_channel():
+  rng = np.random.default_rng(3)
+  x = jnp.asarray(rng.uniform(0.2, 0.8, (2, 6, 8, 3)), jnp.float32)
+  out = L.normalize_image(x, "image")
+  np.testing.assert_allclose(out.mean(axis=(1, 2)), 0.0, atol=1e-5)
+  np.testing.assert_allclose(out.std(axis=(1, 2)), 1.0, atol=1e-4)
+  # Dusk: darker, lower contrast and a colour cast per channel; the output does not change.
+  dusk = x * jnp.asarray([0.6, 0.5, 0.4]) + jnp.asarray([0.05, 0.02, 0.0])
+  np.testing.assert_allclose(L.normalize_image(dusk, "image"), out, atol=1e-5)
+  assert not np.allclose(L.normalize_image(dusk), L.normalize_image(x), atol=0.1)
+  # A flat image is centred, not blown up: its noise is divided by the std floor.
+  flat = jnp.full((1, 4, 4, 1), 0.3).at[0, 0, 0, 0].add(1e-3)
+  assert float(jnp.max(jnp.abs(L.normalize_image(flat, "image")))) <= 1e-3 / L.IMAGE_STD_FLOOR
+  with pytest.raises(ValueError, match=r"input_norm must be one of \('dataset', 'image'\), "
+                     r"got 'imagenet'"):
+    L.normalize_image(x, "imagenet")
+
+
+@pytest.mark.parametrize("name", ["vonet", "deepvo", "cnnbspp", "locnet121", "resnet34"])
+def test_networks_with_image_input_norm_ignore_a_global_light_change(name):
+  hw = RESOLUTIONS.get(name, DEFAULT_RESOLUTIONS)[0]
+  rng = np.random.default_rng(4)
+  imgs = [jnp.asarray(rng.uniform(0.1, 0.9, (2, *hw, 3)), jnp.float32) for _ in range(2)]
+  darker = [0.55 * im + 0.03 for im in imgs]
+  n = 2 if name in ("vonet", "deepvo", "cnnbspp") else 1
+  kw = dict(TINY[name])
+  outs = {}
+  for mode in ("dataset", "image"):
+    net = models.build_model(name, rngs=nnx.Rngs(0), input_norm=mode, **kw)
+    net.eval()
+    outs[mode] = (net(*imgs[:n]), net(*darker[:n]))
+  np.testing.assert_allclose(*outs["image"], rtol=1e-4, atol=1e-4)
+  assert not np.allclose(*outs["dataset"], atol=1e-3)
+  with pytest.raises(ValueError, match="input_norm must be one of"):
+    models.build_model(name, rngs=nnx.Rngs(0), input_norm="per-pixel", **kw)

@@ -503,6 +503,8 @@ def test_train_runs_config(tmp_path):
     ("model_kwargs.growth_rate=0", "model_kwargs.growth_rate", "positive integer, got 0"),
     ("model_kwargs.spp_levels=(2,-1)", "model_kwargs.spp_levels", "positive integers"),
     ("model_kwargs.stem_features=(4,8,8)", "model_kwargs.stem_features", "two numbers"),
+    ("model_kwargs.input_norm=instance", "model_kwargs.input_norm",
+     "must be one of 'dataset', 'image', got 'instance'"),
     ("image_hw=2,2", "image_hw", r"vonet needs images of at least 13 pixels a side.*\(2, 2\)"),
     ("image_hw=12,64", "image_hw", "at least 13 pixels"),
 ])

@@ -34,6 +34,8 @@ def get_config(arg: str = "deepvo,quick"):
 def _method_config(name: str, variant: str):
   c = common.base(name, METHODS[name], variant)
   k = c.model_kwargs
+  if name != "depthvo":
+    k.input_norm = "dataset"  # or "image": as VONet's config
   if name.startswith("resnet"):
     common.places_optimizer(c)
     c.batch_size = 16

@@ -25,6 +25,7 @@ def get_config(arg: str = "quick"):
   k = c.model_kwargs
   k.hidden = 1024
   k.dropout = 0.2
+  k.input_norm = "dataset"  # or "image": as VONet's config
   c.batch_size = 16
   if variant == "smoke":
     k.block_layers = (1, 1, 1, 1)

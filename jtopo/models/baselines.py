@@ -78,12 +78,14 @@ class DeepVO(nnx.Module):
   The concatenated maps are adaptively average-pooled to `pool_size x pool_size` (6, AlexNet's
   own conv5 size at 227 px), so any resolution works. Mohanty et al. used 4096-wide layers;
   `hidden` defaults narrower for CPU training. `fc_norm`: BatchNorm on the pooled vector before
-  the first fully connected layer (as `VONet`'s).
+  the first fully connected layer (as `VONet`'s). `input_norm`: `"dataset"` or `"image"`
+  (`jtopo.models.layers.normalize_image`).
   """
 
   def __init__(self, in_channels: int = 3, *, hidden: Sequence[int] = (1024, 128),
                pool_size: int = 6, widths: Sequence[int] | None = None, dropout: float = 0.5,
-               fc_norm: bool = False, rngs: nnx.Rngs):
+               fc_norm: bool = False, input_norm: str = "dataset", rngs: nnx.Rngs):
+    self.input_norm = L.check_input_norm(input_norm)
     self.stream = AlexNetStream(in_channels, widths=widths, rngs=rngs)
     self.pool = SpatialPyramidPooling((pool_size,), mode="avg")
     d = self.pool.output_features(2 * self.stream.out_features)
@@ -93,7 +95,8 @@ class DeepVO(nnx.Module):
   def __call__(self, img_prev: jax.Array, img_cur: jax.Array) -> jax.Array:
     _check_pair(img_prev, img_cur, "DeepVO")
     b = img_prev.shape[0]
-    f = self.stream(L.normalize_image(jnp.concatenate([img_prev, img_cur], axis=0)))
+    x = L.normalize_image(jnp.concatenate([img_prev, img_cur], axis=0), self.input_norm)
+    f = self.stream(x)
     v = self.pool(jnp.concatenate([f[:b], f[b:]], axis=-1))
     return self.fc(L.maybe_norm(self.fc_norm, v))
 
@@ -103,11 +106,14 @@ class CnnBspp(nnx.Module):
 
   `CnnBspp(img_prev, img_cur) -> [B, 4] = [dx, dy, sin, cos]`; images in [0, 1], sides >= 63.
   `fc_norm`: BatchNorm on the SPP vector before the first fully connected layer (as `VONet`'s).
+  `input_norm`: `"dataset"` or `"image"` (`jtopo.models.layers.normalize_image`).
   """
 
   def __init__(self, in_channels: int = 3, *, spp_levels: Sequence[int] = (1, 2, 4),
                hidden: int = 1024, head_hidden: int = 128, widths: Sequence[int] | None = None,
-               dropout: float = 0.5, fc_norm: bool = False, rngs: nnx.Rngs):
+               dropout: float = 0.5, fc_norm: bool = False, input_norm: str = "dataset",
+               rngs: nnx.Rngs):
+    self.input_norm = L.check_input_norm(input_norm)
     self.stream = AlexNetStream(in_channels, widths=widths, rngs=rngs)
     self.spp = SpatialPyramidPooling(spp_levels)
     d = 2 * self.spp.output_features(self.stream.out_features)
@@ -120,7 +126,8 @@ class CnnBspp(nnx.Module):
   def __call__(self, img_prev: jax.Array, img_cur: jax.Array) -> jax.Array:
     _check_pair(img_prev, img_cur, "CnnBspp")
     b = img_prev.shape[0]
-    v = self.spp(self.stream(L.normalize_image(jnp.concatenate([img_prev, img_cur], axis=0))))
+    x = L.normalize_image(jnp.concatenate([img_prev, img_cur], axis=0), self.input_norm)
+    v = self.spp(self.stream(x))
     h = self.fc(L.maybe_norm(self.fc_norm, jnp.concatenate([v[:b], v[b:]], axis=-1)))
     return jnp.concatenate([self.translation_head(h), self.rotation_head(h)], axis=-1)
 
@@ -233,11 +240,13 @@ class ResNet(nnx.Module):
     num_classes: number of places (or 1000 for ImageNet).
     depth: 18, 34, 50, 101 or 152.
     widths: stage widths (64, 128, 256, 512); smaller for tests.
+    input_norm: `"dataset"` or `"image"` (`jtopo.models.layers.normalize_image`).
   """
 
   def __init__(self, num_classes: int, depth: int = 34, *, in_channels: int = 3,
                widths: Sequence[int] = (64, 128, 256, 512), stage_blocks=None,
-               rngs: nnx.Rngs):
+               input_norm: str = "dataset", rngs: nnx.Rngs):
+    self.input_norm = L.check_input_norm(input_norm)
     if depth not in RESNET_CONFIGS:
       raise ValueError(f"ResNet depth must be one of {sorted(RESNET_CONFIGS)}, got {depth}")
     kind, std_blocks = RESNET_CONFIGS[depth]
@@ -257,7 +266,7 @@ class ResNet(nnx.Module):
     self.fc = nnx.Linear(c, num_classes, rngs=rngs)
 
   def __call__(self, img: jax.Array) -> jax.Array:
-    x = jax.nn.relu(self.bn1(self.conv1(L.normalize_image(img))))
+    x = jax.nn.relu(self.bn1(self.conv1(L.normalize_image(img, self.input_norm))))
     x = L.max_pool(x, 3, 2, padding=1)
     for i in range(self.num_stages):
       for block in getattr(self, f"layer{i + 1}"):

@@ -103,7 +103,7 @@ RULES: dict[str, Callable[[Any], str | None]] = {
     "pool_size": _positive_int, "stage_blocks": _positive_ints, "in_channels": _positive_int,
     "num_places": _positive_int, "num_classes": _positive_int, "max_depth_m": _positive,
     "act": _choice(tuple(sorted(L.ACTIVATIONS))), "impl": _choice(("buffer", "concat")),
-    "fuse": _boolean, "fc_norm": _boolean,
+    "fuse": _boolean, "fc_norm": _boolean, "input_norm": _choice(L.INPUT_NORMS),
 }
 
 # Arguments that `jtopo.models.build_model` sets itself (the depth from the name).

@@ -144,14 +144,18 @@ class DenseNet(nnx.Module):
     bn_size: bottleneck width factor (4), `None` for plain dense layers.
     compression: transition layers keep this fraction of the channels (0.5).
     act: `"relu"` (torchvision, needed for exact ImageNet outputs) or `"elu"` (the paper).
+    input_norm: `"dataset"` (ImageNet statistics, as pretrained weights expect) or `"image"`
+      (`jtopo.models.layers.normalize_image`).
   """
 
   def __init__(self, block_layers: Sequence[int] = (6, 12, 24, 16), growth_rate: int = 32, *,
                init_features: int = 64, bn_size: int | None = 4, compression: float = 0.5,
                dropout: float = 0.0, act: str = "relu", in_channels: int = 3,
-               num_classes: int | None = None, impl: str = "buffer", rngs: nnx.Rngs):
+               num_classes: int | None = None, impl: str = "buffer", input_norm: str = "dataset",
+               rngs: nnx.Rngs):
     self.act = act
     self.in_channels = in_channels
+    self.input_norm = L.check_input_norm(input_norm)
     self.conv0 = L.conv(in_channels, init_features, 7, 2, rngs=rngs)
     self.norm0 = L.batch_norm(init_features, rngs)
     blocks, transitions = [], []
@@ -175,7 +179,7 @@ class DenseNet(nnx.Module):
 
   def __call__(self, x: jax.Array, *, return_taps: bool = False):
     act = L.activation(self.act)
-    x = L.normalize_image(x)
+    x = L.normalize_image(x, self.input_norm)
     x = act(self.norm0(self.conv0(x)))
     x = L.max_pool(x, 3, 2, padding=1)
     taps = []

@@ -81,17 +81,38 @@ def to_float_image(x: jax.Array) -> jax.Array:
   return x
 
 
-def normalize_image(x: jax.Array) -> jax.Array:
-  """Standardises images `[B, H, W, C]` with ImageNet (C=3) or grey (C=1) statistics.
+INPUT_NORMS = ("dataset", "image")
+"""`normalize_image` modes: fixed dataset statistics, or each image's own."""
+# Floor of an image's per-channel std in `"image"` mode (in [0, 1] units): a flat image is
+# centred, not amplified.
+IMAGE_STD_FLOOR = 0.02
+
+
+def check_input_norm(mode: str) -> str:
+  """`mode` if it is one of `INPUT_NORMS`, else a `ValueError` that lists them."""
+  if mode not in INPUT_NORMS:
+    raise ValueError(f"input_norm must be one of {INPUT_NORMS}, got {mode!r}")
+  return mode
+
+
+def normalize_image(x: jax.Array, mode: str = "dataset") -> jax.Array:
+  """Standardises images `[B, H, W, C]`.
+
+  `mode="dataset"`: with ImageNet (C=3) or grey (C=1) statistics; other channel counts are
+  centred at 0.5 with unit scale 0.25 (a generic, documented choice). `mode="image"`: each
+  image by its own per-channel mean and std over the pixels (the std floored at
+  `IMAGE_STD_FLOOR`), so a global change of brightness, contrast or colour cast
+  (`x -> a x + b` per channel, `a > 0`, the std staying above the floor) leaves the output
+  unchanged, as HOG's block
+  normalisation does for gradients.
 
   Images are uint8 (0..255, converted to float32 in [0, 1]) or floating point in [0, 1].
-  Other channel counts are centred at 0.5 with unit scale 0.25 (a generic, documented choice).
   Called outside a trace (an eager `model(x)`), float values outside [0, 1] give a
   `UserWarning`; inside `jit` the values are unknown here, and `jtopo.inference`'s prediction
   functions check them at run time instead.
 
   Raises:
-    ValueError: `x` is not `[B, H, W, C]` (e.g. one unbatched image).
+    ValueError: `x` is not `[B, H, W, C]` (e.g. one unbatched image), or an unknown `mode`.
     TypeError: a dtype other than uint8 or floating point.
   """
   check_image_batch(x)
@@ -100,6 +121,10 @@ def normalize_image(x: jax.Array) -> jax.Array:
     lo, hi = jnp.min(x), jnp.max(x)  # tracers too when a constant image is traced by jit
     if not isinstance(lo, jax.core.Tracer):
       warn_image_range(lo, hi)
+  if check_input_norm(mode) == "image":
+    mean = jnp.mean(x, axis=(1, 2), keepdims=True)
+    var = jnp.mean(jnp.square(x - mean), axis=(1, 2), keepdims=True)
+    return (x - mean) * jax.lax.rsqrt(jnp.maximum(var, IMAGE_STD_FLOOR ** 2))
   c = x.shape[-1]
   if c == 3:
     mean, std = IMAGENET_MEAN, IMAGENET_STD

@@ -35,13 +35,15 @@ class LocNet(nnx.Module):
     fuse: concatenate pooled earlier-block features before the head (the paper's extra
       connections); `False` gives a plain DenseNet head plus the extra layer.
     dropout: rate in the dense layers (`dense_dropout`) and before the classifier (`dropout`).
+    input_norm: `"dataset"` (ImageNet statistics) or `"image"` (each image's own; a global
+      change of light leaves the input unchanged), `jtopo.models.layers.normalize_image`.
   """
 
   def __init__(self, num_places: int, depth: int = 121, *, in_channels: int = 3,
                hidden: int = 1024, fuse: bool = True, dropout: float = 0.2,
                dense_dropout: float = 0.0, act: str = "elu", growth_rate: int | None = None,
                block_layers=None, init_features: int | None = None, impl: str = "buffer",
-               rngs: nnx.Rngs):
+               input_norm: str = "dataset", rngs: nnx.Rngs):
     if depth not in DENSENET_CONFIGS and block_layers is None:
       raise ValueError(f"LocNet depth must be one of {sorted(DENSENET_CONFIGS)}, got {depth}")
     std_blocks, std_growth, std_init = DENSENET_CONFIGS.get(depth, (None, 32, 64))
@@ -51,7 +53,7 @@ class LocNet(nnx.Module):
     self.backbone = DenseNet(block_layers or std_blocks, growth_rate or std_growth,
                              init_features=init_features or std_init, bn_size=4,
                              dropout=dense_dropout, act=act, in_channels=in_channels,
-                             impl=impl, rngs=rngs)
+                             impl=impl, input_norm=input_norm, rngs=rngs)
     width = self.backbone.out_features
     if fuse:
       width += sum(self.backbone.tap_features)

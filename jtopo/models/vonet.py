@@ -92,6 +92,9 @@ class VONet(nnx.Module):
       and many units end in the ELU's flat negative range for every input. The BatchNorm
       centres the features and keeps the units alive, at the price of batch-statistics noise
       at small batches.
+    input_norm: how the input images are standardised (`jtopo.models.layers.normalize_image`):
+      `"dataset"` (ImageNet statistics, the default) or `"image"` (each image by its own
+      per-channel mean and std: invariant to a global change of brightness and colour cast).
   """
 
   def __init__(self, in_channels: int = 3, *, stem_features: Sequence[int] = (32, 64),
@@ -99,8 +102,9 @@ class VONet(nnx.Module):
                growth_rate: int = 16, bn_size: int | None = None, compression: float = 0.5,
                spp_levels: Sequence[int] = (1, 2, 4), hidden: int = 256, head_hidden: int = 128,
                dropout: float = 0.2, act: str = "elu", impl: str = "buffer",
-               fc_norm: bool = False, rngs: nnx.Rngs):
+               fc_norm: bool = False, input_norm: str = "dataset", rngs: nnx.Rngs):
     self.act = act
+    self.input_norm = L.check_input_norm(input_norm)
     self.stream = VONetStream(in_channels, stem_features=stem_features,
                               block_layers=block_layers, growth_rate=growth_rate,
                               bn_size=bn_size, compression=compression, dropout=dropout, act=act,
@@ -121,7 +125,7 @@ class VONet(nnx.Module):
   def features(self, img_prev: jax.Array, img_cur: jax.Array) -> jax.Array:
     """The SPP vector of a pair, `[B, spp.output_features(C)]`."""
     b = img_prev.shape[0]
-    x = L.normalize_image(jnp.concatenate([img_prev, img_cur], axis=0))
+    x = L.normalize_image(jnp.concatenate([img_prev, img_cur], axis=0), self.input_norm)
     f = self.stream(x)
     f = jnp.concatenate([f[:b], f[b:]], axis=-1)  # I_{t-1}'s channels first: order matters
     f = L.activation(self.act)(self.norm(self.fusion(f)))
