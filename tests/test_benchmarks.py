@@ -66,3 +66,17 @@ def test_table_and_json_helpers(tmp_path, capsys):
   assert "1.5" in capsys.readouterr().out
   out = common.write_json(tmp_path / "sub" / "x.json", {"results": [1]})
   assert json.loads(out.read_text())["results"] == [1]
+
+
+def test_the_torch_reference_standardises_images_as_jtopo():
+  require_torch()
+  import numpy as np
+  import torch
+  from experiments.benchmarks import torch_models
+  from jtopo.models import layers
+  x = np.random.default_rng(0).uniform(0, 1, (2, 12, 16, 3)).astype(np.float32)
+  x[1] = 0.5  # a flat image: the std floor
+  for mode in ("dataset", "image"):
+    ours = np.asarray(layers.normalize_image(x, mode))
+    theirs = torch_models._normalize(torch.from_numpy(x).permute(0, 3, 1, 2), mode)
+    np.testing.assert_allclose(theirs.permute(0, 2, 3, 1).numpy(), ours, rtol=1e-5, atol=1e-5)

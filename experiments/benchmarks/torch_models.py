@@ -84,7 +84,11 @@ def _transition(in_features, out_features, dropout, act):
   return nn.Sequential(*mods, nn.AvgPool2d(2, 2))
 
 
-def _normalize(x):
+def _normalize(x, mode="dataset"):
+  if mode == "image":  # `jtopo.models.layers.normalize_image(x, "image")`
+    mean = x.mean((2, 3), keepdim=True)
+    var = (x - mean).square().mean((2, 3), keepdim=True)
+    return (x - mean) * torch.rsqrt(var.clamp_min(L.IMAGE_STD_FLOOR ** 2))
   c = x.shape[1]
   mean, std = {3: (L.IMAGENET_MEAN, L.IMAGENET_STD), 1: (L.GRAY_MEAN, L.GRAY_STD)}.get(
       c, ((0.5,) * c, (0.25,) * c))
@@ -108,8 +112,9 @@ class VONet(nn.Module):
   def __init__(self, in_channels=3, *, stem_features=(32, 64), block_layers=(4, 4, 4),
                fusion_layers=4, growth_rate=16, bn_size=None, compression=0.5,
                spp_levels=(1, 2, 4), hidden=256, head_hidden=128, dropout=0.2, act="elu",
-               fc_norm=False):
+               fc_norm=False, input_norm="dataset"):
     super().__init__()
+    self.input_norm = L.check_input_norm(input_norm)
     mods = [nn.Conv2d(in_channels, stem_features[0], 7, 2, 3, bias=False),
             nn.BatchNorm2d(stem_features[0], **_BN), _act(act),
             nn.Conv2d(stem_features[0], stem_features[1], 5, 2, 2, bias=False)]
@@ -136,7 +141,7 @@ class VONet(nn.Module):
 
   def forward(self, img_prev, img_cur):
     b = img_prev.shape[0]
-    f = self.stream(_normalize(torch.cat([img_prev, img_cur], 0)))
+    f = self.stream(_normalize(torch.cat([img_prev, img_cur], 0), self.input_norm))
     f = self.act(self.norm(self.fusion(torch.cat([f[:b], f[b:]], 1))))
     # jtopo flattens each level as [n, n, C]: the same numbers in another order.
     v = torch.cat([F.adaptive_max_pool2d(f, n).flatten(1) for n in self.spp_levels], 1)
@@ -149,8 +154,9 @@ class LocNet(nn.Module):
 
   def __init__(self, num_places, depth=121, *, in_channels=3, hidden=1024, fuse=True,
                dropout=0.2, dense_dropout=0.0, act="elu", growth_rate=None, block_layers=None,
-               init_features=None):
+               init_features=None, input_norm="dataset"):
     super().__init__()
+    self.input_norm = L.check_input_norm(input_norm)
     std_blocks, std_growth, std_init = DENSENET_CONFIGS.get(depth, (None, 32, 64))
     block_layers = block_layers or std_blocks
     growth_rate = growth_rate or std_growth
@@ -176,7 +182,7 @@ class LocNet(nn.Module):
     self.classifier = nn.Linear(hidden, num_places)
 
   def forward(self, img):
-    x = self.stem(_normalize(img))
+    x = self.stem(_normalize(img, self.input_norm))
     pooled = []
     for i, block in enumerate(self.blocks):
       x = block(x)

@@ -30,9 +30,11 @@ def get_config(arg: str = "quick"):
   # the first FC layer's ELU units out of saturation. The paper has no such layer and its batch
   # statistics are noisy at batch 8, so it is off.
   k.fc_norm = False
-  # How the images are standardised (jtopo.models.layers.normalize_image): "dataset" (ImageNet
-  # statistics, the paper's) or "image" (each image by its own mean and std per channel).
-  k.input_norm = "dataset"
+  # How the images are standardised (jtopo.models.layers.normalize_image): "image", each image
+  # by its own mean and std per channel, so that dusk and fog reach the network as a change of
+  # contrast rather than of everything; or "dataset" (ImageNet statistics). VONet's error under
+  # changed light is about half with "image" (docs/results.md, Tables 1-2).
+  k.input_norm = "image"
   if variant == "smoke":
     k.stem_features = (4, 8)
     k.block_layers = (1, 1, 1)
