@@ -32,6 +32,11 @@ def get_config(arg: str = "quick"):
   c.variant = variant
   c.entry = "jtopo.localization:run_topometric"  # what experiments.sweep calls for each grid point
   c.vonet = vonet.get_config(net_arg)
+  # VONet standardises its images with the dataset's statistics here. With each image's own
+  # (VONet's default) its odometry is better, but its step lengths vary more (halved over
+  # stretches of the default route's `both` run) and the fused trajectories are worse: VONet +
+  # LocNet 2.0x and 58 % within 2 m against 3.3x and 79 % (docs/results.md, Table 5).
+  c.vonet.model_kwargs.input_norm = "dataset"
   c.locnet = locnet.get_config(net_arg)
   # Learned VO baselines trained and fused beside VONet, e.g. `--config.vo_baselines=deepvo,cnnbspp`.
   c.vo_baselines = ()
