@@ -382,5 +382,6 @@ def test_networks_with_image_input_norm_ignore_a_global_light_change(name):
     outs[mode] = (net(*imgs[:n]), net(*darker[:n]))
   np.testing.assert_allclose(*outs["image"], rtol=1e-4, atol=1e-4)
   assert not np.allclose(*outs["dataset"], atol=1e-3)
-  with pytest.raises(ValueError, match="input_norm must be one of"):
+  with pytest.raises(ValueError, match="input_norm: must be one of 'dataset', 'image', got "
+                     "'per-pixel'"):
     models.build_model(name, rngs=nnx.Rngs(0), input_norm="per-pixel", **kw)
