@@ -32,8 +32,8 @@ def get_config(arg: str = "quick"):
   k.fc_norm = False
   # How the images are standardised (jtopo.models.layers.normalize_image): "image", each image
   # by its own mean and std per channel, so that dusk and fog reach the network as a change of
-  # contrast rather than of everything; or "dataset" (ImageNet statistics). VONet's error under
-  # changed light is about half with "image" (docs/results.md, Tables 1-2).
+  # contrast rather than of everything; or "dataset" (ImageNet statistics). With "image"
+  # VONet's t % is 7-33 points lower on three maps (docs/results.md, Tables 1-2).
   k.input_norm = "image"
   if variant == "smoke":
     k.stem_features = (4, 8)

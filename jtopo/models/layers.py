@@ -103,8 +103,7 @@ def normalize_image(x: jax.Array, mode: str = "dataset") -> jax.Array:
   image by its own per-channel mean and std over the pixels (the std floored at
   `IMAGE_STD_FLOOR`), so a global change of brightness, contrast or colour cast
   (`x -> a x + b` per channel, `a > 0`, the std staying above the floor) leaves the output
-  unchanged, as HOG's block
-  normalisation does for gradients.
+  unchanged, as HOG's block normalisation does for gradients.
 
   Images are uint8 (0..255, converted to float32 in [0, 1]) or floating point in [0, 1].
   Called outside a trace (an eager `model(x)`), float values outside [0, 1] give a
