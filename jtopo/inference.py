@@ -113,6 +113,40 @@ def make_predict_places(model_def: pure.ModelDef) -> Callable:
   return predict_places
 
 
+PLACE_POSITION_WINDOW = 2
+
+
+def place_position(probs, node_poses, window: int = PLACE_POSITION_WINDOW):
+  """Metric positions `[..., 2]` between the places, from place probabilities `[..., K]`.
+
+  The probability-weighted mean of the `(x, y)` of the arg-max place and of its `window`
+  neighbours on each side in the places' order (key-frames are numbered along the mapping run,
+  so these are its neighbours along the route; at either end of the numbering the window is
+  cut, not wrapped). A classifier that spreads its probability over a key-frame and its
+  neighbour (soft targets, `label_sigma_m`) thus places the image between them; `window=0` is
+  the arg-max place itself. A pure function of arrays: `jit`, `vmap` and `grad` (with respect
+  to `probs`) go through it.
+
+  >>> nodes = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [2.0, 0.0, 0.0], [9.0, 0.0, 0.0]])
+  >>> np.asarray(place_position(jnp.array([0.1, 0.6, 0.3, 0.0]), nodes, window=1)).round(3)
+  array([1.2, 0. ], dtype=float32)
+  """
+  if window < 0:
+    raise ValueError(f"window: must be >= 0, got {window}")
+  probs = jnp.asarray(probs)
+  xy = jnp.asarray(node_poses, probs.dtype)[:, :2]
+  k = xy.shape[0]
+  if probs.shape[-1] != k:
+    raise ValueError(f"probs: {probs.shape[-1]} places, node_poses: {k}")
+  top = jnp.argmax(probs, axis=-1)
+  idx = top[..., None] + jnp.arange(-window, window + 1)
+  inside = (idx >= 0) & (idx < k)
+  idx = jnp.clip(idx, 0, k - 1)
+  w = jnp.where(inside, jnp.take_along_axis(probs, idx, axis=-1), 0.0)
+  w = w / jnp.maximum(jnp.sum(w, axis=-1, keepdims=True), jnp.finfo(probs.dtype).tiny)
+  return jnp.sum(w[..., None] * xy[idx], axis=-2)
+
+
 def relative_pose(pred):
   """VO output `[..., 4]` -> relative SE(2) pose `[..., 3]` `(dx_m, dy_m, dyaw_rad)`."""
   return geometry.euler6_decode(jnp.asarray(pred))

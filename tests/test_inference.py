@@ -235,3 +235,31 @@ print(jtopo.inference.load.__module__, jtopo.topometric.fuse_offline.__module__)
   out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
                        cwd=REPO, check=True).stdout.split()
   assert out[0] == "jtopo.inference" and out[1].startswith("jtopo.topometric")
+
+
+def test_place_position_lies_between_the_places_by_their_probabilities():
+  nodes = np.array([[0.0, 0.0, 0.0], [2.0, 0.0, 0.0], [2.0, 2.0, 0.0], [40.0, 0.0, 0.0]])
+  one_hot = jnp.eye(4)
+  np.testing.assert_allclose(inference.place_position(one_hot, nodes), nodes[:, :2], atol=1e-6)
+  # Shared by two neighbours: on the segment between them, by their shares.
+  xy = inference.place_position(jnp.array([0.25, 0.75, 0.0, 0.0]), nodes)
+  np.testing.assert_allclose(xy, [1.5, 0.0], atol=1e-6)
+  # Only the arg-max's neighbours count: the far place's probability is left out at window 1.
+  probs = jnp.array([0.0, 0.5, 0.3, 0.2])
+  np.testing.assert_allclose(inference.place_position(probs, nodes, window=1),
+                             (0.5 * nodes[1, :2] + 0.3 * nodes[2, :2]) / 0.8, atol=1e-6)
+  np.testing.assert_allclose(inference.place_position(probs, nodes, window=0), [2.0, 0.0])
+  # The window is cut at the ends of the numbering, not wrapped to the last place.
+  np.testing.assert_allclose(inference.place_position(jnp.array([0.6, 0.0, 0.0, 0.4]), nodes),
+                             [0.0, 0.0], atol=1e-6)
+  # A pure function: jit over a batch, and a gradient with respect to the probabilities.
+  batch = jax.nn.softmax(jax.random.normal(jax.random.key(0), (6, 4)), -1)
+  fn = jax.jit(inference.place_position, static_argnums=2)
+  np.testing.assert_allclose(fn(batch, nodes, 2), inference.place_position(batch, nodes),
+                             atol=1e-6)
+  grad = jax.grad(lambda p: inference.place_position(p, nodes)[0])(jnp.array([0.2, 0.7, 0.1, 0.0]))
+  assert np.all(np.isfinite(grad)) and float(grad[1]) > float(grad[0])
+  with pytest.raises(ValueError, match="window: must be >= 0, got -1"):
+    inference.place_position(probs, nodes, window=-1)
+  with pytest.raises(ValueError, match="probs: 4 places, node_poses: 3"):
+    inference.place_position(probs, nodes[:3])

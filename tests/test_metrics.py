@@ -222,6 +222,23 @@ def test_place_results_of_the_true_places_are_the_share_near_their_node():
   assert res["ece"] == pytest.approx(1.0 - want, abs=1e-6)
   dist_top = dist[np.arange(200), labels]
   assert res["accuracy_2m"] == pytest.approx(float(np.mean(dist_top <= 2.0)))
+  # Certain of one place, the position between the places is that place.
+  assert res["accuracy_1m_between"] == pytest.approx(want, abs=1e-12)
+
+
+def test_place_results_between_the_places_scores_a_frame_between_two_key_frames():
+  from jtopo.train import evaluation
+
+  nodes = np.stack([np.arange(5) * 1.6, np.zeros(5), np.zeros(5)], -1)
+  frames = np.stack([np.arange(4) * 1.6 + 0.8, np.full(4, 0.3), np.zeros(4)], -1)  # midway
+  probs = np.zeros((4, 5))
+  probs[np.arange(4), np.arange(4)] = 0.55
+  probs[np.arange(4), np.arange(1, 5)] = 0.45
+  res = evaluation.place_results(probs, frames, nodes)
+  # The arg-max key-frame is 0.85 m away, the position between its neighbours 0.31 m.
+  assert res["accuracy_1m"] == 1.0 and res["accuracy_1m_between"] == 1.0
+  res = evaluation.place_results(probs, frames, nodes, radius_m=0.5)
+  assert res["accuracy_1m"] == 0.0 and res["accuracy_1m_between"] == 1.0
 
 
 def test_expected_calibration_error_of_a_calibrated_and_an_overconfident_classifier():

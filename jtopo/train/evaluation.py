@@ -18,7 +18,7 @@ from typing import Sequence
 import jax
 import numpy as np
 
-from jtopo import geometry, metrics, tables
+from jtopo import geometry, inference, metrics, tables
 
 
 def segment_lengths(path_length_m: float, count: int = 8) -> tuple[float, ...]:
@@ -139,7 +139,12 @@ def collapse_warning(results: dict, threshold: float = 0.05) -> str | None:
 
 def place_results(probs: np.ndarray, gt_poses: np.ndarray, node_poses: np.ndarray,
                   labels: np.ndarray | None = None, radius_m: float = 1.0) -> dict:
-  """Place accuracy within `radius_m` of the arg-max node of `probs [N, K]`."""
+  """Place accuracy within `radius_m` of the arg-max node of `probs [N, K]`.
+
+  `accuracy_1m_between` scores the position between the places instead
+  (`jtopo.inference.place_position`: the probability-weighted mean over the arg-max node and its
+  neighbours along the route).
+  """
   probs = np.asarray(probs)
   pred = np.argmax(probs, axis=-1)
   pred_xy = np.asarray(node_poses, np.float64)[pred, :2]
@@ -152,6 +157,8 @@ def place_results(probs: np.ndarray, gt_poses: np.ndarray, node_poses: np.ndarra
          "num_places": int(probs.shape[-1]),
          "mean_top_probability": float(np.mean(top)),
          "ece": expected_calibration_error(top, error_m <= radius_m)}
+  between_xy = np.asarray(inference.place_position(probs, node_poses), np.float64)
+  out["accuracy_1m_between"] = metrics.place_accuracy(between_xy, gt_xy, radius_m)
   if labels is not None:
     out["label_accuracy"] = float(np.mean(pred == np.asarray(labels)))
   out["accuracy_1m_percent"] = 100.0 * out["accuracy_1m"]
@@ -196,8 +203,9 @@ def format_tables(results: Sequence[dict], extra_columns: Sequence[str] = ()) ->
 
   Tables 1-2 (odometry): method, t_err_percent, r_err_deg_per_m, ATE, the R² of dx and dθ
   (`motion_r2`: 0 is no better than the mean motion), the mean predicted and true step and the
-  lengths used; Tables 3-4 (places): classifier, depth, params, accuracy within 1 m and 2 m, and
-  the expected calibration error. `extra_columns` (e.g.
+  lengths used; Tables 3-4 (places): classifier, depth, params, accuracy within 1 m and 2 m, the
+  accuracy within 1 m of the position between the places (`place_results`), and the expected
+  calibration error. `extra_columns` (e.g.
   a sweep's overridden fields, read from each result's `"overrides"`) come first.
   """
   out = []
@@ -220,10 +228,12 @@ def format_tables(results: Sequence[dict], extra_columns: Sequence[str] = ()) ->
   if pl:
     out.append(f"Tables 3-4: place recognition on {_runs(pl)} (accuracy within 1 m)")
     header = ex + ["classifier", "depth", "params", "accuracy_percent", "within_2m_percent",
-                   "ece", "train_s"]
+                   "between_percent", "ece", "train_s"]
     rows = [exv(r) + [r["method"], model_depth(r["model"]), format_params(r["num_params"]),
                       f"{r['accuracy_1m_percent']:.1f}",
-                      _opt(r, "accuracy_2m", ".1%").rstrip("%"), _opt(r, "ece", ".3f"), f"{r.get('train_time_s', 0):.0f}"]
+                      _opt(r, "accuracy_2m", ".1%").rstrip("%"),
+                      _opt(r, "accuracy_1m_between", ".1%").rstrip("%"), _opt(r, "ece", ".3f"),
+                      f"{r.get('train_time_s', 0):.0f}"]
             for r in pl]
     out.append(tables.format_table(header, rows, rule=True))
   return "\n\n".join(out)
