@@ -2,7 +2,7 @@ r"""Evaluates an estimated trajectory against ground truth with the KITTI odomet
 
   python -m experiments.trajectory_error --gt ../shared/data/kitti_gt/00.txt \
       --est ../shared/data/kitti_gt/KITTI_00_ORB.txt [--format kitti|tum|route] [--se2] \
-      [--lengths 10,20,...] [--align se2|se3] [--within 1,2] [--json OUT]
+      [--lengths 10,20,...] [--align se2|se3] [--within 1,2] [--decompose] [--json OUT]
 
 Prints the overall and per-length errors (t_err_percent, r_err_deg_per_m) and the ATE, and
 with `--json` writes them as an object with at least `t_err_percent`, `r_err_deg_per_m`,
@@ -12,6 +12,11 @@ segment reaches, is `null`).
 Poses are paired by timestamp whenever both files have timestamps (TUM, 13-column KITTI, route
 CSV) and they do not already agree pose by pose within `--max-dt`; by index otherwise, which
 needs files of equal length. Bad input prints one line `error: ...` and exits with status 2.
+
+`--decompose` (SE(2) trajectories) tells whether the heading or the step lengths limit an
+odometry: it also scores the estimate's per-frame translations turned by the true heading
+changes (`true_heading`) and the true translations turned by the estimate's heading changes
+(`true_steps`), each as `t_err_percent` / `r_err_deg_per_m` under that key.
 """
 
 from __future__ import annotations
@@ -86,6 +91,9 @@ def parse_args(argv=None):
   p.add_argument("--within", type=_metres("--within", finite=True), default=(),
                  help="radii in metres, comma-separated: the share of poses that close to the "
                       "truth on the ground plane (within_<r>m_percent)")
+  p.add_argument("--decompose", action="store_true",
+                 help="also score the estimate with the true heading changes and with the true "
+                      "translations (SE(2) trajectories)")
   p.add_argument("--json", default=None, help="write the results to this JSON file")
   return p.parse_args(argv)
 
@@ -137,11 +145,31 @@ def evaluate(args) -> dict:
              gt=os.path.abspath(args.gt), est=os.path.abspath(args.est),
              space="se2" if gt.ndim == 2 else "se3", pairing=pairing,
              num_est_poses=int(num_est))
+  if args.decompose:
+    if gt.ndim != 2:
+      raise ValueError("--decompose: needs SE(2) trajectories; pass --se2 to project SE(3) poses")
+    out.update(decompose(gt, est, args.lengths, args.step))
   if args.within:
     plane = lambda t: t if t.ndim == 2 else geometry.se3_to_se2(t, args.axes)
     gt_xy, est_xy = plane(gt)[:, :2], plane(est)[:, :2]
     for radius in args.within:
       out[f"within_{radius:g}m_percent"] = 100.0 * metrics.place_accuracy(est_xy, gt_xy, radius)
+  return out
+
+
+def decompose(gt, est, lengths, step: int = 10) -> dict:
+  """The KITTI errors of two hybrids of SE(2) trajectories `gt` and `est` (`[N, 3]`, paired).
+
+  `true_heading`: the estimate's per-frame translations (in each frame's own axes) with the true
+  heading changes; `true_steps`: the true translations with the estimate's heading changes. Each
+  starts at the first true pose.
+  """
+  gi, ei = geometry.increments_np(gt), geometry.increments_np(est)
+  out = {}
+  for key, incs in (("true_heading", np.column_stack([ei[:, :2], gi[:, 2]])),
+                    ("true_steps", np.column_stack([gi[:, :2], ei[:, 2]]))):
+    r = metrics.kitti_errors(gt, geometry.accumulate_np(incs, gt[0]), lengths=lengths, step=step)
+    out[key] = {"t_err_percent": r.t_err_percent, "r_err_deg_per_m": r.r_err_deg_per_m}
   return out
 
 
@@ -210,6 +238,9 @@ def main(argv=None) -> int:
       f"{out['path_length_m']:.1f} m, {out['space'].upper()})"))
   for radius in args.within:
     print(f"within_{radius:g}m_percent = {out[f'within_{radius:g}m_percent']:.2f}")
+  for key in ("true_heading", "true_steps") if args.decompose else ():
+    print(f"{key}: t_err_percent = {out[key]['t_err_percent']:.2f}, "
+          f"r_err_deg_per_m = {out[key]['r_err_deg_per_m']:.4f}")
   if out["pairing"] == "timestamp":
     print(f"note: {out['num_poses']} of the {out['num_est_poses']} estimated poses paired with "
           f"the ground truth by timestamp (within --max-dt {args.max_dt} s)", file=sys.stderr)

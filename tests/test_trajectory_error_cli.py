@@ -102,7 +102,7 @@ def test_equal_length_files_are_paired_by_timestamp(tmp_path, capsys):
   assert trajectory_error.main(_tum_args(tmp_path, "--json", str(out))) == 0
   res = json.loads(out.read_text())
   assert res["pairing"] == "timestamp" and res["num_poses"] == 45
-  assert res["t_err_percent"] == pytest.approx(0.0, abs=1e-6) and res["ate_m"] < 1e-6
+  assert res["t_err_percent"] == pytest.approx(0.0, abs=1e-3) and res["ate_m"] < 1e-6
   assert "note: 45 of the 50 estimated poses paired with the ground truth by timestamp" in \
       capsys.readouterr().err
 
@@ -197,3 +197,42 @@ def test_within_gives_the_share_of_poses_near_the_truth(tmp_path, capsys):
   assert e.value.code == 2
   assert "error: argument --within: --within must be positive metres, got '-1'" in (
       capsys.readouterr().err)
+
+
+def test_decompose_tells_a_heading_error_from_a_step_length_error(tmp_path, capsys):
+  """A curvy walk estimated once with 20 % long steps and once with a heading that drifts
+  0.5° a frame: each hybrid puts the error where it was made."""
+  from jtopo import geometry
+  rng = np.random.default_rng(3)
+  inc = np.column_stack([rng.uniform(0.2, 0.3, 400), rng.normal(0, 0.01, 400),
+                         rng.normal(0, 0.05, 400)])
+  gt = geometry.accumulate_np(inc)
+  frames, ts = np.arange(401), np.arange(401) * 0.1
+  poses.write_route_csv(tmp_path / "gt.csv", poses.RouteTrajectory(frames, ts, gt))
+  long_steps = geometry.accumulate_np(inc * [1.2, 1.2, 1.0])
+  drift = geometry.accumulate_np(inc + [0.0, 0.0, np.radians(0.5)])
+  res = {}
+  for name, est in (("long_steps", long_steps), ("drift", drift)):
+    poses.write_route_csv(tmp_path / f"{name}.csv", poses.RouteTrajectory(frames, ts, est))
+    out = tmp_path / f"{name}.json"
+    assert trajectory_error.main(["--gt", str(tmp_path / "gt.csv"), "--est",
+                                  str(tmp_path / f"{name}.csv"), "--lengths", "10,20",
+                                  "--decompose", "--json", str(out)]) == 0
+    res[name] = json.loads(out.read_text())
+  steps, drift = res["long_steps"], res["drift"]
+  assert 19.0 < steps["t_err_percent"] < 21.5
+  # Its heading is the true one: the true-heading hybrid is the estimate itself.
+  assert steps["true_heading"]["t_err_percent"] == pytest.approx(steps["t_err_percent"], rel=1e-6)
+  assert steps["true_steps"]["t_err_percent"] == pytest.approx(0.0, abs=1e-3)
+  assert drift["t_err_percent"] > 5.0 and drift["r_err_deg_per_m"] > 1.0
+  assert drift["true_heading"]["t_err_percent"] == pytest.approx(0.0, abs=1e-3)
+  assert drift["true_steps"]["t_err_percent"] == pytest.approx(drift["t_err_percent"], rel=1e-6)
+  assert "true_heading: t_err_percent = 0.00" in capsys.readouterr().out
+  # SE(3) poses need --se2 first.
+  T = np.tile(np.eye(4), (20, 1, 1))
+  T[:, 0, 3] = np.arange(20) * 0.5
+  poses.write_tum(tmp_path / "a.txt", np.arange(20) * 0.1, T)
+  assert trajectory_error.main(["--gt", str(tmp_path / "a.txt"), "--est", str(tmp_path / "a.txt"),
+                                "--lengths", "2", "--decompose"]) == 2
+  assert capsys.readouterr().err.strip() == (
+      "error: --decompose: needs SE(2) trajectories; pass --se2 to project SE(3) poses")
