@@ -102,7 +102,7 @@ def test_equal_length_files_are_paired_by_timestamp(tmp_path, capsys):
   assert trajectory_error.main(_tum_args(tmp_path, "--json", str(out))) == 0
   res = json.loads(out.read_text())
   assert res["pairing"] == "timestamp" and res["num_poses"] == 45
-  assert res["t_err_percent"] == pytest.approx(0.0, abs=1e-3) and res["ate_m"] < 1e-6
+  assert res["t_err_percent"] == pytest.approx(0.0, abs=1e-6) and res["ate_m"] < 1e-6
   assert "note: 45 of the 50 estimated poses paired with the ground truth by timestamp" in \
       capsys.readouterr().err
 
