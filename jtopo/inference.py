@@ -147,6 +147,92 @@ def place_position(probs, node_poses, window: int = PLACE_POSITION_WINDOW):
   return jnp.sum(w[..., None] * xy[idx], axis=-2)
 
 
+# The sequence smoother's defaults (`place_sequence`), in units that carry across maps: the
+# motion between two frames in node spacings, and the evidence a frame adds.
+PLACE_SEQUENCE_SIGMA = 0.5
+PLACE_SEQUENCE_TEMPERATURE = 0.15
+PLACE_SEQUENCE_FLOOR = 1e-3
+_PLACE_SEQUENCE_EPS = 1e-6
+
+
+def place_sequence(probs, node_poses, *, sigma: float = PLACE_SEQUENCE_SIGMA,
+                   temperature: float = PLACE_SEQUENCE_TEMPERATURE,
+                   floor: float = PLACE_SEQUENCE_FLOOR):
+  """The place probabilities `[N, K]` of an image sequence, smoothed over the sequence.
+
+  A hidden Markov model over the `K` places, run forward and backward over the `N` frames
+  (offline: each frame's posterior uses the frames before and after it). No odometry: between
+  two frames the robot moves to a place near the one it was at, with Gaussian weights over
+  the places' distance, of `sigma` times the map's node spacing (the median distance of a
+  node to its nearest other node); a share `floor` of the mass goes anywhere on the map, so
+  the sequence can recover from a stretch of wrong predictions. Each frame's evidence is its
+  probabilities raised to `temperature`: consecutive frames of one place are nearly the same
+  image, so a frame adds about its spacing over the node spacing of independent evidence
+  (0.15-0.2 on the project's routes). Feed the result to `place_position` or take its
+  arg-max. A pure function of arrays (`lax.scan`): `jit` and `grad` (with respect to
+  `probs`) go through it.
+
+  Args:
+    probs: `[N, K]` the classifier's probabilities of the frames, in the order they were taken.
+    node_poses: `[K, 3]` (or `[K, 2]`) the places' poses; only `(x, y)` is used.
+    sigma: the motion of one frame, in node spacings (> 0).
+    temperature: the exponent of each frame's probabilities (> 0; 1: independent frames).
+    floor: the share of the mass spread over every place at each frame, in [0, 1).
+
+  Returns:
+    `[N, K]` posteriors, each row summing to 1.
+
+  >>> nodes = np.stack([np.arange(5.0), np.zeros(5), np.zeros(5)], -1)
+  >>> p = np.full((3, 5), 0.02)
+  >>> p[[0, 2], [2, 2]] = 0.92; p[1, 4] = 0.92  # the middle frame points at a far place
+  >>> np.asarray(place_sequence(p, nodes)).argmax(axis=1)
+  array([2, 2, 2])
+  """
+  if not sigma > 0:
+    raise ValueError(f"sigma: must be > 0, got {sigma}")
+  if not temperature > 0:
+    raise ValueError(f"temperature: must be > 0, got {temperature}")
+  if not 0.0 <= floor < 1.0:
+    raise ValueError(f"floor: must be in [0, 1), got {floor}")
+  probs = jnp.asarray(probs)
+  if not jnp.issubdtype(probs.dtype, jnp.floating):
+    probs = probs.astype(jnp.float32)
+  xy = jnp.asarray(node_poses, probs.dtype)[:, :2]
+  k = xy.shape[0]
+  if probs.ndim != 2 or probs.shape[-1] != k:
+    raise ValueError(f"probs: expected [N, {k}] (one column a place of node_poses), "
+                     f"got {list(probs.shape)}")
+  if probs.shape[0] == 0:
+    return probs
+  d = jnp.linalg.norm(xy[:, None] - xy[None], axis=-1)
+  spacing = jnp.median(jnp.min(jnp.where(jnp.eye(k, dtype=bool), jnp.inf, d), axis=1)) \
+      if k > 1 else jnp.ones((), probs.dtype)
+  spacing = jnp.where(spacing > 1e-6, spacing, 1.0)
+  logt = -0.5 * jnp.square(d / (sigma * spacing))
+  trans = jnp.exp(logt - jnp.max(logt, axis=1, keepdims=True))
+  trans = (1.0 - floor) * trans / jnp.sum(trans, axis=1, keepdims=True) + floor / k
+  evidence = jnp.power(probs + _PLACE_SEQUENCE_EPS, temperature)
+
+  def normalize(b):
+    return b / jnp.maximum(jnp.sum(b), jnp.finfo(b.dtype).tiny)
+
+  def forward(belief, e):
+    belief = normalize((belief @ trans) * e)
+    return belief, belief
+
+  def backward(message, e_next):
+    message = normalize(trans @ (message * e_next))
+    return message, message
+
+  first = normalize(evidence[0])
+  _, alphas = jax.lax.scan(forward, first, evidence[1:])
+  alphas = jnp.concatenate([first[None], alphas])
+  last = jnp.full((k,), 1.0 / k, probs.dtype)
+  _, betas = jax.lax.scan(backward, last, evidence[1:], reverse=True)
+  betas = jnp.concatenate([betas, last[None]])
+  return jax.vmap(normalize)(alphas * betas)
+
+
 def relative_pose(pred):
   """VO output `[..., 4]` -> relative SE(2) pose `[..., 3]` `(dx_m, dy_m, dyaw_rad)`."""
   return geometry.euler6_decode(jnp.asarray(pred))

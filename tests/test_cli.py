@@ -157,6 +157,7 @@ def test_locnet_smoke_on_three_training_runs(train_route, tmp_path):
   res = json.loads((wd / "results.json").read_text())
   assert 0.0 <= res["ece"] <= 1.0 and res["accuracy_2m"] >= res["accuracy_1m"]
   assert 0.0 <= res["accuracy_1m_between"] <= 1.0 and "between_percent" in r.stdout
+  assert 0.0 <= res["accuracy_1m_sequence"] <= 1.0 and "sequence_percent" in r.stdout
   # The classes are the mapping run's key-frames.
   tm = keyframes.TopologicalMap.load(route_lib.Route.open(train_route))
   assert res["num_places"] == tm.num_nodes and res["num_frames"] == 16

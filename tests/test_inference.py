@@ -263,3 +263,90 @@ def test_place_position_lies_between_the_places_by_their_probabilities():
     inference.place_position(probs, nodes, window=-1)
   with pytest.raises(ValueError, match="probs: 4 places, node_poses: 3"):
     inference.place_position(probs, nodes[:3])
+
+
+def _brute_force_posteriors(probs, trans, temperature):
+  """Each frame's posterior over the places by summing every path of the hidden Markov model:
+  a uniform start, `trans [K, K]` between frames, evidence `probs ** temperature`."""
+  import itertools
+  n, k = probs.shape
+  e = (probs + 1e-6) ** temperature
+  post = np.zeros((n, k))
+  for path in itertools.product(range(k), repeat=n):
+    w = np.prod([e[t, path[t]] for t in range(n)])
+    w *= np.prod([trans[path[t - 1], path[t]] for t in range(1, n)])
+    post[np.arange(n), path] += w
+  return post / post.sum(axis=1, keepdims=True)
+
+
+def test_place_sequence_is_the_posterior_of_the_hidden_markov_model_over_the_places():
+  # Three places, 1 m apart and a far one: the node spacing is 1 m.
+  nodes = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [2.0, 0.0, 0.0], [6.0, 0.0, 0.0]])
+  probs = np.asarray(jax.nn.softmax(jax.random.normal(jax.random.key(3), (5, 4)) * 2.0, -1))
+  sigma, temperature, floor = 0.7, 0.4, 0.01
+  d = np.linalg.norm(nodes[:, None, :2] - nodes[None, :, :2], axis=-1)
+  trans = np.exp(-0.5 * (d / sigma) ** 2)
+  trans = (1 - floor) * trans / trans.sum(axis=1, keepdims=True) + floor / 4
+  want = _brute_force_posteriors(probs.astype(np.float64), trans, temperature)
+  got = inference.place_sequence(probs, nodes, sigma=sigma, temperature=temperature,
+                                 floor=floor)
+  np.testing.assert_allclose(got, want, atol=1e-5)
+  # The same model on a map twice the size: sigma is in node spacings, the answer the same.
+  np.testing.assert_allclose(inference.place_sequence(probs, 2.0 * nodes, sigma=sigma,
+                                                      temperature=temperature, floor=floor),
+                             want, atol=1e-5)
+
+
+def _corridor_sequence(wrong_every=5):
+  """A robot at 0.3 m a frame along 40 places 1.5 m apart; the classifier gives the nearest
+  place 0.6, its neighbours 0.1 each, and every `wrong_every`-th frame puts 0.7 on a place
+  30 m away instead."""
+  nodes = np.stack([np.arange(40) * 1.5, np.zeros(40), np.zeros(40)], -1)
+  pos = np.arange(180) * 0.3
+  true = np.rint(pos / 1.5).astype(int)
+  probs = np.full((180, 40), 0.2 / 37)
+  probs[np.arange(180), true] = 0.6
+  probs[np.arange(180), np.clip(true - 1, 0, 39)] += 0.1
+  probs[np.arange(180), np.clip(true + 1, 0, 39)] += 0.1
+  bad = np.arange(0, 180, wrong_every)[1:]
+  far = (true[bad] + 20) % 40
+  probs[bad] = 0.3 / 39
+  probs[bad, far] = 0.7
+  probs /= probs.sum(axis=1, keepdims=True)
+  return nodes, pos, true, probs.astype(np.float32), bad
+
+
+def test_place_sequence_outvotes_single_wrong_frames_and_follows_a_kidnapping():
+  nodes, _, true, probs, bad = _corridor_sequence()
+  assert np.mean(probs.argmax(axis=1) == true) == pytest.approx(1 - len(bad) / 180)
+  smoothed = np.asarray(inference.place_sequence(probs, nodes))
+  np.testing.assert_allclose(smoothed.sum(axis=1), 1.0, atol=1e-5)
+  # Every wrong frame is outvoted by its neighbours in the sequence; within one place of the
+  # truth everywhere (at a place boundary the sequence may keep the previous place a frame).
+  assert np.all(np.abs(smoothed.argmax(axis=1) - true) <= 1)
+  assert np.all(smoothed.argmax(axis=1)[bad] == true[bad])
+  # A kidnapping: from frame 100 on the robot (and the classifier) is 30 m elsewhere; the floor
+  # lets the sequence follow within a few frames.
+  jumped = np.concatenate([probs[:100], np.roll(probs[100:], 20, axis=1)])
+  top = np.asarray(inference.place_sequence(jumped, nodes)).argmax(axis=1)
+  assert np.all(np.abs(top[103:] - (true[103:] + 20) % 40) <= 1)
+  assert np.all(np.abs(top[:97] - true[:97]) <= 1)
+
+
+def test_place_sequence_jits_differentiates_and_rejects_bad_arguments():
+  nodes, _, _, probs, _ = _corridor_sequence()
+  fn = jax.jit(lambda p: inference.place_sequence(p, nodes))
+  np.testing.assert_allclose(fn(probs), inference.place_sequence(probs, nodes), atol=1e-6)
+  xy = lambda p: inference.place_position(inference.place_sequence(p, nodes), nodes)[50, 0]
+  grad = jax.grad(xy)(jnp.asarray(probs))
+  assert np.all(np.isfinite(grad)) and np.any(grad != 0)
+  assert inference.place_sequence(np.zeros((0, 40)), nodes).shape == (0, 40)
+  with pytest.raises(ValueError, match=r"probs: expected \[N, 40\].*got \[180, 39\]"):
+    inference.place_sequence(probs[:, :39], nodes)
+  with pytest.raises(ValueError, match=r"probs: expected \[N, 40\].*got \[40\]"):
+    inference.place_sequence(probs[0], nodes)
+  for kw, msg in ((dict(sigma=0.0), "sigma: must be > 0, got 0.0"),
+                  (dict(temperature=-1.0), "temperature: must be > 0, got -1.0"),
+                  (dict(floor=1.0), r"floor: must be in \[0, 1\), got 1.0")):
+    with pytest.raises(ValueError, match=msg):
+      inference.place_sequence(probs, nodes, **kw)

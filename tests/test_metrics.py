@@ -241,6 +241,25 @@ def test_place_results_between_the_places_scores_a_frame_between_two_key_frames(
   assert res["accuracy_1m"] == 0.0 and res["accuracy_1m_between"] == 1.0
 
 
+def test_place_results_over_the_sequence_scores_the_frames_a_single_image_misses():
+  from jtopo.train import evaluation
+
+  # 40 places 1.5 m apart on a line, a robot 0.3 m a frame along it; every fifth frame the
+  # classifier is sure of a place 30 m away.
+  nodes = np.stack([np.arange(40) * 1.5, np.zeros(40), np.zeros(40)], -1)
+  frames = np.stack([np.arange(180) * 0.3, np.zeros(180), np.zeros(180)], -1)
+  true = np.rint(frames[:, 0] / 1.5).astype(int)
+  probs = np.full((180, 40), 0.01)
+  probs[np.arange(180), true] = 0.9
+  bad = np.arange(5, 180, 5)
+  probs[bad] = 0.01
+  probs[bad, (true[bad] + 20) % 40] = 0.9
+  res = evaluation.place_results(probs / probs.sum(1, keepdims=True), frames, nodes)
+  assert res["accuracy_1m"] == pytest.approx(1 - len(bad) / 180)
+  assert res["accuracy_1m_between"] == pytest.approx(1 - len(bad) / 180)
+  assert res["accuracy_1m_sequence"] == 1.0
+
+
 def test_expected_calibration_error_of_a_calibrated_and_an_overconfident_classifier():
   from jtopo.train import evaluation
 

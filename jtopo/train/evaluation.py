@@ -143,7 +143,9 @@ def place_results(probs: np.ndarray, gt_poses: np.ndarray, node_poses: np.ndarra
 
   `accuracy_1m_between` scores the position between the places instead
   (`jtopo.inference.place_position`: the probability-weighted mean over the arg-max node and its
-  neighbours along the route).
+  neighbours along the route), and `accuracy_1m_sequence` that position from the probabilities
+  smoothed over the sequence (`jtopo.inference.place_sequence`; the rows of `probs` are the
+  frames of one run, in order).
   """
   probs = np.asarray(probs)
   pred = np.argmax(probs, axis=-1)
@@ -159,6 +161,9 @@ def place_results(probs: np.ndarray, gt_poses: np.ndarray, node_poses: np.ndarra
          "ece": expected_calibration_error(top, error_m <= radius_m)}
   between_xy = np.asarray(inference.place_position(probs, node_poses), np.float64)
   out["accuracy_1m_between"] = metrics.place_accuracy(between_xy, gt_xy, radius_m)
+  smoothed = inference.place_sequence(probs, node_poses)
+  sequence_xy = np.asarray(inference.place_position(smoothed, node_poses), np.float64)
+  out["accuracy_1m_sequence"] = metrics.place_accuracy(sequence_xy, gt_xy, radius_m)
   if labels is not None:
     out["label_accuracy"] = float(np.mean(pred == np.asarray(labels)))
   out["accuracy_1m_percent"] = 100.0 * out["accuracy_1m"]
@@ -204,9 +209,9 @@ def format_tables(results: Sequence[dict], extra_columns: Sequence[str] = ()) ->
   Tables 1-2 (odometry): method, t_err_percent, r_err_deg_per_m, ATE, the R² of dx and dθ
   (`motion_r2`: 0 is no better than the mean motion), the mean predicted and true step and the
   lengths used; Tables 3-4 (places): classifier, depth, params, accuracy within 1 m and 2 m, the
-  accuracy within 1 m of the position between the places (`place_results`), and the expected
-  calibration error. `extra_columns` (e.g.
-  a sweep's overridden fields, read from each result's `"overrides"`) come first.
+  accuracy within 1 m of the position between the places and of that position over the image
+  sequence (`place_results`), and the expected calibration error. `extra_columns` (e.g. a
+  sweep's overridden fields, read from each result's `"overrides"`) come first.
   """
   out = []
   vo = [r for r in results if r.get("task") == "vo"]
@@ -228,11 +233,12 @@ def format_tables(results: Sequence[dict], extra_columns: Sequence[str] = ()) ->
   if pl:
     out.append(f"Tables 3-4: place recognition on {_runs(pl)} (accuracy within 1 m)")
     header = ex + ["classifier", "depth", "params", "accuracy_percent", "within_2m_percent",
-                   "between_percent", "ece", "train_s"]
+                   "between_percent", "sequence_percent", "ece", "train_s"]
     rows = [exv(r) + [r["method"], model_depth(r["model"]), format_params(r["num_params"]),
                       f"{r['accuracy_1m_percent']:.1f}",
                       _opt(r, "accuracy_2m", ".1%").rstrip("%"),
-                      _opt(r, "accuracy_1m_between", ".1%").rstrip("%"), _opt(r, "ece", ".3f"),
+                      _opt(r, "accuracy_1m_between", ".1%").rstrip("%"),
+                      _opt(r, "accuracy_1m_sequence", ".1%").rstrip("%"), _opt(r, "ece", ".3f"),
                       f"{r.get('train_time_s', 0):.0f}"]
             for r in pl]
     out.append(tables.format_table(header, rows, rule=True))

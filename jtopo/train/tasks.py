@@ -192,6 +192,8 @@ class _PlaceRecognition(Task):
     return keyframes.TopologicalMap.load(train_route).node_poses
 
   def _score(self, probs, extra, run, *, config, workdir, tag, node_poses) -> dict:
+    if not np.all(np.diff(extra["frame"]) > 0):
+      raise RuntimeError("the evaluation images are not the run's frames in order")
     out = evaluation.place_results(probs, extra["pose"], node_poses, extra["label"])
     if jax.process_index() == 0:
       top = np.argmax(probs, axis=-1)
