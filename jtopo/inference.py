@@ -170,7 +170,7 @@ def place_sequence(probs, node_poses, *, sigma: float = PLACE_SEQUENCE_SIGMA,
   image, so a frame adds about its spacing over the node spacing of independent evidence
   (0.15-0.2 on the project's routes). Feed the result to `place_position` or take its
   arg-max. A pure function of arrays (`lax.scan`): `jit` and `grad` (with respect to
-  `probs`) go through it.
+  `probs`) go through it. It holds `[K, K]` transitions and `[N, K]` messages in memory.
 
   Args:
     probs: `[N, K]` the classifier's probabilities of the frames, in the order they were taken.
