@@ -147,50 +147,57 @@ def place_position(probs, node_poses, window: int = PLACE_POSITION_WINDOW):
   return jnp.sum(w[..., None] * xy[idx], axis=-2)
 
 
-# The sequence smoother's defaults (`place_sequence`), in units that carry across maps: the
-# motion between two frames in node spacings, and the evidence a frame adds.
-PLACE_SEQUENCE_SIGMA = 0.5
-PLACE_SEQUENCE_TEMPERATURE = 0.15
+# The sequence smoother's defaults (`place_sequence`), in units that carry across maps and frame
+# rates: node spacings, and the distance a frame moves.
+PLACE_SEQUENCE_SIGMA = 0.6
+PLACE_SEQUENCE_EVIDENCE = 0.7
 PLACE_SEQUENCE_FLOOR = 1e-3
 _PLACE_SEQUENCE_EPS = 1e-6
+_PLACE_SEQUENCE_MIN_TEMPERATURE = 0.05
 
 
-def place_sequence(probs, node_poses, *, sigma: float = PLACE_SEQUENCE_SIGMA,
-                   temperature: float = PLACE_SEQUENCE_TEMPERATURE,
-                   floor: float = PLACE_SEQUENCE_FLOOR):
+def place_sequence(probs, node_poses, *, step_m=None, temperature=None,
+                   sigma: float = PLACE_SEQUENCE_SIGMA, floor: float = PLACE_SEQUENCE_FLOOR):
   """The place probabilities `[N, K]` of an image sequence, smoothed over the sequence.
 
   A hidden Markov model over the `K` places, run forward and backward over the `N` frames
   (offline: each frame's posterior uses the frames before and after it). No odometry: between
   two frames the robot moves to a place near the one it was at, with Gaussian weights over
-  the places' distance, of `sigma` times the map's node spacing (the median distance of a
-  node to its nearest other node); a share `floor` of the mass goes anywhere on the map, so
-  the sequence can recover from a stretch of wrong predictions. Each frame's evidence is its
+  the places' distance, of standard deviation `hypot(sigma * spacing, step_m)` (`spacing`: the
+  map's node spacing, the median distance of a node to its nearest other node; `step_m`: the
+  distance a frame moves); a share `floor` of the mass goes anywhere on the map, so the
+  sequence can recover from a stretch of wrong predictions. Each frame's evidence is its
   probabilities raised to `temperature`: consecutive frames of one place are nearly the same
-  image, so a frame adds about its spacing over the node spacing of independent evidence
-  (0.15-0.2 on the project's routes). Feed the result to `place_position` or take its
-  arg-max. A pure function of arrays (`lax.scan`): `jit` and `grad` (with respect to
-  `probs`) go through it. It holds `[K, K]` transitions and `[N, K]` messages in memory.
+  image, so a frame adds about the share of a node spacing it moves of independent evidence;
+  by default `PLACE_SEQUENCE_EVIDENCE * step_m / spacing`, clipped to [0.05, 1]. Without
+  `step_m` the step is the median distance between consecutive frames' `place_position`s
+  (robust to the wrong frames). Feed the result to `place_position` or take its arg-max. A pure
+  function of arrays (`lax.scan`): `jit` and `grad` (with respect to `probs`) go through it. It
+  holds `[K, K]` transitions and `[N, K]` messages in memory.
 
   Args:
     probs: `[N, K]` the classifier's probabilities of the frames, in the order they were taken.
     node_poses: `[K, 3]` (or `[K, 2]`) the places' poses; only `(x, y)` is used.
-    sigma: the motion of one frame, in node spacings (> 0).
-    temperature: the exponent of each frame's probabilities (> 0; 1: independent frames).
+    step_m: the distance between consecutive frames (m, > 0); default: estimated (above).
+    temperature: the exponent of each frame's probabilities (> 0; 1: independent frames);
+      default: from the step (above).
+    sigma: the motion noise of a frame beyond its step, in node spacings (> 0).
     floor: the share of the mass spread over every place at each frame, in [0, 1).
 
   Returns:
     `[N, K]` posteriors, each row summing to 1.
 
   >>> nodes = np.stack([np.arange(5.0), np.zeros(5), np.zeros(5)], -1)
-  >>> p = np.full((3, 5), 0.02)
-  >>> p[[0, 2], [2, 2]] = 0.92; p[1, 4] = 0.92  # the middle frame points at a far place
+  >>> p = np.full((7, 5), 0.02)
+  >>> p[:, 2] = 0.92; p[3] = np.roll(p[3], 2)  # frame 3 points at a far place
   >>> np.asarray(place_sequence(p, nodes)).argmax(axis=1)
-  array([2, 2, 2])
+  array([2, 2, 2, 2, 2, 2, 2])
   """
   if not sigma > 0:
     raise ValueError(f"sigma: must be > 0, got {sigma}")
-  if not temperature > 0:
+  if step_m is not None and not step_m > 0:
+    raise ValueError(f"step_m: must be > 0, got {step_m}")
+  if temperature is not None and not temperature > 0:
     raise ValueError(f"temperature: must be > 0, got {temperature}")
   if not 0.0 <= floor < 1.0:
     raise ValueError(f"floor: must be in [0, 1), got {floor}")
@@ -208,7 +215,14 @@ def place_sequence(probs, node_poses, *, sigma: float = PLACE_SEQUENCE_SIGMA,
   spacing = jnp.median(jnp.min(jnp.where(jnp.eye(k, dtype=bool), jnp.inf, d), axis=1)) \
       if k > 1 else jnp.ones((), probs.dtype)
   spacing = jnp.where(spacing > 1e-6, spacing, 1.0)
-  logt = -0.5 * jnp.square(d / (sigma * spacing))
+  if step_m is None:
+    pos = jax.lax.stop_gradient(place_position(probs, node_poses))  # a setting, not an output
+    step_m = (jnp.median(jnp.linalg.norm(pos[1:] - pos[:-1], axis=-1)) if len(pos) > 1
+              else jnp.zeros((), probs.dtype))
+  if temperature is None:
+    temperature = jnp.clip(PLACE_SEQUENCE_EVIDENCE * step_m / spacing,
+                           _PLACE_SEQUENCE_MIN_TEMPERATURE, 1.0)
+  logt = -0.5 * jnp.square(d) / (jnp.square(sigma * spacing) + jnp.square(step_m))
   trans = jnp.exp(logt - jnp.max(logt, axis=1, keepdims=True))
   trans = (1.0 - floor) * trans / jnp.sum(trans, axis=1, keepdims=True) + floor / k
   evidence = jnp.power(probs + _PLACE_SEQUENCE_EPS, temperature)

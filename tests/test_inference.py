@@ -283,32 +283,37 @@ def test_place_sequence_is_the_posterior_of_the_hidden_markov_model_over_the_pla
   # Three places, 1 m apart and a far one: the node spacing is 1 m.
   nodes = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [2.0, 0.0, 0.0], [6.0, 0.0, 0.0]])
   probs = np.asarray(jax.nn.softmax(jax.random.normal(jax.random.key(3), (5, 4)) * 2.0, -1))
-  sigma, temperature, floor = 0.7, 0.4, 0.01
+  sigma, step, temperature, floor = 0.7, 0.5, 0.4, 0.01
   d = np.linalg.norm(nodes[:, None, :2] - nodes[None, :, :2], axis=-1)
-  trans = np.exp(-0.5 * (d / sigma) ** 2)
+  trans = np.exp(-0.5 * d ** 2 / (sigma ** 2 + step ** 2))
   trans = (1 - floor) * trans / trans.sum(axis=1, keepdims=True) + floor / 4
   want = _brute_force_posteriors(probs.astype(np.float64), trans, temperature)
-  got = inference.place_sequence(probs, nodes, sigma=sigma, temperature=temperature,
-                                 floor=floor)
+  got = inference.place_sequence(probs, nodes, step_m=step, temperature=temperature,
+                                 sigma=sigma, floor=floor)
   np.testing.assert_allclose(got, want, atol=1e-5)
   # The same model on a map twice the size: sigma is in node spacings, the answer the same.
-  np.testing.assert_allclose(inference.place_sequence(probs, 2.0 * nodes, sigma=sigma,
-                                                      temperature=temperature, floor=floor),
-                             want, atol=1e-5)
+  np.testing.assert_allclose(inference.place_sequence(probs, 2.0 * nodes, step_m=2.0 * step,
+                                                      temperature=temperature, sigma=sigma,
+                                                      floor=floor), want, atol=1e-5)
+  # By default the temperature follows the step: 0.7 of a node spacing's evidence per spacing.
+  d_half = _brute_force_posteriors(probs.astype(np.float64), trans, 0.7 * step)
+  np.testing.assert_allclose(inference.place_sequence(probs, nodes, step_m=step, sigma=sigma,
+                                                      floor=floor), d_half, atol=1e-5)
 
 
-def _corridor_sequence(wrong_every=5):
-  """A robot at 0.3 m a frame along 40 places 1.5 m apart; the classifier gives the nearest
-  place 0.6, its neighbours 0.1 each, and every `wrong_every`-th frame puts 0.7 on a place
-  30 m away instead."""
+def _corridor_sequence(wrong_every=5, step_m=0.3):
+  """A robot at `step_m` a frame along 40 places 1.5 m apart (at most 180 frames, to the end);
+  the classifier gives the nearest place 0.6, its neighbours 0.1 each, and every
+  `wrong_every`-th frame puts 0.7 on a place 30 m away instead."""
   nodes = np.stack([np.arange(40) * 1.5, np.zeros(40), np.zeros(40)], -1)
-  pos = np.arange(180) * 0.3
+  pos = np.arange(min(180, int(58.5 / step_m) + 1)) * step_m
+  n = len(pos)
   true = np.rint(pos / 1.5).astype(int)
-  probs = np.full((180, 40), 0.2 / 37)
-  probs[np.arange(180), true] = 0.6
-  probs[np.arange(180), np.clip(true - 1, 0, 39)] += 0.1
-  probs[np.arange(180), np.clip(true + 1, 0, 39)] += 0.1
-  bad = np.arange(0, 180, wrong_every)[1:]
+  probs = np.full((n, 40), 0.2 / 37)
+  probs[np.arange(n), true] = 0.6
+  probs[np.arange(n), np.clip(true - 1, 0, 39)] += 0.1
+  probs[np.arange(n), np.clip(true + 1, 0, 39)] += 0.1
+  bad = np.arange(0, n, wrong_every)[1:]
   far = (true[bad] + 20) % 40
   probs[bad] = 0.3 / 39
   probs[bad, far] = 0.7
@@ -333,6 +338,15 @@ def test_place_sequence_outvotes_single_wrong_frames_and_follows_a_kidnapping():
   assert np.all(np.abs(top[:97] - true[:97]) <= 1)
 
 
+@pytest.mark.parametrize("step_m", [0.15, 0.75, 1.5])
+def test_place_sequence_keeps_up_with_the_frame_rate(step_m):
+  # A fifth of a node spacing to a full one a frame: the step (estimated from the sequence)
+  # sets the motion, and every wrong frame is still outvoted.
+  nodes, pos, true, probs, bad = _corridor_sequence(step_m=step_m)
+  top = np.asarray(inference.place_sequence(probs, nodes)).argmax(axis=1)
+  assert np.all(np.abs(top - true) <= 1)  # the wrong frames among them
+
+
 def test_place_sequence_jits_differentiates_and_rejects_bad_arguments():
   nodes, _, _, probs, _ = _corridor_sequence()
   fn = jax.jit(lambda p: inference.place_sequence(p, nodes))
@@ -346,6 +360,7 @@ def test_place_sequence_jits_differentiates_and_rejects_bad_arguments():
   with pytest.raises(ValueError, match=r"probs: expected \[N, 40\].*got \[40\]"):
     inference.place_sequence(probs[0], nodes)
   for kw, msg in ((dict(sigma=0.0), "sigma: must be > 0, got 0.0"),
+                  (dict(step_m=0.0), "step_m: must be > 0, got 0.0"),
                   (dict(temperature=-1.0), "temperature: must be > 0, got -1.0"),
                   (dict(floor=1.0), r"floor: must be in \[0, 1\), got 1.0")):
     with pytest.raises(ValueError, match=msg):
