@@ -41,14 +41,15 @@ def path_poses(n: int, step_m: float, offset_m: float = 0.0, loop: bool = False)
 
 def make_route(root, *, n_map: int = 40, n_query: int = 30, step_m: float = 0.25,
                depth: bool = False, hw=(24, 32), name: str = "synth", loop: bool = False,
-               scene: int = 0, overwrite: bool = False, n_train=()):
+               scene: int = 0, overwrite: bool = False, n_train=(), intrinsics=None):
   """Writes a route folder with `map_run` and `query_run` (laterally offset, other spacing),
   and a training run `train_run_<k>` of `n_train[k - 1]` frames for each entry of `n_train`
-  (offset to the other side, by 0.1 k m)."""
+  (offset to the other side, by 0.1 k m); `intrinsics` go to `route.json` (default: none)."""
   length = n_map * step_m
   runs = [("map_run", n_map, 0.0), ("query_run", n_query, 0.15)]
   runs += [(f"train_run_{k}", n, -0.1 * k) for k, n in enumerate(n_train, 1)]
-  with RouteWriter(root, name=name, source="synthetic", overwrite=overwrite) as w:
+  with RouteWriter(root, name=name, source="synthetic", overwrite=overwrite,
+                   intrinsics=intrinsics) as w:
     for run, n, off in runs:
       with w.traversal(run, depth=depth) as t:
         for i, (x, y, yaw) in enumerate(path_poses(n, length / n, off, loop)):

@@ -113,12 +113,16 @@ def test_locnet_evaluated_later_uses_the_places_it_trained_on(route, tmp_path):
   assert later["num_places"] == trained["num_places"]
 
 
+# A 90-degree view of 64x48 (the renderer's), for the turned VO pairs.
+PINHOLE_64X48 = {"fx": 32.0, "fy": 38.4, "cx": 31.5, "cy": 23.5, "width": 64, "height": 48}
+
+
 @pytest.fixture(scope="module")
 def train_route(tmp_path_factory):
   """The smoke route with two training runs beside the mapping run."""
   root = tmp_path_factory.mktemp("cli") / "train_route"
   synthetic_routes.make_route(root, n_map=24, n_query=16, step_m=0.5, hw=(48, 64),
-                              n_train=(20, 18))
+                              n_train=(20, 18), intrinsics=PINHOLE_64X48)
   return root
 
 
@@ -128,8 +132,9 @@ TRAIN_RUNS = "--config.train_runs=map_run,train_run_1,train_run_2"
 def test_vonet_smoke_on_three_training_runs(train_route, tmp_path):
   wd = tmp_path / "vonet"
   r = _run(_cmd("vonet", "experiments/configs/vonet.py:smoke", wd,
-                f"--config.route={train_route}", TRAIN_RUNS))
+                f"--config.route={train_route}", TRAIN_RUNS, "--config.turn_deg=3"))
   assert r.returncode == 0, r.stderr[-3000:]
+  assert json.loads((wd / "config.json").read_text())["turn_deg"] == 3.0
   # The pairs of all three runs (23 + 19 + 17), none from the query run.
   assert "59 training examples of synth:map_run+train_run_1+train_run_2" in r.stdout
   res = json.loads((wd / "results.json").read_text())
@@ -289,6 +294,15 @@ def test_sweep_smoke_two_values(route, tmp_path):
   assert len([l for l in table.splitlines() if l.startswith(("1 ", "100 "))]) == 2
 
 
+def test_turned_pairs_need_the_routes_intrinsics(route, tmp_path):
+  r = _run(_cmd("vonet", "experiments/configs/vonet.py:smoke", tmp_path / "vonet",
+                f"--config.route={route}", "--config.turn_deg=3"), timeout=300)
+  assert r.returncode == 2 and "Traceback" not in r.stderr
+  assert r.stderr.strip().splitlines() == [  # before the route's datasets are built
+      "error: [turn_deg]: turning the cameras needs the route's pinhole intrinsics (fx, "
+      "fy, cx, cy, width, height), got None"]
+
+
 @pytest.mark.parametrize("override,key", [("--config.batch_szie=2", "batch_szie"),
                                           ("--config.beta=ten", "beta"),
                                           ("--config.model=vonet9", "model"),
@@ -300,7 +314,8 @@ def test_sweep_smoke_two_values(route, tmp_path):
                                           ("--config.model_kwargs.dropout=1.5",
                                            "model_kwargs.dropout"),
                                           ("--config.image_hw=2,2", "image_hw"),
-                                          ("--config.label_sigma_m=0.75", "label_sigma_m")])
+                                          ("--config.label_sigma_m=0.75", "label_sigma_m"),
+                                          ("--config.turn_deg=20", "turn_deg")])
 def test_bad_config_prints_the_key_without_traceback(route, tmp_path, override, key):
   r = _run(_cmd("vonet", "experiments/configs/vonet.py:smoke", tmp_path / "bad",
                 f"--config.route={route}", override), timeout=300)

@@ -11,7 +11,7 @@ import cv2
 import numpy as np
 import pytest
 
-from jtopo import configs, sim
+from jtopo import configs, geometry, sim
 from jtopo.data import augment, pipeline
 from jtopo.data import tfds_builders as tb
 from jtopo.data.route import Route
@@ -362,6 +362,102 @@ def test_mirrored_pairs_flip_the_images_and_the_turn(data):
   np.testing.assert_array_equal(b["depth_cur"][1], b["depth_cur"][0][:, ::-1])
   assert not np.array_equal(b["img_prev"][1], b["img_prev"][0])
   assert "mirror" not in b
+
+
+# A 90-degree pinhole camera of the synthetic frames' 24x32 size.
+SYNTH_INTRINSICS = {"fx": 16.0, "fy": 16.0, "cx": 15.5, "cy": 11.5, "width": 32, "height": 24}
+
+
+def test_turned_pair_is_the_pair_of_the_turned_cameras(data):
+  # The target of a pair whose cameras are turned by u and v is the motion between the poses
+  # with those headings added, and its images are the views turned by u and v.
+  route, ds = data
+  pairs = pipeline.VOPairs(ds.vo["map_run"], gaps=(0, 1, 3), reverse=True)
+  intr = augment.scale_intrinsics(SYNTH_INTRINSICS, HW)
+  turn = pipeline._TurnPair(np.radians(6.0), intr)
+  decode = pipeline._DecodeVO(HW, False)
+  poses, frames = route.map_run.poses, list(route.map_run.frames)
+  for j in (0, 5, len(pairs) // 2, len(pairs) - 1):
+    ex = decode.map(pairs[j])
+    u, v = np.random.default_rng(j).uniform(-np.radians(6.0), np.radians(6.0), size=2)
+    out = turn.random_map(ex, np.random.default_rng(j))
+    pa = poses[frames.index(pairs[j]["frame_prev"])] + [0.0, 0.0, u]
+    pb = poses[frames.index(pairs[j]["frame_cur"])] + [0.0, 0.0, v]
+    want, _ = geometry.vo_targets_np(pa, pb)
+    np.testing.assert_allclose(out["target"], want, atol=1e-5)
+    np.testing.assert_array_equal(out["img_prev"], augment.turn_view(ex["img_prev"], u, intr))
+    np.testing.assert_array_equal(out["img_cur"], augment.turn_view(ex["img_cur"], v, intr))
+    assert out["target"].dtype == np.float32 and out["frame"] == ex["frame"]
+
+
+def test_turn_view_round_trip_and_direction():
+  # A left turn moves the scene right in the image (by fx * tan(yaw) at the centre); turning
+  # back restores the columns both views see; no turn is the image itself.
+  intr = augment.scale_intrinsics(SYNTH_INTRINSICS, (48, 64))
+  rng = np.random.default_rng(0)
+  img = cv2.GaussianBlur(rng.uniform(0, 1, (48, 64, 3)).astype(np.float32), (0, 0), 1.5)
+  np.testing.assert_allclose(augment.turn_view(img, 0.0, intr), img, atol=1e-6)
+  yaw = np.arctan(4.0 / intr["fx"])  # 4 pixels at the centre column
+  left = augment.turn_view(img, yaw, intr)
+  np.testing.assert_allclose(left[20:28, 28:36], img[20:28, 24:32], atol=0.02)
+  back = augment.turn_view(left, -yaw, intr)
+  assert np.abs(back - img)[:, 8:-8].mean() < 0.1 * np.abs(left - img)[:, 8:-8].mean()
+
+
+def test_turned_pairs_in_training_batches(data):
+  _, ds = data
+  pairs = pipeline.VOPairs(ds.vo["map_run"], gaps=(1,))
+  kw = dict(batch_size=8, image_hw=HW, seed=3, train=True, augmentation=None)
+  plain = next(pipeline.make_iterator(pipeline.vo_dataset(pairs, **kw)))
+  turned = [next(pipeline.make_iterator(pipeline.vo_dataset(
+      pairs, turn_deg=4.0, intrinsics=SYNTH_INTRINSICS, **kw))) for _ in range(2)]
+  # The same pairs in the same order, turned the same way for a seed.
+  np.testing.assert_array_equal(turned[0]["frame"], plain["frame"])
+  for k in ("img_prev", "img_cur", "target"):
+    np.testing.assert_array_equal(turned[0][k], turned[1][k])
+  # Each heading change moves by v - u, at most 8 degrees, and the step length stays.
+  dth = lambda t: np.arctan2(t[:, 2], t[:, 3])
+  change = np.degrees(np.angle(np.exp(1j * (dth(turned[0]["target"]) - dth(plain["target"])))))
+  assert np.all(np.abs(change) <= 8.0 + 1e-4) and np.std(change) > 0.5
+  np.testing.assert_allclose(np.hypot(*turned[0]["target"][:, :2].T),
+                             np.hypot(*plain["target"][:, :2].T), atol=1e-5)
+  assert not np.array_equal(turned[0]["img_cur"], plain["img_cur"])
+  # Without `train` the pairs are not turned.
+  ev = next(pipeline.make_iterator(pipeline.vo_dataset(
+      pairs, **{**kw, "train": False}, turn_deg=4.0, intrinsics=SYNTH_INTRINSICS)))
+  for k in ("frame", "img_cur", "target"):
+    np.testing.assert_array_equal(ev[k], plain[k])
+
+
+def test_turned_places_keep_their_labels(data):
+  _, ds = data
+  kw = dict(batch_size=8, image_hw=HW, seed=1, train=True, augmentation=None)
+  plain = next(pipeline.make_iterator(pipeline.place_dataset(ds.places["map_run"], **kw)))
+  turned = [next(pipeline.make_iterator(pipeline.place_dataset(
+      ds.places["map_run"], turn_deg=8.0, intrinsics=SYNTH_INTRINSICS, **kw))) for _ in range(2)]
+  for k in ("frame", "label", "pose"):
+    np.testing.assert_array_equal(turned[0][k], plain[k])
+  np.testing.assert_array_equal(turned[0]["image"], turned[1]["image"])
+  moved = np.abs(turned[0]["image"] - plain["image"]).mean(axis=(1, 2, 3))
+  assert np.all(moved > 0) and turned[0]["image"].shape == plain["image"].shape
+  with pytest.raises(ArgumentError, match="depth") as e:
+    pipeline.place_dataset(ds.places["map_run"], **kw, depth=True, turn_deg=3.0,
+                           intrinsics=SYNTH_INTRINSICS)
+  assert e.value.arg == "turn_deg"
+
+
+@pytest.mark.parametrize("kw, arg, match", [
+    (dict(turn_deg=-1.0), "turn_deg", "in \\[0, 15\\]"),
+    (dict(turn_deg=20.0), "turn_deg", "in \\[0, 15\\]"),
+    (dict(turn_deg=True), "turn_deg", "number of degrees"),
+    (dict(turn_deg=3.0), "intrinsics", "pinhole intrinsics"),
+    (dict(turn_deg=3.0, intrinsics={"fx": 16.0}), "intrinsics", "pinhole intrinsics"),
+    (dict(turn_deg=3.0, intrinsics=SYNTH_INTRINSICS, depth=True), "turn_deg", "depth")])
+def test_bad_turn_arguments(data, kw, arg, match):
+  _, ds = data
+  with pytest.raises(ArgumentError, match=match) as e:
+    pipeline.vo_dataset(ds.vo["map_run"], batch_size=2, image_hw=HW, seed=0, train=True, **kw)
+  assert e.value.arg == arg
 
 
 @pytest.mark.parametrize("gaps, match", [((), "distinct non-negative"), ((1, 1), "distinct"),

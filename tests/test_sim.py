@@ -19,6 +19,7 @@ import numpy as np
 import pytest
 
 from jtopo import sim
+from jtopo.data import augment
 from jtopo.data import route as route_lib
 from jtopo.errors import ConfigError, RouteError
 from jtopo.sim import render
@@ -109,6 +110,31 @@ def test_poses_match_the_engine(clean_route):
   # other frame's.
   assert np.median(np.diag(diff)) < 0.1
   assert np.all(np.argmin(diff, axis=1) == np.arange(len(t)))
+
+
+def test_a_turned_view_is_the_engines_view_turned(clean_route):
+  """`augment.turn_view` (the VO pairs' turn augmentation) against the engine: the view from a
+  recorded pose turned by a few degrees matches the frame the engine renders there, at the
+  angle the engine reports, better than the unturned view, the opposite turn, or a turn 20 %
+  too short or too long (the 90-degree view's homography, not a shift)."""
+  size = (128, 96)
+  intr = sim.camera.doom_intrinsics(*size)
+  mpu = clean_route.metres_per_unit
+  with sim.DoomCamera("freedoom2", "MAP01", size=size, open_doors=True) as cam:
+    for i in (0, len(clean_route.map_run) // 2):
+      x, y, yaw = clean_route.map_run.poses[i]
+      xu, yu = int(round(x / mpu)), int(round(y / mpu))
+      base = cam.capture(xu, yu, math.degrees(yaw))
+      img = base.rgb.astype(np.float32) / 255.0
+      for turn_deg in (4.0, -6.0):
+        cap = cam.capture(xu, yu, base.pose_units[2] + turn_deg)
+        seen = cap.rgb.astype(np.float32) / 255.0
+        turn = math.radians(cap.pose_units[2] - base.pose_units[2])
+        inner = slice(16, 112)  # the columns both views see
+        err = {f: np.abs(augment.turn_view(img, f * turn, intr) - seen)[:, inner].mean()
+               for f in (-1.0, 0.0, 0.8, 1.0, 1.2)}
+        assert min(err, key=err.get) == 1.0, (i, turn_deg, err)
+        assert err[1.0] < 0.75 * err[0.0], (i, turn_deg, err)
 
 
 def test_runs_cover_the_same_route(depth_route):

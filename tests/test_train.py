@@ -406,6 +406,19 @@ def test_pair_sampling_config_is_checked():
   with pytest.raises(ConfigError, match="pair sampling is for VO models") as e:
     checks.check_config(places)
   assert e.value.key == "pair_gaps"
+  # Turned views, for VO and place models alike, by at most pipeline.MAX_TURN_DEG.
+  for cfg in (vonet.get_config("smoke"), locnet.get_config("smoke")):
+    with cfg.unlocked():
+      cfg.turn_deg = 3.0
+    checks.check_config(cfg)
+  for value, match in [(-1.0, r"in \[0, 15\]"), (16.0, r"in \[0, 15\]"), ("3", "expected float")]:
+    bad = vonet.get_config("smoke")
+    with bad.unlocked():
+      del bad["turn_deg"]
+      bad["turn_deg"] = value
+    with pytest.raises(ConfigError, match=match) as e:
+      checks.check_config(bad)
+    assert e.value.key == "turn_deg"
 
 
 def test_label_sigma_config_is_checked(tmp_path):

@@ -86,6 +86,10 @@ def base(model: str, method: str, variant: str) -> ml_collections.ConfigDict:
   c.pair_gaps = (1,)
   c.pair_reverse = False
   c.pair_mirror = False
+  # Each training image's camera turned about its vertical axis by an angle in [-d, d] degrees
+  # (jtopo.data.pipeline `turn_deg`): a VO pair's two cameras each by its own angle, the
+  # target moved with them; a place's view, the same place. 0: off, as in the paper.
+  c.turn_deg = 0.0
   # Place targets (jtopo.train.losses.soft_place_targets): 0 for one-hot labels (the paper),
   # else the std in metres of the Gaussian over the key-frames' distances to the labelled one.
   c.label_sigma_m = 0.0

@@ -159,3 +159,39 @@ def apply_jitter(img: np.ndarray, p: dict) -> np.ndarray:
     noise = np.random.default_rng(p["noise_seed"]).standard_normal(out.shape, np.float32)
     out += np.float32(p["noise_std"]) * noise
   return np.clip(out, 0.0, 1.0, out=out)
+
+
+def scale_intrinsics(intrinsics: dict, image_hw: tuple[int, int]) -> dict:
+  """Pinhole `intrinsics` (`fx, fy, cx, cy, width, height`, pixel centres at integers) of the
+  same camera at another image size `(H, W)`.
+
+  >>> scale_intrinsics({"fx": 64.0, "fy": 76.8, "cx": 63.5, "cy": 47.5, "width": 128,
+  ...                   "height": 96}, (48, 64))
+  {'fx': 32.0, 'fy': 38.4, 'cx': 31.5, 'cy': 23.5, 'width': 64, 'height': 48}
+  """
+  h, w = image_hw
+  sx, sy = w / intrinsics["width"], h / intrinsics["height"]
+  return {"fx": intrinsics["fx"] * sx, "fy": intrinsics["fy"] * sy,
+          "cx": (intrinsics["cx"] + 0.5) * sx - 0.5, "cy": (intrinsics["cy"] + 0.5) * sy - 0.5,
+          "width": int(w), "height": int(h)}
+
+
+def turn_view(img: np.ndarray, yaw_rad: float, intrinsics: dict) -> np.ndarray:
+  """The image a pinhole camera sees from the same place turned left by `yaw_rad` about its
+  vertical axis: the homography `K R K^-1` of a pure rotation, exact for any scene.
+
+  `intrinsics` are those of `img`'s size (`scale_intrinsics`). The strip that the turned camera
+  sees and `img` does not (`fx * tan(yaw)` columns at one side) is filled by reflecting the
+  image at its border.
+  """
+  fx, fy, cx, cy = (float(intrinsics[k]) for k in ("fx", "fy", "cx", "cy"))
+  k = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+  c, s = math.cos(yaw_rad), math.sin(yaw_rad)
+  # Camera axes x right, y down, z forward. The turned camera's axes in the original's: right
+  # (c, 0, s), down (0, 1, 0), forward (-s, 0, c) (a left turn looks toward -x). A pixel of
+  # the turned view is the original's pixel `K R K^-1 [u, v, 1]`.
+  r = np.array([[c, 0.0, -s], [0.0, 1.0, 0.0], [s, 0.0, c]])
+  h, w = img.shape[:2]
+  return cv2.warpPerspective(img, k @ r @ np.linalg.inv(k), (w, h),
+                             flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                             borderMode=cv2.BORDER_REFLECT_101)

@@ -43,6 +43,10 @@ from jtopo.errors import ArgumentError, ImageError
 VO_KEYS = ("img_prev", "img_cur", "target", "frame_cur")
 VO_DEPTH_KEYS = ("depth_prev", "depth_cur")
 PLACE_KEYS = ("image", "label", "pose", "frame")
+# The largest turn of `vo_dataset(turn_deg=...)`. The strip a turned camera sees and the image
+# does not, filled by reflection, is `fx * tan(turn)` columns: an eighth of a 90-degree view
+# at 15 degrees.
+MAX_TURN_DEG = 15.0
 
 
 def decode_rgb(data: bytes, image_hw: tuple[int, int], frame: Any = None) -> np.ndarray:
@@ -133,6 +137,47 @@ class _Augment(grain.transforms.RandomMap):
     return ex
 
 
+class _TurnPair(grain.transforms.RandomMap):
+  """Turns each camera of a decoded VO pair about its vertical axis by its own random angle in
+  `[-max_rad, max_rad]` (`augment.turn_view`) and moves the pair's target with them, exactly.
+
+  With the first camera turned by `u` and the second by `v`, the motion between them is the
+  pair's `(t, dθ)` seen from the turned first camera: `(R(-u) t, dθ - u + v)`. So a pair gains
+  turns the route never made, and headings off its direction of travel (a side component of
+  `t`), from the same two places.
+  """
+
+  def __init__(self, max_rad: float, intrinsics: dict):
+    self.max_rad, self.intrinsics = float(max_rad), dict(intrinsics)
+
+  def random_map(self, ex, rng: np.random.Generator):
+    u, v = rng.uniform(-self.max_rad, self.max_rad, size=2)
+    ex = dict(ex)
+    ex["img_prev"] = augment.turn_view(ex["img_prev"], u, self.intrinsics)
+    ex["img_cur"] = augment.turn_view(ex["img_cur"], v, self.intrinsics)
+    dx, dy, s, c = (float(x) for x in ex["target"])
+    cu, su = np.cos(u), np.sin(u)
+    dth = np.arctan2(s, c) - u + v
+    ex["target"] = np.array([cu * dx + su * dy, -su * dx + cu * dy, np.sin(dth), np.cos(dth)],
+                            np.float32)
+    return ex
+
+
+class _TurnView(grain.transforms.RandomMap):
+  """Turns a decoded place example's camera about its vertical axis by a random angle in
+  `[-max_rad, max_rad]` (`augment.turn_view`): the same place seen with another heading, so
+  its label stays."""
+
+  def __init__(self, max_rad: float, intrinsics: dict):
+    self.max_rad, self.intrinsics = float(max_rad), dict(intrinsics)
+
+  def random_map(self, ex, rng: np.random.Generator):
+    ex = dict(ex)
+    ex["image"] = augment.turn_view(ex["image"], rng.uniform(-self.max_rad, self.max_rad),
+                                    self.intrinsics)
+    return ex
+
+
 class _AddValid(grain.transforms.MapWithIndex):
 
   def __init__(self, n: int):
@@ -144,11 +189,11 @@ class _AddValid(grain.transforms.MapWithIndex):
     return ex
 
 
-def _derived_seeds(seed: int) -> tuple[int, int]:
+def _derived_seeds(seed: int) -> tuple[int, int, int]:
   # Grain shuffles epoch e with `seed + e`, so seeds 0 and 1 would share orders one epoch
-  # apart; SeedSequence gives unrelated streams for shuffling and augmentation.
-  s = np.random.SeedSequence(int(seed)).generate_state(2)
-  return int(s[0]), int(s[1])
+  # apart; SeedSequence gives unrelated streams for shuffling, augmentation and turns.
+  s = np.random.SeedSequence(int(seed)).generate_state(3)
+  return int(s[0]), int(s[1]), int(s[2])
 
 
 def _check_args(source, batch_size, image_hw, shard_index, shard_count, keys):
@@ -170,7 +215,7 @@ def _check_args(source, batch_size, image_hw, shard_index, shard_count, keys):
 
 
 def _train_dataset(source, decode, aug_keys, *, batch_size, seed, train, num_epochs,
-                   shard_index, shard_count, augmentation):
+                   shard_index, shard_count, augmentation, turn=None):
   ds = grain.MapDataset.source(source)
   # Equal-size shards (the few examples past a multiple of shard_count are left out), so every
   # host has the same number of batches and no host waits for another at an epoch's end.
@@ -179,8 +224,10 @@ def _train_dataset(source, decode, aug_keys, *, batch_size, seed, train, num_epo
     raise ArgumentError("batch_size", f"a shard holds {per_shard} examples, fewer than batch_size "
                       f"{batch_size}: no full batch")
   ds = ds[:per_shard * shard_count][shard_index::shard_count]
-  shuffle_seed, aug_seed = _derived_seeds(seed)
+  shuffle_seed, aug_seed, turn_seed = _derived_seeds(seed)
   ds = ds.shuffle(seed=shuffle_seed).repeat(num_epochs).map(decode)
+  if train and turn is not None:
+    ds = ds.random_map(turn, seed=turn_seed)
   if train and augmentation is not None:
     ds = ds.random_map(_Augment(aug_keys, augmentation), seed=aug_seed)
   return ds.batch(batch_size, drop_remainder=True)
@@ -318,8 +365,8 @@ def concat_sources(sources: Sequence):
 def vo_dataset(source, *, batch_size: int, image_hw: tuple[int, int], seed: int,
                train: bool, num_epochs: int | None = None, shard_index: int = 0,
                shard_count: int = 1, depth: bool = False,
-               augmentation: augment.Augmentation | None = augment.Augmentation()
-               ) -> grain.MapDataset:
+               augmentation: augment.Augmentation | None = augment.Augmentation(),
+               turn_deg: float = 0.0, intrinsics: dict | None = None) -> grain.MapDataset:
   """Batches of VO pairs for training (`train=True`: augmented) or validation.
 
   Args:
@@ -333,6 +380,9 @@ def vo_dataset(source, *, batch_size: int, image_hw: tuple[int, int], seed: int,
     shard_index, shard_count: this host's shard (e.g. `jax.process_index()`, `process_count()`).
     depth: add `depth_prev`, `depth_cur` `[B, H, W, 1]`.
     augmentation: the jitter ranges (None: no augmentation even in training).
+    turn_deg: in training, turn each camera of a pair by its own angle in `[-turn_deg,
+      turn_deg]` degrees and the target with them (`_TurnPair`, `augment.turn_view`); 0: off.
+    intrinsics: the route's pinhole intrinsics (`Route.intrinsics`), needed for `turn_deg`.
 
   Returns:
     A `grain.MapDataset` of batches (see the module docstring); iterate with `make_iterator`.
@@ -345,27 +395,58 @@ def vo_dataset(source, *, batch_size: int, image_hw: tuple[int, int], seed: int,
   if train and augmentation is not None and augmentation.geometric:
     raise ArgumentError("augmentation.scale", "VO pairs take photometric augmentation only: a "
                         "crop (scale > 0) would change the pair's apparent motion")
+  turn = _turn(_TurnPair, turn_deg, intrinsics, image_hw, depth) if train else None
   return _train_dataset(source, _DecodeVO(image_hw, depth), ("img_prev", "img_cur"),
                         batch_size=batch_size, seed=seed, train=train, num_epochs=num_epochs,
                         shard_index=shard_index, shard_count=shard_count,
-                        augmentation=augmentation)
+                        augmentation=augmentation, turn=turn)
+
+
+def check_turn(turn_deg, intrinsics, depth: bool = False) -> float:
+  """`vo_dataset`'s `turn_deg` in degrees, checked with the `intrinsics` it needs.
+
+  Raises:
+    ArgumentError [turn_deg]: not a number in `[0, MAX_TURN_DEG]`, or a turn of depth pairs.
+    ArgumentError [intrinsics]: a turn without a camera's `fx, fy, cx, cy, width, height`.
+  """
+  if (isinstance(turn_deg, bool) or not isinstance(turn_deg, (int, float))
+      or not 0 <= turn_deg <= MAX_TURN_DEG):
+    raise ArgumentError("turn_deg", f"turn_deg must be a number of degrees in [0, "
+                        f"{MAX_TURN_DEG:g}], got {turn_deg!r}")
+  if turn_deg and depth:
+    raise ArgumentError("turn_deg", "depth inputs take no turn: a turned camera's depth "
+                        "image is not its depth image turned")
+  if turn_deg and (not isinstance(intrinsics, dict) or any(
+      k not in intrinsics for k in ("fx", "fy", "cx", "cy", "width", "height"))):
+    raise ArgumentError("intrinsics", "turning the cameras needs the route's pinhole "
+                        f"intrinsics (fx, fy, cx, cy, width, height), got {intrinsics!r}")
+  return float(turn_deg)
+
+
+def _turn(kind, turn_deg, intrinsics, image_hw, depth):
+  """The turn augmentation `kind` (`_TurnPair`, `_TurnView`) of `turn_deg`, None for 0."""
+  if not check_turn(turn_deg, intrinsics, depth):
+    return None
+  return kind(math.radians(turn_deg), augment.scale_intrinsics(intrinsics, image_hw))
 
 
 def place_dataset(source, *, batch_size: int, image_hw: tuple[int, int], seed: int,
                   train: bool, num_epochs: int | None = None, shard_index: int = 0,
                   shard_count: int = 1, depth: bool = False,
-                  augmentation: augment.Augmentation | None = augment.Augmentation()
-               ) -> grain.MapDataset:
+                  augmentation: augment.Augmentation | None = augment.Augmentation(),
+                  turn_deg: float = 0.0, intrinsics: dict | None = None) -> grain.MapDataset:
   """Batches of labelled frames for LocNet; arguments as in `vo_dataset`.
 
-  `source` is a split of `build_datasets(...).places`.
+  `source` is a split of `build_datasets(...).places`. `turn_deg` turns each training image's
+  camera by an angle in `[-turn_deg, turn_deg]` degrees (`_TurnView`): the same place.
   """
   keys = PLACE_KEYS + (("depth",) if depth else ())
   _check_args(source, batch_size, image_hw, shard_index, shard_count, keys)
+  turn = _turn(_TurnView, turn_deg, intrinsics, image_hw, depth) if train else None
   return _train_dataset(source, _DecodePlace(image_hw, depth), ("image",),
                         batch_size=batch_size, seed=seed, train=train, num_epochs=num_epochs,
                         shard_index=shard_index, shard_count=shard_count,
-                        augmentation=augmentation)
+                        augmentation=augmentation, turn=turn)
 
 
 def vo_eval_dataset(source, *, batch_size: int, image_hw: tuple[int, int],

@@ -24,7 +24,8 @@ from jtopo.models import checks as model_checks
 from jtopo.train import optim, tasks
 
 # The config key of a data-library argument, where the names differ.
-_ARGUMENT_KEYS = {"source": "train_runs", "shard_index": "batch_size"}
+_ARGUMENT_KEYS = {"source": "train_runs", "shard_index": "batch_size",
+                  "intrinsics": "turn_deg"}
 
 
 def config_errors(**keys: str):
@@ -44,7 +45,8 @@ REQUIRED_FIELDS = {
     "eval_run": str, "eval_lengths_m": tuple, "keyframe_kwargs": ml_collections.ConfigDict,
     "log_every_steps": int, "checkpoint_every_steps": int, "keep_checkpoints": int,
     "worker_count": int, "progress": bool, "lr_schedule": str, "async_checkpointing": bool,
-    "pair_gaps": tuple, "pair_reverse": bool, "pair_mirror": bool, "label_sigma_m": float,
+    "pair_gaps": tuple, "pair_reverse": bool, "pair_mirror": bool, "turn_deg": float,
+    "label_sigma_m": float,
 }
 
 
@@ -111,6 +113,7 @@ RANGES = (
     ("momentum", 0.0, 1.0, True, False),
     ("grad_clip_norm", 0.0, math.inf, True, False),
     ("label_sigma_m", 0.0, math.inf, True, False),
+    ("turn_deg", 0.0, pipeline.MAX_TURN_DEG, True, True),
 )
 
 

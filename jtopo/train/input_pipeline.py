@@ -97,12 +97,28 @@ def steps_per_epoch(config, source) -> int:
   return n
 
 
-def train_iterator(config, source, task: tasks.Task, depth: bool):
-  """This process's training batches of `source`, endless, as a checkpointable iterator."""
+def turn_options(config, route, depth: bool = False) -> dict:
+  """The training pipeline's turn arguments: `config.turn_deg` and the intrinsics of `route`
+  (none without a turn), checked before any data is built.
+
+  Raises:
+    ConfigError [turn_deg]: a turn on a route without intrinsics, or of depth inputs.
+  """
+  if not config.turn_deg:
+    return {}
+  turn = {"turn_deg": config.turn_deg, "intrinsics": route.intrinsics}
+  with checks.config_errors():
+    pipeline.check_turn(**turn, depth=depth)
+  return turn
+
+
+def train_iterator(config, source, task: tasks.Task, depth: bool, turn: dict | None = None):
+  """This process's training batches of `source`, endless, as a checkpointable iterator;
+  `turn`: its `turn_options`."""
   with checks.config_errors():
     train_ds = task.train_dataset(
         source, batch_size=local_batch_size(config), image_hw=tuple(config.image_hw),
         seed=data_seed(config.seed), train=True, num_epochs=None,
         shard_index=jax.process_index(), shard_count=jax.process_count(), depth=depth,
-        augmentation=checks.make_augmentation(config))
+        augmentation=checks.make_augmentation(config), **(turn or {}))
     return pipeline.make_iterator(train_ds, config.worker_count)

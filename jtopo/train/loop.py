@@ -89,12 +89,13 @@ def _train_and_evaluate(config, workdir: pathlib.Path, t_start: float,
 
   # The data: the route, its datasets, this process's training batches.
   route = input_pipeline.resolve_route(config)
+  turn = input_pipeline.turn_options(config, route, depth)
   ds = input_pipeline.open_data(config, route)
   train_source = input_pipeline.training_source(ds, config, task)
   eval_source = task.source(ds, config.eval_run, "eval_run")
   steps_per_epoch = input_pipeline.steps_per_epoch(config, train_source)
   total_steps = config.num_steps if config.num_steps > 0 else config.num_epochs * steps_per_epoch
-  train_iter = input_pipeline.train_iterator(config, train_source, task, depth)
+  train_iter = input_pipeline.train_iterator(config, train_source, task, depth, turn)
 
   # The network, the optimiser and the compiled step.
   model_def, params, model_state, model_kwargs = task.init_network(config, ds)
