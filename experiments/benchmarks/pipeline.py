@@ -5,8 +5,8 @@
 
 Without `--route` it renders a ViZDoom route of `--frames` frames at 128x96 (or, with
 `--synthetic`, writes pose-dependent textures), builds the TFDS datasets into a temporary
-data_dir and times the training pipelines (decode + resize + augmentation + batching) and the
-eval pipeline. The first batch (worker start-up, compilation-free) is timed apart from the
+data_dir and times the training pipelines (decode + resize + augmentation + batching), on a
+route with intrinsics also with turned views (`--turn-deg`), and the eval pipeline. The first batch (worker start-up, compilation-free) is timed apart from the
 steady state. `data_vs_train` compares these rates with the training step's consumption.
 """
 
@@ -105,6 +105,8 @@ def main(argv=None) -> int:
   p.add_argument("--batches", type=int, default=40, help="timed batches per measurement")
   p.add_argument("--warmup", type=int, default=5, help="untimed batches after the first")
   p.add_argument("--workers", default="0,2", help="comma-separated worker counts")
+  p.add_argument("--turn-deg", type=float, default=3.0,
+                 help="the turned pipelines' turn_deg (rows only for routes with intrinsics)")
   p.add_argument("--json", help="write the results here")
   args = p.parse_args(argv)
   try:
@@ -135,7 +137,14 @@ def main(argv=None) -> int:
               train=True)),
           ("places eval", lambda: pipeline.place_eval_dataset(
               data.places["map_run"], batch_size=args.batch_size, image_hw=hw)),
-      ):
+      ) + ((
+          ("vo turned", lambda: pipeline.vo_dataset(
+              data.vo["map_run"], batch_size=args.batch_size, image_hw=hw, seed=0, train=True,
+              turn_deg=args.turn_deg, intrinsics=route.intrinsics)),
+          ("places turned", lambda: pipeline.place_dataset(
+              data.places["map_run"], batch_size=args.batch_size, image_hw=hw, seed=0,
+              train=True, turn_deg=args.turn_deg, intrinsics=route.intrinsics)),
+      ) if route.intrinsics else ()):
         r = time_pipeline(make(), args.batch_size, args.batches, workers, args.warmup)
         rows.append(dict(r, pipeline=kind, workers=workers))
   except ArgumentError as e:  # the command's own flags, by their names
