@@ -6,8 +6,9 @@
 Without `--route` it renders a ViZDoom route of `--frames` frames at 128x96 (or, with
 `--synthetic`, writes pose-dependent textures), builds the TFDS datasets into a temporary
 data_dir and times the training pipelines (decode + resize + augmentation + batching), on a
-route with intrinsics also with turned views (`--turn-deg`), and the eval pipeline. The first batch (worker start-up, compilation-free) is timed apart from the
-steady state. `data_vs_train` compares these rates with the training step's consumption.
+route with intrinsics also with turned views (`--turn-deg`), and the eval pipeline. The first
+batch (worker start-up, compilation-free) is timed apart from the steady state.
+`data_vs_train` compares these rates with the training step's consumption.
 """
 
 from __future__ import annotations

@@ -43,9 +43,9 @@ from jtopo.errors import ArgumentError, ImageError
 VO_KEYS = ("img_prev", "img_cur", "target", "frame_cur")
 VO_DEPTH_KEYS = ("depth_prev", "depth_cur")
 PLACE_KEYS = ("image", "label", "pose", "frame")
-# The largest turn of `vo_dataset(turn_deg=...)`. The strip a turned camera sees and the image
-# does not, filled by reflection, is `fx * tan(turn)` columns: an eighth of a 90-degree view
-# at 15 degrees.
+# The largest `turn_deg` of `vo_dataset` and `place_dataset`. The strip a turned camera sees
+# and the image does not, filled by reflection, is `fx * tan(turn)` columns: an eighth of a
+# 90-degree view at 15 degrees.
 MAX_TURN_DEG = 15.0
 
 
@@ -403,10 +403,11 @@ def vo_dataset(source, *, batch_size: int, image_hw: tuple[int, int], seed: int,
 
 
 def check_turn(turn_deg, intrinsics, depth: bool = False) -> float:
-  """`vo_dataset`'s `turn_deg` in degrees, checked with the `intrinsics` it needs.
+  """The `turn_deg` of `vo_dataset` and `place_dataset` in degrees, checked with the
+  `intrinsics` it needs.
 
   Raises:
-    ArgumentError [turn_deg]: not a number in `[0, MAX_TURN_DEG]`, or a turn of depth pairs.
+    ArgumentError [turn_deg]: not a number in `[0, MAX_TURN_DEG]`, or a turn of depth inputs.
     ArgumentError [intrinsics]: a turn without a camera's `fx, fy, cx, cy, width, height`.
   """
   if (isinstance(turn_deg, bool) or not isinstance(turn_deg, (int, float))
