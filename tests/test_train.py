@@ -508,6 +508,7 @@ def test_train_runs_config(tmp_path):
   configs.write_json(configs.load(spec), tmp_path / "config.json")
   recorded = json.loads((tmp_path / "config.json").read_text())
   recorded["train_run"] = recorded.pop("train_runs")[0]
+  del recorded["turn_deg"]  # and records no `turn_deg` (views as rendered, which 0 means)
   (tmp_path / "config.json").write_text(json.dumps(recorded))
   assert workdir_lib.config_differences(workdir_lib.read_config(tmp_path),
                                         configs.load(spec)) == {}

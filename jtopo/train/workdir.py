@@ -180,9 +180,11 @@ def read_config(workdir) -> dict:
   # `train_runs = [that run]`: the same config, so its checkpoints resume.
   if isinstance(config, dict) and "train_run" in config and "train_runs" not in config:
     config["train_runs"] = [config.pop("train_run")]
-  # One without `label_sigma_m` trained on one-hot place targets, which 0 means.
+  # One without `label_sigma_m` trained on one-hot place targets, which 0 means; one without
+  # `turn_deg` on views as rendered, which 0 means.
   if isinstance(config, dict) and "model" in config:
     config.setdefault("label_sigma_m", 0.0)
+    config.setdefault("turn_deg", 0.0)
   changes = workdir / CONFIG_CHANGES
   if changes.exists():
     for row in _read_json_lines(changes):
