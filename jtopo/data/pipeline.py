@@ -137,7 +137,14 @@ class _Augment(grain.transforms.RandomMap):
     return ex
 
 
-class _TurnPair(grain.transforms.RandomMap):
+class _Turn(grain.transforms.RandomMap):
+  """A turn augmentation: angles up to `max_rad` (radians) of a camera of `intrinsics`."""
+
+  def __init__(self, max_rad: float, intrinsics: dict):
+    self.max_rad, self.intrinsics = float(max_rad), dict(intrinsics)
+
+
+class _TurnPair(_Turn):
   """Turns each camera of a decoded VO pair about its vertical axis by its own random angle in
   `[-max_rad, max_rad]` (`augment.turn_view`) and moves the pair's target with them, exactly.
 
@@ -146,9 +153,6 @@ class _TurnPair(grain.transforms.RandomMap):
   turns the route never made, and headings off its direction of travel (a side component of
   `t`), from the same two places.
   """
-
-  def __init__(self, max_rad: float, intrinsics: dict):
-    self.max_rad, self.intrinsics = float(max_rad), dict(intrinsics)
 
   def random_map(self, ex, rng: np.random.Generator):
     u, v = rng.uniform(-self.max_rad, self.max_rad, size=2)
@@ -163,13 +167,10 @@ class _TurnPair(grain.transforms.RandomMap):
     return ex
 
 
-class _TurnView(grain.transforms.RandomMap):
+class _TurnView(_Turn):
   """Turns a decoded place example's camera about its vertical axis by a random angle in
   `[-max_rad, max_rad]` (`augment.turn_view`): the same place seen with another heading, so
   its label stays."""
-
-  def __init__(self, max_rad: float, intrinsics: dict):
-    self.max_rad, self.intrinsics = float(max_rad), dict(intrinsics)
 
   def random_map(self, ex, rng: np.random.Generator):
     ex = dict(ex)
