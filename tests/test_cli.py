@@ -111,6 +111,10 @@ def test_locnet_evaluated_later_uses_the_places_it_trained_on(route, tmp_path):
   later = json.loads((wd / f"results_{trained['route_name']}_query_run.json").read_text())
   assert later["accuracy_1m"] == pytest.approx(trained["accuracy_1m"], abs=1e-12)
   assert later["num_places"] == trained["num_places"]
+  # The table's last column is the run's training time, carried from its results.json.
+  assert later["train_time_s"] == trained["train_time_s"] > 0
+  row = [line.split() for line in r.stdout.splitlines() if "LocNet-121" in line.split()]
+  assert row and row[0][-1] == f"{trained['train_time_s']:.0f}", r.stdout
 
 
 # A 90-degree view of 64x48 (the renderer's), for the turned VO pairs.

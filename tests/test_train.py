@@ -633,6 +633,16 @@ def test_trim_metrics_drops_the_steps_after_the_checkpoint_and_a_torn_line(tmp_p
   assert (tmp_path / "metrics.jsonl").read_text() == ""
 
 
+def test_train_time_is_read_from_results_and_unknown_without_them(tmp_path):
+  assert workdir_lib.read_train_time(tmp_path) is None  # no results.json: not finished
+  (tmp_path / "results.json").write_text('{"train_time_s": 12.5, "train_steps": 4}')
+  assert workdir_lib.read_train_time(tmp_path) == 12.5
+  (tmp_path / "results.json").write_text('{"train_time_s": 12.')  # torn
+  assert workdir_lib.read_train_time(tmp_path) is None
+  (tmp_path / "results.json").write_text('{"train_steps": 4}')
+  assert workdir_lib.read_train_time(tmp_path) is None
+
+
 def _damage(step_dir: pathlib.Path) -> pathlib.Path:
   """Flips bytes in the largest array file of a checkpoint step (what a bad disk does)."""
   f = max((p for p in (step_dir / "model").rglob("*") if p.is_file()),

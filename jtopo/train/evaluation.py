@@ -210,7 +210,8 @@ def format_tables(results: Sequence[dict], extra_columns: Sequence[str] = ()) ->
   (`motion_r2`: 0 is no better than the mean motion), the mean predicted and true step and the
   lengths used; Tables 3-4 (places): classifier, depth, params, accuracy within 1 m and 2 m, the
   accuracy within 1 m of the position between the places and of that position over the image
-  sequence (`place_results`), and the expected calibration error. `extra_columns` (e.g. a
+  sequence (`place_results`), and the expected calibration error. Both end with the run's
+  training wall time (`train_s`; "-" where a result does not record it). `extra_columns` (e.g. a
   sweep's overridden fields, read from each result's `"overrides"`) come first.
   """
   out = []
@@ -228,7 +229,7 @@ def format_tables(results: Sequence[dict], extra_columns: Sequence[str] = ()) ->
     rows = [exv(r) + [r["method"], f"{r['t_err_percent']:.2f}", f"{r['r_err_deg_per_m']:.4f}",
                       f"{r['ate_m']:.2f}", r2(r, "dx"), r2(r, "dtheta"), _opt(r, "mean_step_m", ".3f"),
                       _opt(r, "true_mean_step_m", ".3f"), r["num_segments"],
-                      f"{r.get('train_time_s', 0):.0f}"] for r in vo]
+                      _opt(r, "train_time_s", ".0f")] for r in vo]
     out.append(tables.format_table(header, rows, rule=True))
   if pl:
     out.append(f"Tables 3-4: place recognition on {_runs(pl)} (accuracy within 1 m)")
@@ -239,7 +240,7 @@ def format_tables(results: Sequence[dict], extra_columns: Sequence[str] = ()) ->
                       _opt(r, "accuracy_2m", ".1%").rstrip("%"),
                       _opt(r, "accuracy_1m_between", ".1%").rstrip("%"),
                       _opt(r, "accuracy_1m_sequence", ".1%").rstrip("%"), _opt(r, "ece", ".3f"),
-                      f"{r.get('train_time_s', 0):.0f}"]
+                      _opt(r, "train_time_s", ".0f")]
             for r in pl]
     out.append(tables.format_table(header, rows, rule=True))
   return "\n\n".join(out)

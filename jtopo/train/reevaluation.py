@@ -82,6 +82,9 @@ def evaluate_workdir(workdir, *, route=None, eval_run: str = "query_run",
              query_conditions=query_conditions or eval_route.meta.get("query_conditions"),
              train_steps=net.step, num_params=net.meta.get("num_params", 0),
              mirror_average=bool(mirror_average), tag=tag)
+  train_time = workdir_lib.read_train_time(workdir)
+  if train_time is not None:
+    out["train_time_s"] = train_time
   if jax.process_index() == 0:
     workdir_lib.write_json(workdir / f"results_{tag}.json", out, indent=2, sort_keys=True,
                            default=str)

@@ -304,6 +304,17 @@ def write_train_route(workdir: pathlib.Path, route, node_poses=None) -> None:
   write_json(pathlib.Path(workdir) / TRAIN_ROUTE_JSON, rec)
 
 
+def read_train_time(workdir: pathlib.Path) -> float | None:
+  """The training wall time (`train_time_s`) of the run's `results.json`, or None where the run
+  has not finished (or its results cannot be read: the time is then unknown, not zero)."""
+  try:
+    rec = json.loads((pathlib.Path(workdir) / RESULTS_JSON).read_text())
+  except (OSError, json.JSONDecodeError):
+    return None
+  t = rec.get("train_time_s") if isinstance(rec, dict) else None
+  return float(t) if isinstance(t, (int, float)) else None
+
+
 def read_train_route(workdir: pathlib.Path) -> dict:
   """`train_route.json`, else the route named by `results.json`, else `{}`."""
   for name in (TRAIN_ROUTE_JSON, RESULTS_JSON):
