@@ -59,17 +59,24 @@ def _check_inputs(fn_name: str, input_keys, arrays) -> None:
 
 
 def make_predict_vo(model_def: pure.ModelDef) -> Callable:
-  """`predict_vo(state, img_prev, img_cur) -> [B, 4]` `[dx, dy, sin dθ, cos dθ]` (eval mode).
+  """`predict_vo(state, *inputs) -> [B, 4]` `[dx, dy, sin dθ, cos dθ]` (eval mode).
 
-  Images are `[B, H, W, C]`, uint8 or float in [0, 1] (depth networks: `[B, H, W, 1]` metres).
+  The inputs are the network's `model_def.input_keys`, in order: `(img_prev, img_cur)` for an
+  image network, `(depth_prev, depth_cur)` for a depth one and `(img_prev, img_cur,
+  depth_prev, depth_cur)` for an RGB-D one. Images are `[B, H, W, C]`, uint8 or float in
+  [0, 1]; depth images `[B, H, W, 1]` (or `[B, H, W]`) in metres.
   """
   if model_def.task != "vo":
     raise ValueError(f"this network is a {model_def.task!r} network, not visual odometry")
+  keys = model_def.input_keys
 
-  def predict_vo(state, img_prev, img_cur):
-    _check_inputs("predict_vo", model_def.input_keys, (img_prev, img_cur))
-    out, _ = pure.apply_model(model_def, state["params"], state["model_state"],
-                              (img_prev, img_cur), train=False)
+  def predict_vo(state, *inputs):
+    if len(inputs) != len(keys):
+      raise TypeError(f"predict_vo takes the network's {len(keys)} inputs ({', '.join(keys)}) "
+                      f"after state, got {len(inputs)}")
+    _check_inputs("predict_vo", keys, inputs)
+    out, _ = pure.apply_model(model_def, state["params"], state["model_state"], inputs,
+                              train=False)
     return out
 
   return predict_vo
@@ -93,7 +100,8 @@ def mirror_averaged(predict_vo: Callable) -> Callable:
 
   def predict(state, *images):
     direct = predict_vo(state, *images)
-    mirrored = predict_vo(state, *(jnp.flip(x, axis=-2) for x in images))
+    # Axis 2 is the width of `[B, H, W, C]` images and of `[B, H, W]` depth images alike.
+    mirrored = predict_vo(state, *(jnp.flip(x, axis=2) for x in images))
     return 0.5 * (direct + mirrored * jnp.asarray(MIRROR_SIGNS, mirrored.dtype))
 
   return predict
@@ -276,13 +284,19 @@ class Network:
     return self.model_def.task
 
   @property
+  def input_keys(self) -> tuple[str, ...]:
+    """The inputs `predict_vo` / `predict_places` take after `state`, in order."""
+    return self.model_def.input_keys
+
+  @property
   def image_hw(self) -> tuple[int, int] | None:
     hw = self.meta.get("image_hw")
     return tuple(hw) if hw else None
 
   @functools.cached_property
   def predict_vo(self) -> Callable:
-    """`predict_vo(state, img_prev, img_cur) -> [B, 4]`: one function object per network."""
+    """`predict_vo(state, *inputs) -> [B, 4]` (`make_predict_vo`): one function object per
+    network."""
     return make_predict_vo(self.model_def)
 
   @functools.cached_property

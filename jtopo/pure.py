@@ -29,11 +29,14 @@ from flax import nnx
 TASKS = ("vo", "place")  # the tasks of `jtopo.models.ModelSpec`
 
 # Which batch fields feed a network, in call order, by task and by what it reads
-# (`jtopo.models.ModelSpec.inputs`: "image" or "depth"). Inference and checkpoints read them
-# here, without the training code; the targets are the training tasks' (`jtopo.train.tasks`).
+# (`jtopo.models.ModelSpec.inputs`: "image", "depth" or "rgbd"). Inference and checkpoints read
+# them here, without the training code; the targets are the training tasks' (`jtopo.train.tasks`).
 INPUT_KEYS = {("vo", "image"): ("img_prev", "img_cur"),
               ("vo", "depth"): ("depth_prev", "depth_cur"),
+              ("vo", "rgbd"): ("img_prev", "img_cur", "depth_prev", "depth_cur"),
               ("place", "image"): ("image",), ("place", "depth"): ("depth",)}
+# The `inputs` that read the route's depth images.
+DEPTH_INPUTS = ("depth", "rgbd")
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -60,10 +63,11 @@ def split_model(model: nnx.Module, task: str, inputs: str = "image"):
   Args:
     model: the NNX network.
     task: `"vo"` or `"place"`.
-    inputs: `"image"` or `"depth"`: which batch fields it reads.
+    inputs: `"image"`, `"depth"` or (VO) `"rgbd"`: which batch fields it reads.
   """
   if (task, inputs) not in INPUT_KEYS:
-    raise ValueError(f"task must be one of {TASKS} and inputs 'image' or 'depth', got "
+    known = sorted(i for t, i in INPUT_KEYS if t == task) or ["image"]
+    raise ValueError(f"task must be one of {TASKS} and inputs one of {known}, got "
                      f"{task!r}, {inputs!r}")
   model.eval()
   eval_graph, _, _, _ = nnx.split(model, nnx.Param, nnx.RngState, ...)

@@ -15,13 +15,15 @@ import numpy as np
 import pytest
 from flax import nnx
 
-from jtopo import models
+from jtopo import models, pure
 from jtopo.models import layers as L
 
 TINY_DENSE = dict(block_layers=(1, 1, 1, 1), growth_rate=4, init_features=8, hidden=16)
 TINY = {
     "vonet": dict(stem_features=(8, 8), block_layers=(1, 1, 1), fusion_layers=1, growth_rate=4,
                   hidden=16, head_hidden=8),
+    "vonet_rgbd": dict(stem_features=(8, 8), block_layers=(1, 1, 1), fusion_layers=1,
+                       growth_rate=4, hidden=16, head_hidden=8),
     "deepvo": dict(widths=(8, 8, 8, 8, 8), hidden=(16, 8), pool_size=2),
     "cnnbspp": dict(widths=(8, 8, 8, 8, 8), hidden=16, head_hidden=8),
     "depthvo": dict(widths=(4, 8), hidden=16),
@@ -69,11 +71,12 @@ def test_output_shapes_at_two_resolutions(name):
   model = models.build_model(name, rngs=nnx.Rngs(0), **TINY[name])
   apply, state = pure_apply(model)
   rng = np.random.default_rng(0)
-  channels = 1 if models.MODELS[name].inputs == "depth" else 3
-  b, want = 2, (2, 4) if models.MODELS[name].task == "vo" else (2, 5)
-  n_inputs = 2 if models.MODELS[name].task == "vo" else 1
+  spec = models.MODELS[name]
+  b, want = 2, (2, 4) if spec.task == "vo" else (2, 5)
+  keys = pure.INPUT_KEYS[spec.task, spec.inputs]
   for i, (h, w) in enumerate(RESOLUTIONS.get(name, DEFAULT_RESOLUTIONS)):
-    xs = [rng.uniform(0, 1, (b, h, w, channels)).astype(np.float32) for _ in range(n_inputs)]
+    xs = [rng.uniform(0, 1, (b, h, w, 1 if k.startswith("depth") else 3)).astype(np.float32)
+          for k in keys]
     if i == 0:
       out, _ = apply(state, *xs)
       assert np.all(np.isfinite(np.asarray(out))), name
@@ -385,3 +388,43 @@ def test_networks_with_image_input_norm_ignore_a_global_light_change(name):
   with pytest.raises(ValueError, match="input_norm: must be one of 'dataset', 'image', got "
                      "'per-pixel'"):
     models.build_model(name, rngs=nnx.Rngs(0), input_norm="per-pixel", **kw)
+
+
+def test_rgbd_vonet_reads_depth_through_the_one_stream():
+  # The RGB-D VONet is VONet with a fourth input channel: one stream, whose first convolution
+  # takes the image's three channels and its depth; the rest is VONet's.
+  rgb = models.build_model("vonet", rngs=nnx.Rngs(0), **TINY["vonet"])
+  rgbd = models.build_model("vonet_rgbd", rngs=nnx.Rngs(0), **TINY["vonet_rgbd"])
+  assert rgbd.stream.conv7.in_features == 4 and rgb.stream.conv7.in_features == 3
+  assert n_params(rgbd) == n_params(rgb) + 7 * 7 * rgbd.stream.conv7.out_features
+  rgbd.eval()
+  rng = np.random.default_rng(5)
+  a, b = (jnp.asarray(rng.uniform(0, 1, (2, 32, 48, 3)), jnp.float32) for _ in range(2))
+  da, db = (jnp.asarray(rng.uniform(0.5, 8.0, (2, 32, 48, 1)), jnp.float32) for _ in range(2))
+  out = rgbd(a, b, da, db)
+  assert out.shape == (2, 4)
+  # The depth matters, in metres: twice as far is another input (below the 10 m saturation).
+  assert float(jnp.max(jnp.abs(rgbd(a, b, 0.5 * da, 0.5 * db) - out))) > 1e-4
+  # [B, H, W] depth is the same as [B, H, W, 1].
+  np.testing.assert_allclose(rgbd(a, b, da[..., 0], db[..., 0]), out, rtol=1e-5, atol=1e-6)
+  # Beyond max_depth_m the channel saturates.
+  far = rgbd(a, b, jnp.full_like(da, 20.0), jnp.full_like(db, 20.0))
+  np.testing.assert_allclose(rgbd(a, b, jnp.full_like(da, 30.0), jnp.full_like(db, 30.0)), far,
+                             rtol=1e-5, atol=1e-6)
+
+
+def test_rgbd_vonet_refuses_missing_or_misshapen_depth():
+  rgbd = models.build_model("vonet_rgbd", rngs=nnx.Rngs(0), **TINY["vonet_rgbd"])
+  rgb = models.build_model("vonet", rngs=nnx.Rngs(0), **TINY["vonet"])
+  x = jnp.zeros((2, 32, 32, 3))
+  d = jnp.ones((2, 32, 32, 1))
+  with pytest.raises(ValueError, match="needs depth_prev"):
+    rgbd(x, x)
+  with pytest.raises(ValueError, match=r"depth_cur must be \[B, H, W, 1\]"):
+    rgbd(x, x, d, jnp.ones((2, 16, 16, 1)))
+  with pytest.raises(ValueError, match="reads images only"):
+    rgb(x, x, d, d)
+  with pytest.raises(models.checks.ModelArgError, match="with_depth"):
+    models.build_model("vonet", with_depth=True, **TINY["vonet"])
+  with pytest.raises(models.checks.ModelArgError, match="max_depth_m: must be a positive"):
+    models.build_model("vonet_rgbd", max_depth_m=0.0, **TINY["vonet_rgbd"])

@@ -375,7 +375,7 @@ def test_turned_pair_is_the_pair_of_the_turned_cameras(data):
   pairs = pipeline.VOPairs(ds.vo["map_run"], gaps=(0, 1, 3), reverse=True)
   intr = augment.scale_intrinsics(SYNTH_INTRINSICS, HW)
   turn = pipeline._TurnPair(np.radians(6.0), intr)
-  decode = pipeline._DecodeVO(HW, False)
+  decode = pipeline._DecodeVO(HW, True)
   poses, frames = route.map_run.poses, list(route.map_run.frames)
   for j in (0, 5, len(pairs) // 2, len(pairs) - 1):
     ex = decode.map(pairs[j])
@@ -387,6 +387,11 @@ def test_turned_pair_is_the_pair_of_the_turned_cameras(data):
     np.testing.assert_allclose(out["target"], want, atol=1e-5)
     np.testing.assert_array_equal(out["img_prev"], augment.turn_view(ex["img_prev"], u, intr))
     np.testing.assert_array_equal(out["img_cur"], augment.turn_view(ex["img_cur"], v, intr))
+    # Each depth image turns with its camera.
+    np.testing.assert_array_equal(out["depth_prev"],
+                                  augment.turn_depth(ex["depth_prev"], u, intr))
+    np.testing.assert_array_equal(out["depth_cur"], augment.turn_depth(ex["depth_cur"], v, intr))
+    assert out["depth_cur"].shape == ex["depth_cur"].shape
     assert out["target"].dtype == np.float32 and out["frame"] == ex["frame"]
 
 
@@ -402,6 +407,39 @@ def test_turn_view_round_trip_and_direction():
   np.testing.assert_allclose(left[20:28, 28:36], img[20:28, 24:32], atol=0.02)
   back = augment.turn_view(left, -yaw, intr)
   assert np.abs(back - img)[:, 8:-8].mean() < 0.1 * np.abs(left - img)[:, 8:-8].mean()
+
+
+def test_turned_depth_is_the_turned_cameras_depth():
+  # A wall 4 m ahead and a nearer box: turned by u, each pixel's depth is that of the point
+  # its ray meets, measured along the turned camera's axis; unseen columns have none.
+  intr = augment.scale_intrinsics(SYNTH_INTRINSICS, (48, 64))
+  fx, cx = intr["fx"], intr["cx"]
+  x_n = (np.arange(64) - cx) / fx
+  depth = np.full((48, 64), 4.0, np.float32)
+  depth[:, 40:50] = 2.0  # the box: a nearer plane, x_n in [0.28, 0.59]
+  yaw = np.radians(7.0)
+  out = augment.turn_depth(depth[..., None], yaw, intr)[..., 0]
+  assert out.shape == (48, 64)
+  c, s = np.cos(yaw), np.sin(yaw)
+  # The turned pixel's ray (x_n', 1) in the original camera: x = c x_n' - s, z = s x_n' + c.
+  x_orig = (c * x_n - s) / (s * x_n + c)
+  seen = (x_orig >= (0 - cx) / fx) & (x_orig <= (63 - cx) / fx)
+  on_wall = seen & ((x_orig < (39.5 - cx) / fx) | (x_orig > (50.5 - cx) / fx))
+  np.testing.assert_allclose(out[24, on_wall], 4.0 / (s * x_n[on_wall] + c), rtol=1e-5)
+  on_box = (x_orig > (40.5 - cx) / fx) & (x_orig < (48.5 - cx) / fx)
+  np.testing.assert_allclose(out[24, on_box], 2.0 / (s * x_n[on_box] + c), rtol=1e-5)
+  assert np.all(out[:, ~seen] == 0.0) and (~seen).sum() >= 2  # the strip at the left
+  # No depth stays no depth; no turn is the image itself; a turn and its inverse go back.
+  holes = depth.copy()
+  holes[10:20, 10:20] = 0.0
+  assert np.all(augment.turn_depth(holes, 0.0, intr)[10:20, 10:20] == 0.0)
+  np.testing.assert_array_equal(augment.turn_depth(depth, 0.0, intr), depth)
+  # (To the nearest-neighbour sampling's error: a column's neighbour's depth on the wall, the
+  # other plane's at the box's edges.)
+  back = augment.turn_depth(augment.turn_depth(depth, yaw, intr), -yaw, intr)[:, 12:-12]
+  inner = back > 0
+  assert inner.mean() > 0.95
+  assert np.isclose(back, depth[:, 12:-12], rtol=0.005)[inner].mean() > 0.9
 
 
 def test_turned_pairs_in_training_batches(data):
@@ -440,10 +478,19 @@ def test_turned_places_keep_their_labels(data):
   np.testing.assert_array_equal(turned[0]["image"], turned[1]["image"])
   moved = np.abs(turned[0]["image"] - plain["image"]).mean(axis=(1, 2, 3))
   assert np.all(moved > 0) and turned[0]["image"].shape == plain["image"].shape
-  with pytest.raises(ArgumentError, match="depth") as e:
-    pipeline.place_dataset(ds.places["map_run"], **kw, depth=True, turn_deg=3.0,
-                           intrinsics=SYNTH_INTRINSICS)
-  assert e.value.arg == "turn_deg"
+  # A place's depth image turns with its view, by the same angle; the view is the same as
+  # without depth.
+  with_depth = next(pipeline.make_iterator(pipeline.place_dataset(
+      ds.places["map_run"], **kw, depth=True, turn_deg=8.0, intrinsics=SYNTH_INTRINSICS)))
+  np.testing.assert_array_equal(with_depth["image"], turned[0]["image"])
+  intr = augment.scale_intrinsics(SYNTH_INTRINSICS, HW)
+  turn = pipeline._TurnView(np.radians(8.0), intr)
+  ex = pipeline._DecodePlace(HW, True).map(ds.places["map_run"][3])
+  out = turn.random_map(ex, np.random.default_rng(7))
+  yaw = np.random.default_rng(7).uniform(-np.radians(8.0), np.radians(8.0))
+  np.testing.assert_array_equal(out["image"], augment.turn_view(ex["image"], yaw, intr))
+  np.testing.assert_array_equal(out["depth"], augment.turn_depth(ex["depth"], yaw, intr))
+  assert not np.array_equal(out["depth"], ex["depth"])
 
 
 @pytest.mark.parametrize("kw, arg, match", [
@@ -451,8 +498,7 @@ def test_turned_places_keep_their_labels(data):
     (dict(turn_deg=20.0), "turn_deg", "in \\[0, 15\\]"),
     (dict(turn_deg=True), "turn_deg", "number of degrees"),
     (dict(turn_deg=3.0), "intrinsics", "pinhole intrinsics"),
-    (dict(turn_deg=3.0, intrinsics={"fx": 16.0}), "intrinsics", "pinhole intrinsics"),
-    (dict(turn_deg=3.0, intrinsics=SYNTH_INTRINSICS, depth=True), "turn_deg", "depth")])
+    (dict(turn_deg=3.0, intrinsics={"fx": 16.0}), "intrinsics", "pinhole intrinsics")])
 def test_bad_turn_arguments(data, kw, arg, match):
   _, ds = data
   with pytest.raises(ArgumentError, match=match) as e:

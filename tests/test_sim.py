@@ -137,6 +137,37 @@ def test_a_turned_view_is_the_engines_view_turned(clean_route):
         assert err[1.0] < 0.75 * err[0.0], (i, turn_deg, err)
 
 
+def test_a_turned_depth_image_is_the_engines_depth_turned(clean_route):
+  """`augment.turn_depth` against the engine: the depth buffer from a recorded pose turned by
+  a few degrees matches the one the engine renders there (mean relative error) better than the
+  unturned depth, or than the depth only moved with the view (the homography without the change of optical
+  axis, which is wrong by up to 10 % at the image's sides)."""
+  size = (128, 96)
+  intr = sim.camera.doom_intrinsics(*size)
+  mpu = clean_route.metres_per_unit
+  with sim.DoomCamera("freedoom2", "MAP01", size=size, open_doors=True, depth=True) as cam:
+    for i in (0, len(clean_route.map_run) // 2):
+      x, y, yaw = clean_route.map_run.poses[i]
+      xu, yu = int(round(x / mpu)), int(round(y / mpu))
+      base = cam.capture(xu, yu, math.degrees(yaw))
+      for turn_deg in (6.0, -8.0):
+        cap = cam.capture(xu, yu, base.pose_units[2] + turn_deg)
+        turn = math.radians(cap.pose_units[2] - base.pose_units[2])
+        inner = slice(20, 108)  # the columns both views see
+        seen = cap.depth_m[:, inner]
+        def err(d):
+          d = d[:, inner]
+          ok = (d > 0) & (seen > 0)
+          return float(np.mean(np.abs(d[ok] - seen[ok]) / seen[ok]))
+        turned = err(augment.turn_depth(base.depth_m, turn, intr))
+        moved = err(augment.turn_view(base.depth_m, turn, intr))
+        unturned = err(base.depth_m)
+        assert turned < 0.03, (i, turn_deg, turned)
+        # Measured: 0.019-0.021 turned, 0.036-0.047 moved, 0.043-0.070 unturned (the 8-bit
+        # depth buffer's levels, 0.22 m apart, are the floor).
+        assert turned < 0.75 * moved and turned < 0.6 * unturned, (turned, moved, unturned)
+
+
 def test_runs_cover_the_same_route(depth_route):
   m, q = depth_route.map_run.poses, depth_route.query_run.poses
   d = np.linalg.norm(q[:, None, :2] - m[None, :, :2], axis=-1).min(1)

@@ -419,18 +419,16 @@ def test_pair_sampling_config_is_checked():
     with pytest.raises(ConfigError, match=match) as e:
       checks.check_config(bad)
     assert e.value.key == "turn_deg"
-  # Against the route, before any data is built: its intrinsics, and no depth inputs.
+  # Against the route, before any data is built: its intrinsics.
   c = vonet.get_config("smoke")
   with c.unlocked():
     c.turn_deg = 3.0
   pinhole = {"fx": 32.0, "fy": 38.4, "cx": 31.5, "cy": 23.5, "width": 64, "height": 48}
   with_camera = type("R", (), {"intrinsics": pinhole})()
   assert input_pipeline.turn_options(c, with_camera) == {"turn_deg": 3.0, "intrinsics": pinhole}
-  for route, depth, match in [(type("R", (), {"intrinsics": None})(), False, "intrinsics"),
-                              (with_camera, True, "depth inputs take no turn")]:
-    with pytest.raises(ConfigError, match=match) as e:
-      input_pipeline.turn_options(c, route, depth)
-    assert e.value.key == "turn_deg"
+  with pytest.raises(ConfigError, match="intrinsics") as e:
+    input_pipeline.turn_options(c, type("R", (), {"intrinsics": None})())
+  assert e.value.key == "turn_deg"
   assert input_pipeline.turn_options(vonet.get_config("smoke"), None) == {}
 
 

@@ -1,20 +1,27 @@
 """VONet (Section 3.1): `python -m experiments.vonet --config experiments/configs/vonet.py:quick`.
 
 Variants: `smoke`, `quick`, `paper` (see `common.py`), each also with `varied` (`quick,varied`:
-the mapping run and four training traversals, `common.varied_protocol`). Every field can be overridden,
-e.g. `--config.beta=1 --config.model_kwargs.growth_rate=8`.
+the mapping run and four training traversals, `common.varied_protocol`) and `rgbd`
+(`quick,rgbd`: the RGB-D VONet, `vonet_rgbd`, which reads each frame's depth image beside it, as
+the paper's Seq-1; the route needs depth, which the quick default route has). Every field can
+be overridden, e.g. `--config.beta=1 --config.model_kwargs.growth_rate=8`.
 """
 
 from experiments.configs import common
+
+RGBD = "rgbd"  # the config token of the RGB-D VONet
 
 
 def get_config(arg: str = "quick"):
   variant, rest = common.parse_arg(arg)
   varied, rest = common.take_protocol(rest)
+  rgbd = RGBD in rest
+  rest = [t for t in rest if t != RGBD]
   if rest:
-    raise ValueError(f"vonet config takes only a variant {common.VARIANTS} and "
-                     f"{common.VARIED!r}, got {arg!r}")
-  c = common.base("vonet", "VONet", variant)
+    raise ValueError(f"vonet config takes only a variant {common.VARIANTS}, "
+                     f"{common.VARIED!r} and {RGBD!r}, got {arg!r}")
+  c = common.base("vonet_rgbd", "VONet RGB-D", variant) if rgbd else common.base(
+      "vonet", "VONet", variant)
   k = c.model_kwargs
   # The paper's VONet: 7x7 and 5x5 convolutions, three dense blocks with transitions, a
   # fusion dense block, SPP and split translation/rotation heads (jtopo.models.VONet defaults).
@@ -52,6 +59,13 @@ def get_config(arg: str = "quick"):
     k.head_hidden = 64
     # The CPU demo's recipe of every VO network (common.vo_quick says why).
     common.vo_quick(c)
+  if rgbd:
+    # The depth channel's scale: the rendered routes' depth buffer ends at 14.5 m (their
+    # median depth is 4.5 m).
+    k.max_depth_m = 15.0
+    if variant == "smoke":
+      c.route_kwargs.depth = True
   if varied:
     common.varied_protocol(c, variant, places=False)
   return c
+

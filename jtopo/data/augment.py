@@ -184,6 +184,15 @@ def turn_view(img: np.ndarray, yaw_rad: float, intrinsics: dict) -> np.ndarray:
   sees and `img` does not (`fx * tan(yaw)` columns at one side) is filled by reflecting the
   image at its border.
   """
+  h, w = img.shape[:2]
+  return cv2.warpPerspective(img, _turn_homography(yaw_rad, intrinsics), (w, h),
+                             flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                             borderMode=cv2.BORDER_REFLECT_101)
+
+
+def _turn_homography(yaw_rad: float, intrinsics: dict) -> np.ndarray:
+  """`K R K^-1`: the pixel of the original view that a pixel of the view turned left by
+  `yaw_rad` shows."""
   fx, fy, cx, cy = (float(intrinsics[k]) for k in ("fx", "fy", "cx", "cy"))
   k = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
   c, s = math.cos(yaw_rad), math.sin(yaw_rad)
@@ -191,7 +200,34 @@ def turn_view(img: np.ndarray, yaw_rad: float, intrinsics: dict) -> np.ndarray:
   # (c, 0, s), down (0, 1, 0), forward (-s, 0, c) (a left turn looks toward -x). A pixel of
   # the turned view is the original's pixel `K R K^-1 [u, v, 1]`.
   r = np.array([[c, 0.0, -s], [0.0, 1.0, 0.0], [s, 0.0, c]])
-  h, w = img.shape[:2]
-  return cv2.warpPerspective(img, k @ r @ np.linalg.inv(k), (w, h),
-                             flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-                             borderMode=cv2.BORDER_REFLECT_101)
+  return k @ r @ np.linalg.inv(k)
+
+
+def turn_depth(depth_m: np.ndarray, yaw_rad: float, intrinsics: dict) -> np.ndarray:
+  """The depth image `[H, W]` or `[H, W, 1]` (metres along the optical axis, 0 where none)
+  that the camera of `turn_view` sees: the same rotation, exact for any scene.
+
+  A pixel `p'` of the turned view looks along the original camera's ray `d = R K^-1 p'`; the
+  point there, at the original depth `z`, lies `z / d_z` along the turned optical axis
+  (`K^-1 p'` has unit depth and `R` keeps lengths). So each turned pixel is the original's
+  depth at `K R K^-1 p'` divided by `d_z = c + s (u' - cx) / fx`. The strip the original does
+  not see has no depth (0), and nearest-neighbour sampling keeps depth edges sharp.
+
+  >>> intr = {"fx": 16.0, "fy": 16.0, "cx": 15.5, "cy": 11.5, "width": 32, "height": 24}
+  >>> wall = np.full((24, 32), 4.0, np.float32)  # a wall 4 m ahead, facing the camera
+  >>> turned = turn_depth(wall, math.radians(10.0), intr)
+  >>> round(float(turned[12, 16]), 3), float(turned[12, 0])  # farther off-axis; unseen: 0
+  (4.039, 0.0)
+  """
+  d = np.asarray(depth_m, np.float32)
+  squeeze = d.ndim == 3
+  d2 = d[..., 0] if squeeze else d
+  h, w = d2.shape
+  c, s = math.cos(yaw_rad), math.sin(yaw_rad)
+  warped = cv2.warpPerspective(d2, _turn_homography(yaw_rad, intrinsics), (w, h),
+                               flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP,
+                               borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
+  u = (np.arange(w, dtype=np.float64) - float(intrinsics["cx"])) / float(intrinsics["fx"])
+  dz = (c + s * u).astype(np.float32)
+  out = np.where(warped > 0, warped / dz[None, :], np.float32(0.0)).astype(np.float32)
+  return out[..., None] if squeeze else out

@@ -151,7 +151,7 @@ class _TurnPair(_Turn):
   With the first camera turned by `u` and the second by `v`, the motion between them is the
   pair's `(t, dθ)` seen from the turned first camera: `(R(-u) t, dθ - u + v)`. So a pair gains
   turns the route never made, and headings off its direction of travel (a side component of
-  `t`), from the same two places.
+  `t`), from the same two places. Depth images turn with their cameras (`augment.turn_depth`).
   """
 
   def random_map(self, ex, rng: np.random.Generator):
@@ -159,6 +159,9 @@ class _TurnPair(_Turn):
     ex = dict(ex)
     ex["img_prev"] = augment.turn_view(ex["img_prev"], u, self.intrinsics)
     ex["img_cur"] = augment.turn_view(ex["img_cur"], v, self.intrinsics)
+    if "depth_prev" in ex:
+      ex["depth_prev"] = augment.turn_depth(ex["depth_prev"], u, self.intrinsics)
+      ex["depth_cur"] = augment.turn_depth(ex["depth_cur"], v, self.intrinsics)
     dx, dy, s, c = (float(x) for x in ex["target"])
     cu, su = np.cos(u), np.sin(u)
     dth = np.arctan2(s, c) - u + v
@@ -170,12 +173,14 @@ class _TurnPair(_Turn):
 class _TurnView(_Turn):
   """Turns a decoded place example's camera about its vertical axis by a random angle in
   `[-max_rad, max_rad]` (`augment.turn_view`): the same place seen with another heading, so
-  its label stays."""
+  its label stays; a depth image turns with it (`augment.turn_depth`)."""
 
   def random_map(self, ex, rng: np.random.Generator):
     ex = dict(ex)
-    ex["image"] = augment.turn_view(ex["image"], rng.uniform(-self.max_rad, self.max_rad),
-                                    self.intrinsics)
+    yaw = rng.uniform(-self.max_rad, self.max_rad)
+    ex["image"] = augment.turn_view(ex["image"], yaw, self.intrinsics)
+    if "depth" in ex:
+      ex["depth"] = augment.turn_depth(ex["depth"], yaw, self.intrinsics)
     return ex
 
 
@@ -396,28 +401,25 @@ def vo_dataset(source, *, batch_size: int, image_hw: tuple[int, int], seed: int,
   if train and augmentation is not None and augmentation.geometric:
     raise ArgumentError("augmentation.scale", "VO pairs take photometric augmentation only: a "
                         "crop (scale > 0) would change the pair's apparent motion")
-  turn = _turn(_TurnPair, turn_deg, intrinsics, image_hw, depth) if train else None
+  turn = _turn(_TurnPair, turn_deg, intrinsics, image_hw) if train else None
   return _train_dataset(source, _DecodeVO(image_hw, depth), ("img_prev", "img_cur"),
                         batch_size=batch_size, seed=seed, train=train, num_epochs=num_epochs,
                         shard_index=shard_index, shard_count=shard_count,
                         augmentation=augmentation, turn=turn)
 
 
-def check_turn(turn_deg, intrinsics, depth: bool = False) -> float:
+def check_turn(turn_deg, intrinsics) -> float:
   """The `turn_deg` of `vo_dataset` and `place_dataset` in degrees, checked with the
   `intrinsics` it needs.
 
   Raises:
-    ArgumentError [turn_deg]: not a number in `[0, MAX_TURN_DEG]`, or a turn of depth inputs.
+    ArgumentError [turn_deg]: not a number in `[0, MAX_TURN_DEG]`.
     ArgumentError [intrinsics]: a turn without a camera's `fx, fy, cx, cy, width, height`.
   """
   if (isinstance(turn_deg, bool) or not isinstance(turn_deg, (int, float))
       or not 0 <= turn_deg <= MAX_TURN_DEG):
     raise ArgumentError("turn_deg", f"turn_deg must be a number of degrees in [0, "
                         f"{MAX_TURN_DEG:g}], got {turn_deg!r}")
-  if turn_deg and depth:
-    raise ArgumentError("turn_deg", "depth inputs take no turn: a turned camera's depth "
-                        "image is not its depth image turned")
   if turn_deg and (not isinstance(intrinsics, dict) or any(
       k not in intrinsics for k in ("fx", "fy", "cx", "cy", "width", "height"))):
     raise ArgumentError("intrinsics", "turning the cameras needs the route's pinhole "
@@ -425,9 +427,9 @@ def check_turn(turn_deg, intrinsics, depth: bool = False) -> float:
   return float(turn_deg)
 
 
-def _turn(kind, turn_deg, intrinsics, image_hw, depth):
+def _turn(kind, turn_deg, intrinsics, image_hw):
   """The turn augmentation `kind` (`_TurnPair`, `_TurnView`) of `turn_deg`, None for 0."""
-  if not check_turn(turn_deg, intrinsics, depth):
+  if not check_turn(turn_deg, intrinsics):
     return None
   return kind(math.radians(turn_deg), augment.scale_intrinsics(intrinsics, image_hw))
 
@@ -444,7 +446,7 @@ def place_dataset(source, *, batch_size: int, image_hw: tuple[int, int], seed: i
   """
   keys = PLACE_KEYS + (("depth",) if depth else ())
   _check_args(source, batch_size, image_hw, shard_index, shard_count, keys)
-  turn = _turn(_TurnView, turn_deg, intrinsics, image_hw, depth) if train else None
+  turn = _turn(_TurnView, turn_deg, intrinsics, image_hw) if train else None
   return _train_dataset(source, _DecodePlace(image_hw, depth), ("image",),
                         batch_size=batch_size, seed=seed, train=train, num_epochs=num_epochs,
                         shard_index=shard_index, shard_count=shard_count,

@@ -27,6 +27,7 @@ from typing import Callable
 import jax
 from flax import nnx
 
+from jtopo import pure
 from jtopo.models import checks, classical, pretrained
 from jtopo.models.baselines import (AlexNetStream, BasicBlock, Bottleneck, CnnBspp, DeepVO,
                                     DepthVONet, ResNet)
@@ -44,12 +45,18 @@ class ModelSpec:
   Attributes:
     task: `"vo"` (`model(img_prev, img_cur) -> [B, 4]`) or `"place"`
       (`model(img) -> [B, num_places]` logits).
-    inputs: `"image"` (`[B, H, W, C]` in [0, 1]) or `"depth"` (`[B, H, W, 1]` in metres).
+    inputs: `"image"` (`[B, H, W, C]` in [0, 1]), `"depth"` (`[B, H, W, 1]` in metres) or
+      `"rgbd"` (each image with its depth image).
     build: `build(**kwargs) -> nnx.Module`, the constructor with the model's fixed arguments.
   """
   task: str
   inputs: str
   build: Callable[..., nnx.Module]
+
+  @property
+  def reads_depth(self) -> bool:
+    """Whether the network reads the route's depth images."""
+    return self.inputs in pure.DEPTH_INPUTS
 
 
 def _resnet(depth: int) -> Callable[..., nnx.Module]:
@@ -59,6 +66,7 @@ def _resnet(depth: int) -> Callable[..., nnx.Module]:
 # The one table of the networks, by the name a config gives (`config.model`).
 MODELS = {
     "vonet": ModelSpec("vo", "image", VONet),
+    "vonet_rgbd": ModelSpec("vo", "rgbd", functools.partial(VONet, with_depth=True)),
     "deepvo": ModelSpec("vo", "image", DeepVO),
     "cnnbspp": ModelSpec("vo", "image", CnnBspp),
     "depthvo": ModelSpec("vo", "depth", DepthVONet),

@@ -106,16 +106,17 @@ RULES: dict[str, Callable[[Any], str | None]] = {
     "fuse": _boolean, "fc_norm": _boolean, "input_norm": _choice(L.INPUT_NORMS),
 }
 
-# Arguments that `jtopo.models.build_model` sets itself (the depth from the name).
-_SET_BY_NAME = ("self", "rngs", "depth")
+# Arguments that `jtopo.models.build_model` sets itself from the name (a DenseNet's or ResNet's
+# depth, VONet's depth input).
+_SET_BY_NAME = ("self", "rngs", "depth", "with_depth")
 
 
 def _model_class(name: str):
   from jtopo import models
 
   key = name.lower()
-  classes = {"vonet": models.VONet, "deepvo": models.DeepVO, "cnnbspp": models.CnnBspp,
-             "depthvo": models.DepthVONet}
+  classes = {"vonet": models.VONet, "vonet_rgbd": models.VONet, "deepvo": models.DeepVO,
+             "cnnbspp": models.CnnBspp, "depthvo": models.DepthVONet}
   if key.startswith("locnet"):
     return models.LocNet
   if key.startswith("resnet"):

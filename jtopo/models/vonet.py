@@ -5,6 +5,9 @@ then three dense blocks with transition layers between them. The two streams' fe
 concatenated along the channels, passed through one more dense block and a spatial pyramid
 pooling layer (so any input resolution gives the same vector), then fully connected layers that
 split into a translation head (dx, dy) and a rotation head (sin dθ, cos dθ).
+
+Where the camera has depth (the paper's RGB-D Seq-1), `VONet(with_depth=True)` (registered as
+`vonet_rgbd`) reads each frame's depth image as a fourth channel of the same stream.
 """
 
 from __future__ import annotations
@@ -75,6 +78,13 @@ class VONet(nnx.Module):
   in one call, stacked along the batch axis (`[2B, H, W, C]`): one convolution per layer
   instead of two, and in training mode BatchNorm's batch statistics cover both images.
 
+  With `with_depth=True`, `VONet(img_prev, img_cur, depth_prev, depth_cur)` also takes the two
+  frames' depth images `[B, H, W, 1]` (or `[B, H, W]`) in metres along the optical axis, 0
+  where there is none. Each is scaled to `clip(d / max_depth_m, 0, 1)`, centred (0.5) and
+  scaled (0.25) as a generic image channel, and joins its image as one more input channel of
+  the shared stream (early fusion): the stream sees the depth of the very pixels whose motion
+  it compares, which is what gives the translation its metric scale.
+
   Args:
     in_channels: 3 (RGB) or 1 (grey).
     stem_features: widths of the 7x7 and 5x5 convolutions.
@@ -95,6 +105,9 @@ class VONet(nnx.Module):
     input_norm: how the input images are standardised (`jtopo.models.layers.normalize_image`):
       `"dataset"` (ImageNet statistics, the default) or `"image"` (each image by its own
       per-channel mean and std: invariant to a global change of brightness and colour cast).
+      The depth channel is scaled by `max_depth_m` whatever the mode: its scale is the cue.
+    with_depth: read a depth image beside each image (`vonet_rgbd` sets it).
+    max_depth_m: the depth that the depth channel's scale saturates at.
   """
 
   def __init__(self, in_channels: int = 3, *, stem_features: Sequence[int] = (32, 64),
@@ -102,10 +115,13 @@ class VONet(nnx.Module):
                growth_rate: int = 16, bn_size: int | None = None, compression: float = 0.5,
                spp_levels: Sequence[int] = (1, 2, 4), hidden: int = 256, head_hidden: int = 128,
                dropout: float = 0.2, act: str = "elu", impl: str = "buffer",
-               fc_norm: bool = False, input_norm: str = "dataset", rngs: nnx.Rngs):
+               fc_norm: bool = False, input_norm: str = "dataset", with_depth: bool = False,
+               max_depth_m: float = 10.0, rngs: nnx.Rngs):
     self.act = act
     self.input_norm = L.check_input_norm(input_norm)
-    self.stream = VONetStream(in_channels, stem_features=stem_features,
+    self.with_depth = bool(with_depth)
+    self.max_depth_m = float(max_depth_m)
+    self.stream = VONetStream(in_channels + int(self.with_depth), stem_features=stem_features,
                               block_layers=block_layers, growth_rate=growth_rate,
                               bn_size=bn_size, compression=compression, dropout=dropout, act=act,
                               impl=impl, rngs=rngs)
@@ -122,20 +138,45 @@ class VONet(nnx.Module):
                                   rngs=rngs)
     self.rotation_head = L.MLP(hidden, (head_hidden, 2), act=act, dropout=dropout, rngs=rngs)
 
-  def features(self, img_prev: jax.Array, img_cur: jax.Array) -> jax.Array:
+  def features(self, img_prev: jax.Array, img_cur: jax.Array,
+               depth_prev: jax.Array | None = None,
+               depth_cur: jax.Array | None = None) -> jax.Array:
     """The SPP vector of a pair, `[B, spp.output_features(C)]`."""
     b = img_prev.shape[0]
     x = L.normalize_image(jnp.concatenate([img_prev, img_cur], axis=0), self.input_norm)
+    if self.with_depth:
+      d = jnp.concatenate([_depth_channel(depth_prev), _depth_channel(depth_cur)], axis=0)
+      d = jnp.clip(d.astype(x.dtype) / self.max_depth_m, 0.0, 1.0)
+      x = jnp.concatenate([x, (d - 0.5) / 0.25], axis=-1)
     f = self.stream(x)
     f = jnp.concatenate([f[:b], f[b:]], axis=-1)  # I_{t-1}'s channels first: order matters
     f = L.activation(self.act)(self.norm(self.fusion(f)))
     return self.spp(f)
 
-  def __call__(self, img_prev: jax.Array, img_cur: jax.Array) -> jax.Array:
+  def __call__(self, img_prev: jax.Array, img_cur: jax.Array,
+               depth_prev: jax.Array | None = None,
+               depth_cur: jax.Array | None = None) -> jax.Array:
     L.check_image_batch(img_prev, "VONet's img_prev")
     L.check_image_batch(img_cur, "VONet's img_cur")
     if img_prev.shape != img_cur.shape:
       raise ValueError(f"VONet needs two images of one shape, got {img_prev.shape} and "
                        f"{img_cur.shape}")
-    h = self.fc(L.maybe_norm(self.fc_norm, self.features(img_prev, img_cur)))
+    depths = (depth_prev, depth_cur)
+    if self.with_depth:
+      for name, d in zip(("depth_prev", "depth_cur"), depths):
+        if d is None:
+          raise ValueError(f"VONet with depth needs {name} beside the images")
+        if tuple(_depth_channel(d).shape) != img_prev.shape[:3] + (1,):
+          raise ValueError(f"VONet's {name} must be [B, H, W, 1] (or [B, H, W]) of the images' "
+                           f"{tuple(img_prev.shape[:3])}, got shape {tuple(d.shape)}")
+    elif any(d is not None for d in depths):
+      raise ValueError("this VONet reads images only; build it with_depth=True (vonet_rgbd) "
+                       "for depth")
+    h = self.fc(L.maybe_norm(self.fc_norm, self.features(img_prev, img_cur, *depths)))
     return jnp.concatenate([self.translation_head(h), self.rotation_head(h)], axis=-1)
+
+
+def _depth_channel(d: jax.Array) -> jax.Array:
+  """A depth batch `[B, H, W]` or `[B, H, W, 1]` as `[B, H, W, 1]`."""
+  d = jnp.asarray(d)
+  return d[..., None] if d.ndim == 3 else d

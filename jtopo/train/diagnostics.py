@@ -77,7 +77,7 @@ def overfit_check(config, num_pairs: int = 32, iterations: int = 60, every: int 
   if len(src) < num_pairs:
     raise ConfigError(None, f"the training run has only {len(src)} examples", key="num_pairs")
   sub = [src[i] for i in _pick(len(src), num_pairs, spread)]
-  depth = models.spec(config.model).inputs == "depth"
+  depth = models.spec(config.model).reads_depth
   with checks.config_errors():
     batches = list(pipeline.make_iterator(task.eval_dataset(
         sub, batch_size=config.batch_size, image_hw=tuple(config.image_hw), depth=depth)))

@@ -18,7 +18,7 @@ import os
 import jax
 from jax.experimental import multihost_utils
 
-from jtopo import sim
+from jtopo import models, sim
 from jtopo.data import pipeline, tfds_builders
 from jtopo.data import route as route_lib
 from jtopo.errors import ConfigError
@@ -43,6 +43,22 @@ def default_route_train_runs(config) -> int:
   return max([int(r[len(prefix):]) for r in config.train_runs
               if isinstance(r, str) and r.startswith(prefix) and r[len(prefix):].isdigit()],
              default=0)
+
+
+def check_depth(config, route, runs) -> None:
+  """Refuses, before any data is built, a network that reads depth on runs of `route` that
+  have none.
+
+  Raises:
+    ConfigError [model]: a run of `runs` without depth images, named by its folder.
+  """
+  if not models.spec(config.model).reads_depth:
+    return
+  for run in runs:
+    if run in route.traversals and not route[run].has_depth:
+      raise ConfigError(route[run].root, f"has no depth images (depth/), and {config.model} "
+                        "reads them; render the route with depth (make_routes --depth)",
+                        key="model")
 
 
 def open_data(config, route):
@@ -97,18 +113,18 @@ def steps_per_epoch(config, source) -> int:
   return n
 
 
-def turn_options(config, route, depth: bool = False) -> dict:
+def turn_options(config, route) -> dict:
   """The training pipeline's turn arguments: `config.turn_deg` and the intrinsics of `route`
   (none without a turn), checked before any data is built.
 
   Raises:
-    ConfigError [turn_deg]: a turn on a route without intrinsics, or of depth inputs.
+    ConfigError [turn_deg]: a turn on a route without intrinsics.
   """
   if not config.turn_deg:
     return {}
   turn = {"turn_deg": config.turn_deg, "intrinsics": route.intrinsics}
   with checks.config_errors():
-    pipeline.check_turn(**turn, depth=depth)
+    pipeline.check_turn(**turn)
   return turn
 
 

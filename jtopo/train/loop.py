@@ -89,7 +89,8 @@ def _train_and_evaluate(config, workdir: pathlib.Path, t_start: float,
 
   # The data: the route, its datasets, this process's training batches.
   route = input_pipeline.resolve_route(config)
-  turn = input_pipeline.turn_options(config, route, depth)
+  input_pipeline.check_depth(config, route, (*config.train_runs, config.eval_run))
+  turn = input_pipeline.turn_options(config, route)
   ds = input_pipeline.open_data(config, route)
   train_source = input_pipeline.training_source(ds, config, task)
   eval_source = task.source(ds, config.eval_run, "eval_run")
@@ -108,7 +109,7 @@ def _train_and_evaluate(config, workdir: pathlib.Path, t_start: float,
   if start is not None and start != latest:
     _set_aside_after(workdir, start, say)
   meta = ckpt_lib.checkpoint_meta(config.model, model_kwargs, task.name, params, extra={
-      "inputs": "depth" if depth else "image", "image_hw": list(config.image_hw),
+      "inputs": models.spec(config.model).inputs, "image_hw": list(config.image_hw),
       "method": config.method})
   ckpts = ckpt_lib.Checkpoints(workdir / ckpt_lib.CHECKPOINT_DIR, meta=meta,
                                max_to_keep=config.keep_checkpoints,
@@ -171,7 +172,7 @@ def _train_and_evaluate(config, workdir: pathlib.Path, t_start: float,
 
 
 def _reads_depth(config) -> bool:
-  return models.spec(config.model).inputs == "depth"
+  return models.spec(config.model).reads_depth
 
 
 def _resume_point(workdir: pathlib.Path, config, allow_config_change: bool,

@@ -16,7 +16,7 @@ import pathlib
 import jax
 import ml_collections
 
-from jtopo import inference
+from jtopo import inference, pure
 from jtopo import sim
 from jtopo.data import route as route_lib
 from jtopo.errors import ConfigError
@@ -49,7 +49,7 @@ def evaluate_workdir(workdir, *, route=None, eval_run: str = "query_run",
   config = ml_collections.ConfigDict(recorded)
   config.image_hw = tuple(config.image_hw)
   net = inference.load(workdir)
-  task, depth = tasks.get(net.task), net.meta.get("inputs", "image") == "depth"
+  task, depth = tasks.get(net.task), net.meta.get("inputs", "image") in pure.DEPTH_INPUTS
   if mirror_average and net.task != "vo":
     raise ConfigError(workdir, f"mirror averaging is for visual odometry; this is a {net.task} "
                       "network (a mirrored place is another place)", key="mirror_average")
@@ -59,6 +59,7 @@ def evaluate_workdir(workdir, *, route=None, eval_run: str = "query_run",
   else:
     train_route = input_pipeline.resolve_route(config)
   eval_route = _eval_route(config, workdir, train_route, route, query_conditions)
+  input_pipeline.check_depth(config, eval_route, (eval_run,))
   with config.unlocked():
     config.eval_run = eval_run
     config.data_dir = ""
