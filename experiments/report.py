@@ -5,13 +5,19 @@ r"""Results tables in Markdown from the runs' JSON, written into the docs' table
       [--places hog seqslam] [--maps freedoom1:E1M6 ...] [--block NAME] [--update docs/results.md]
   python -m experiments.report fusion-summary --rows "defaults=a.json,b.json" \
       --rows "ablation=c.json,d.json" [--places hog seqslam] [--block NAME] [--update FILE]
+  python -m experiments.report seeds --runs "VONet=runs/vonet_s0,runs/vonet_s1,runs/vonet_s2" \
+      [--runs LABEL=W0,W1,...] [--json seeds.json] [--block NAME] [--update FILE]
 
 `table5` lays out the `table5` rows of `python -m experiments.topometric`'s `results.json`;
 `fusion-routes` the rows of `python -m experiments.benchmarks.fusion_routes --json` (of several
 files, one after the other), optionally only some recognisers or maps; `fusion-summary` one row
 per `--rows LABEL=FILES` (comma-separated JSON of that benchmark): for each odometry and query
 condition, the geometric mean of the improvement and the mean share of frames within 2 m over
-the files' rows (of `--places`). The table is printed; with `--update FILE` it also replaces the
+the files' rows (of `--places`); `seeds` one row per `--runs LABEL=WORKDIRS` (the workdirs of
+one recipe trained with different seeds) and mirror averaging, one column per query condition:
+the mean ± sample std over the workdirs of each evaluation they all have (the `results_*.json`
+of `experiments.evaluate_nets`; t % for VO, the share within 1 m for places), `--json` the
+per-seed values beside them. The table is printed; with `--update FILE` it also replaces the
 lines between `<!-- report:NAME -->` and `<!-- /report:NAME -->` in FILE (NAME: `--block`, by
 default the sub-command's name with `_` for `-`), so the numbers in the docs are the runs' own.
 The file is rewritten atomically: a failure leaves it as it was. Bad input (a missing or
@@ -169,6 +175,91 @@ def fusion_summary(runs: Sequence[tuple[str, Sequence[tuple[str, int, dict]]]],
   return _markdown(["rows", *(f"{o}, {c}" for o, c in columns)], out)
 
 
+SEED_METRICS = {"vo": ("t_err_percent", "t %"), "places": ("accuracy_1m_percent", "within 1 m %")}
+
+
+def _evaluations(workdir: str) -> dict[tuple[str, bool], dict]:
+  """A workdir's `evaluate_nets` results by `(condition, mirror averaged)`."""
+  folder = pathlib.Path(workdir)
+  files = sorted(folder.glob("results_*.json"))
+  if not files:
+    raise ReportError(f"{folder}: no results_*.json (run python -m experiments.evaluate_nets "
+                      f"--workdir {folder} first)")
+  out = {}
+  for path in files:
+    r = _load_json(str(path))
+    if not isinstance(r, dict) or r.get("task") not in SEED_METRICS:
+      raise ReportError(f"{path}: no 'task' of {sorted(SEED_METRICS)} (is it evaluate_nets' "
+                        "results?)")
+    key = SEED_METRICS[r["task"]][0]
+    if key not in r:
+      raise ReportError(f"{path}: has no field {key!r}")
+    out[(str(r.get("query_conditions") or r.get("eval_run", "-")),
+         bool(r.get("mirror_average", False)))] = r
+  return out
+
+
+def seeds(runs: Sequence[tuple[str, Sequence[str]]]) -> tuple[str, dict]:
+  """One row per `(label, workdirs)` and mirror averaging: the mean ± sample std over the
+  workdirs of each evaluation they all have; returns the Markdown table and the per-seed values.
+
+  >>> import tempfile
+  >>> folders = []
+  >>> for seed, t in enumerate((20.0, 22.0, 27.0)):
+  ...   folders.append(tempfile.mkdtemp())
+  ...   r = {"task": "vo", "t_err_percent": t, "query_conditions": "clean", "seed": seed}
+  ...   _ = (pathlib.Path(folders[-1]) / "results_clean.json").write_text(json.dumps(r))
+  >>> table, values = seeds([("VONet", folders)])
+  >>> print(table.splitlines()[2])
+  | VONet | 3 | 23.0 ± 3.6 (20.0, 22.0, 27.0) |
+  >>> values["VONet"]["clean"]["per_seed"]
+  [20.0, 22.0, 27.0]
+  """
+  columns, cells, values = [], [], {}
+  for label, workdirs in runs:
+    if not workdirs:
+      raise ReportError(f"--runs {label}: no workdirs")
+    evals = [_evaluations(w) for w in workdirs]
+    shared = [k for k in evals[0] if all(k in e for e in evals[1:])]
+    if not shared:
+      raise ReportError(f"--runs {label}: no evaluation that every workdir has "
+                        f"({', '.join(workdirs)})")
+    for mirrored in (False, True):
+      keys = [k for k in shared if k[1] == mirrored]
+      if not keys:
+        continue
+      name = f"{label}, mirror-averaged" if mirrored else label
+      row = {}
+      for cond, _ in keys:
+        if cond not in columns:
+          columns.append(cond)
+        rs = [e[(cond, mirrored)] for e in evals]
+        metric = SEED_METRICS[rs[0]["task"]][0]
+        vals = [float(r[metric]) for r in rs]
+        mean = sum(vals) / len(vals)
+        std = (math.sqrt(sum((v - mean) ** 2 for v in vals) / (len(vals) - 1))
+               if len(vals) > 1 else float("nan"))
+        row[cond] = {"metric": metric, "mean": mean, "std": std, "per_seed": vals,
+                     "seeds": [r.get("seed") for r in rs], "workdirs": list(workdirs),
+                     "train_time_s": [r.get("train_time_s") for r in rs]}
+      values[name] = row
+      cells.append((name, len(workdirs), row))
+  # The query conditions in their named order (clean, monsters, light, both), others after.
+  from jtopo.sim.conditions import CONDITIONS  # pylint: disable=import-outside-toplevel
+  order = list(CONDITIONS)
+  columns.sort(key=lambda c: order.index(c) if c in order else len(order))
+  lines = []
+  for name, n, row in cells:
+    line = [name, str(n)]
+    for cond in columns:
+      v = row.get(cond)
+      line.append("-" if v is None else
+                  f"{_num(v['mean'], '.1f')} ± {_num(v['std'], '.1f')} "
+                  f"({', '.join(_num(x, '.1f') for x in v['per_seed'])})")
+    lines.append(line)
+  return _markdown(["network", "seeds", *columns], lines), values
+
+
 def update_block(text: str, name: str, table: str, source: str = "the file") -> str:
   """`text` with the lines between `<!-- report:name -->` and `<!-- /report:name -->` replaced.
 
@@ -224,7 +315,12 @@ def main(argv=None) -> int:
   fs.add_argument("--rows", action="append", required=True, metavar="LABEL=A.json,B.json",
                   help="one table row: its label and the benchmark JSON files it sums up")
   fs.add_argument("--places", nargs="+", default=[], help="only these recognisers' rows")
-  for sp in (t5, fr, fs):
+  sd = sub.add_parser("seeds", help="mean ± std over the seeds of evaluate_nets' results")
+  sd.add_argument("--runs", action="append", required=True, metavar="LABEL=W0,W1,W2",
+                  help="one recipe: its label and the workdirs of its seeds")
+  sd.add_argument("--json", dest="out_json", metavar="FILE",
+                  help="also write the means, stds and per-seed values here")
+  for sp in (t5, fr, fs, sd):
     sp.add_argument("--update", metavar="FILE", help="replace the table's block in FILE")
     sp.add_argument("--block", help="the block's name (default: the sub-command's, _ for -)")
   args = p.parse_args(argv)
@@ -239,6 +335,18 @@ def main(argv=None) -> int:
           raise ReportError(f"--rows: expected LABEL=A.json,B.json, got {spec!r}")
         runs.append((label, _routes_rows(files.split(","))))
       table, block = fusion_summary(runs, args.places), args.block or "fusion_summary"
+    elif args.table == "seeds":
+      runs = []
+      for spec in args.runs:
+        label, sep, dirs = spec.partition("=")
+        if not sep or not label or not dirs:
+          raise ReportError(f"--runs: expected LABEL=W0,W1,W2, got {spec!r}")
+        runs.append((label, [d for d in dirs.split(",") if d]))
+      table, values = seeds(runs)
+      block = args.block or "seeds"
+      if args.out_json:
+        atomic.write_text(pathlib.Path(args.out_json),
+                          json.dumps(values, indent=2, sort_keys=True) + "\n")
     else:
       table = fusion_routes_rows(_routes_rows(args.json), args.places, args.maps)
       block = args.block or "fusion_routes"

@@ -2,6 +2,7 @@
 
 import doctest
 import json
+import pathlib
 import subprocess
 import sys
 
@@ -117,3 +118,59 @@ def test_fusion_summary_by_hand(tmp_path, capsys):
   assert lines[3] == "| old | 1.00x / 97.0 % (1 rows) | - |"
   assert report.main(["fusion-summary", "--rows", "new"]) == 2
   assert capsys.readouterr().err == "error: --rows: expected LABEL=A.json,B.json, got 'new'\n"
+
+
+def _seed_run(folder, seed, values, task="vo"):
+  """A workdir with evaluate_nets' results: `values` maps (condition, mirrored) to the metric."""
+  folder.mkdir()
+  metric = report.SEED_METRICS[task][0]
+  for (cond, mirrored), v in values.items():
+    r = {"task": task, metric: v, "query_conditions": cond, "mirror_average": mirrored,
+         "seed": seed, "train_time_s": 900.0 + seed}
+    (folder / f"results_{cond}{'_mirror' if mirrored else ''}.json").write_text(json.dumps(r))
+  return str(folder)
+
+
+def test_seeds_mean_and_sample_std_by_hand(tmp_path, capsys):
+  """Means and sample stds over the seeds, a row per recipe and mirroring, the conditions in
+  their named order, and only the evaluations every seed has."""
+  vo = [_seed_run(tmp_path / f"vo{s}", s, {("both", False): b, ("clean", False): c,
+                                           ("clean", True): m})
+        for s, (b, c, m) in enumerate([(30.0, 20.0, 18.0), (34.0, 22.0, 18.0),
+                                       (32.0, 27.0, 21.0)])]
+  # A fourth condition that only one seed has is left out.
+  (pathlib.Path(vo[0]) / "results_light.json").write_text(json.dumps(
+      {"task": "vo", "t_err_percent": 1.0, "query_conditions": "light"}))
+  places = [_seed_run(tmp_path / f"loc{s}", s, {("clean", False): a}, task="places")
+            for s, a in enumerate([80.0, 84.0])]
+  out = tmp_path / "seeds.json"
+  assert report.main(["seeds", "--runs", "VONet=" + ",".join(vo), "--runs",
+                      "LocNet=" + ",".join(places), "--json", str(out)]) == 0
+  lines = capsys.readouterr().out.splitlines()
+  assert lines[0] == "| network | seeds | clean | both |"
+  # clean: mean 23, sample std sqrt(((-3)^2 + (-1)^2 + 4^2) / 2) = sqrt(13) = 3.61.
+  assert lines[2] == "| VONet | 3 | 23.0 ± 3.6 (20.0, 22.0, 27.0) | 32.0 ± 2.0 (30.0, 34.0, 32.0) |"
+  assert lines[3] == "| VONet, mirror-averaged | 3 | 19.0 ± 1.7 (18.0, 18.0, 21.0) | - |"
+  assert lines[4] == "| LocNet | 2 | 82.0 ± 2.8 (80.0, 84.0) | - |"
+  values = json.loads(out.read_text())
+  assert values["VONet"]["both"]["per_seed"] == [30.0, 34.0, 32.0]
+  assert values["VONet"]["both"]["seeds"] == [0, 1, 2]
+  assert values["LocNet"]["clean"]["metric"] == "accuracy_1m_percent"
+  assert "light" not in values["VONet"]
+
+
+def test_seeds_bad_inputs_are_one_line_errors(tmp_path, capsys):
+  empty = tmp_path / "empty"
+  empty.mkdir()
+  assert report.main(["seeds", "--runs", f"VONet={empty}"]) == 2
+  err = capsys.readouterr().err
+  assert err.count("\n") == 1 and f"{empty}: no results_*.json" in err
+  (empty / "results_clean.json").write_text(json.dumps({"t_err_percent": 3.0}))
+  assert report.main(["seeds", "--runs", f"VONet={empty}"]) == 2
+  assert "results_clean.json: no 'task'" in capsys.readouterr().err
+  a = _seed_run(tmp_path / "a", 0, {("clean", False): 20.0})
+  b = _seed_run(tmp_path / "b", 1, {("both", False): 30.0})
+  assert report.main(["seeds", "--runs", f"VONet={a},{b}"]) == 2
+  assert "no evaluation that every workdir has" in capsys.readouterr().err
+  assert report.main(["seeds", "--runs", "VONet"]) == 2
+  assert capsys.readouterr().err == "error: --runs: expected LABEL=W0,W1,W2, got 'VONet'\n"
