@@ -299,6 +299,17 @@ def _routes_rows(paths: Sequence[str]) -> list[tuple[str, int, dict]]:
   return rows
 
 
+def _labelled(specs: Sequence[str], flag: str, form: str) -> list[tuple[str, list[str]]]:
+  """`LABEL=A,B,...` arguments of `flag` as `(label, [A, B, ...])`."""
+  out = []
+  for spec in specs:
+    label, sep, items = spec.partition("=")
+    if not sep or not label or not items:
+      raise ReportError(f"{flag}: expected {form}, got {spec!r}")
+    out.append((label, items.split(",")))
+  return out
+
+
 def main(argv=None) -> int:
   p = argparse.ArgumentParser(prog="python -m experiments.report",
                               description=__doc__.split("\n\n")[1].strip(),
@@ -328,20 +339,12 @@ def main(argv=None) -> int:
     if args.table == "table5":
       table, block = table5(_load_json(args.json), args.json), args.block or "table5"
     elif args.table == "fusion-summary":
-      runs = []
-      for spec in args.rows:
-        label, sep, files = spec.partition("=")
-        if not sep or not label or not files:
-          raise ReportError(f"--rows: expected LABEL=A.json,B.json, got {spec!r}")
-        runs.append((label, _routes_rows(files.split(","))))
+      runs = [(label, _routes_rows(files))
+              for label, files in _labelled(args.rows, "--rows", "LABEL=A.json,B.json")]
       table, block = fusion_summary(runs, args.places), args.block or "fusion_summary"
     elif args.table == "seeds":
-      runs = []
-      for spec in args.runs:
-        label, sep, dirs = spec.partition("=")
-        if not sep or not label or not dirs:
-          raise ReportError(f"--runs: expected LABEL=W0,W1,W2, got {spec!r}")
-        runs.append((label, [d for d in dirs.split(",") if d]))
+      runs = [(label, [d for d in dirs if d])
+              for label, dirs in _labelled(args.runs, "--runs", "LABEL=W0,W1,W2")]
       table, values = seeds(runs)
       block = args.block or "seeds"
       if args.out_json:
