@@ -387,8 +387,8 @@ def run_topometric(config: ml_collections.ConfigDict, workdir, say=print) -> dic
     say("HOG's candidates:")
     verified["hog"] = verified_detections(route, run, topomap, hog_probs, say=say,
                                           best_frames=hog_frames)
-    more = [(f"{nets['vonet'].method} + LocNet, verified", "vonet+locnet_pnp",
-             vo_inc["vonet"], verified["locnet"])]
+    more = [(f"{nets[name].method} + LocNet, verified", f"{name}+locnet_pnp", vo_inc[name],
+             verified["locnet"]) for name in vo_names]
     if orb_inc is not None:
       more.append(("ORB RGB-D + HOG, verified", "orb_rgbd+hog_pnp", orb_inc, verified["hog"]))
     for label, key, inc, det in more:

@@ -428,3 +428,38 @@ def test_rgbd_vonet_refuses_missing_or_misshapen_depth():
     models.build_model("vonet", with_depth=True, **TINY["vonet"])
   with pytest.raises(models.checks.ModelArgError, match="max_depth_m: must be a positive"):
     models.build_model("vonet_rgbd", max_depth_m=0.0, **TINY["vonet_rgbd"])
+
+
+def test_cost_volume_peaks_at_the_shift_between_the_maps():
+  rng = np.random.default_rng(6)
+  a = jnp.asarray(rng.normal(size=(2, 9, 12, 5)), jnp.float32)
+  b = jnp.roll(a, shift=(1, -2), axis=(1, 2))  # b[y + 1, x - 2] = a[y, x]
+  ry, rx = 2, 3
+  cv = models.vonet.cost_volume(a, b, (ry, rx))
+  assert cv.shape == (2, 9, 12, (2 * ry + 1) * (2 * rx + 1))
+  want = (1 + ry) * (2 * rx + 1) + (-2 + rx)
+  inner = cv[:, 2:-2, 3:-3]  # away from the borders the rolled pixels wrap around
+  assert np.all(np.asarray(jnp.argmax(inner, axis=-1)) == want)
+  np.testing.assert_allclose(inner[..., want], 1.0, rtol=1e-5)  # cosine of equal vectors
+  # Shifts past the border compare with zeros.
+  assert float(cv[0, 0, 0, 0]) == 0.0
+  with pytest.raises(ValueError, match="radius"):
+    models.vonet.cost_volume(a, b, (-1, 2))
+
+
+def test_vonet_with_a_correlation_joins_its_cost_volume_at_any_size():
+  net = models.build_model("vonet_rgbd", rngs=nnx.Rngs(0), correlation=(1, 2),
+                           correlation_features=6, **TINY["vonet_rgbd"])
+  plain = models.build_model("vonet_rgbd", rngs=nnx.Rngs(0), **TINY["vonet_rgbd"])
+  assert n_params(net) > n_params(plain) and n_params(net.correlation) > 0
+  assert plain.correlation is None
+  net.eval()
+  rng = np.random.default_rng(7)
+  for h, w in ((32, 48), (37, 53)):  # the branch pools as the transitions do, odd sides too
+    a, b = (jnp.asarray(rng.uniform(0, 1, (2, h, w, 3)), jnp.float32) for _ in range(2))
+    d = jnp.asarray(rng.uniform(0.5, 8.0, (2, h, w, 1)), jnp.float32)
+    ab, ba = net(a, b, d, d), net(b, a, d, d)
+    assert ab.shape == (2, 4) and np.all(np.isfinite(np.asarray(ab)))
+    assert float(jnp.max(jnp.abs(ab - ba))) > 1e-4
+  with pytest.raises(models.checks.ModelArgError, match="correlation: must be None or two"):
+    models.build_model("vonet", correlation=(2,), **TINY["vonet"])

@@ -162,3 +162,21 @@ def test_a_seed_fixes_the_run_and_another_seed_changes_it(depth_route, tmp_path)
   a, b, c = run("a", 0), run("b", 0), run("c", 1)
   assert a[0] == b[0] and np.array_equal(a[1], b[1])
   assert a[0] != c[0] and not np.allclose(a[1], c[1])
+
+
+def test_main_job_fuses_the_rgbd_vonet_beside_vonet(depth_route, tmp_path):
+  """`experiments.topometric` with `--config.vo_baselines=vonet_rgbd`: the RGB-D VONet trains on
+  the route's depth and its odometry gets its own Table 5 rows, plain and verified."""
+  work = tmp_path / "main"
+  proc = _run("experiments.topometric", "--config", "experiments/configs/topometric.py:smoke",
+              "--workdir", work, f"--config.vonet.route={depth_route}",
+              "--config.vo_baselines=vonet_rgbd", timeout=900)
+  assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
+  res = json.loads((work / "results.json").read_text())
+  methods = [r["method"] for r in res["table5"]]
+  assert methods[:2] == ["VONet + LocNet", "VONet RGB-D + LocNet"]
+  assert "VONet RGB-D + LocNet, verified" in methods
+  assert set(res["networks"]) == {"vonet", "locnet", "vonet_rgbd"}
+  rgbd = json.loads((pathlib.Path(res["networks"]["vonet_rgbd"]) / "config.json").read_text())
+  assert rgbd["model"] == "vonet_rgbd" and rgbd["route"] == res["route"]
+  assert (work / "fuse_inputs_query_run" / "vo_vonet_rgbd.csv").exists()

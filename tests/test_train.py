@@ -477,6 +477,8 @@ def test_varied_protocol_configs():
   topo = configs.load(str(REPO / "experiments/configs/topometric.py:quick,varied"))
   assert topo.vonet.train_runs == runs and topo.locnet.label_sigma_m == 0.75
   assert topo.baseline_configs.deepvo.train_runs == runs
+  assert topo.baseline_configs.vonet_rgbd.train_runs == runs
+  assert topo.baseline_configs.vonet_rgbd.model == "vonet_rgbd"
   with pytest.raises(ValueError, match="varied"):
     configs.load(str(REPO / "experiments/configs/vonet.py:quick,fast"))
 

@@ -1,9 +1,11 @@
 """End to end (paper Section 3.3, Table 5): `python -m experiments.topometric
 --config experiments/configs/topometric.py:quick [--config.fusion.lambda_smooth=0.5 ...]`.
 
-VONet, LocNet and the VO baselines (none by default; `--config.vo_baselines=deepvo,cnnbspp`)
-are the configs of `vonet.py`, `locnet.py` and `baselines.py` for the same variant (override them as `--config.vonet.beta=1`); `fusion`
-holds `jtopo.topometric.FusionParams` fields (the defaults are the tuned default-mode values).
+VONet, LocNet and the other learned VO (none by default; `--config.vo_baselines=deepvo,cnnbspp`,
+or `vonet_rgbd` for the RGB-D VONet on a route with depth) are the configs of `vonet.py`,
+`locnet.py` and `baselines.py` for the same variant (override them as `--config.vonet.beta=1` or
+`--config.baseline_configs.vonet_rgbd.seed=1`); `fusion` holds `jtopo.topometric.FusionParams`
+fields (the defaults are the tuned default-mode values).
 Networks train in `networks_dir/<name>-<config digest>` (default `<workdir>/../networks`), or
 in `workdirs.<name>` when given (e.g. `--config.workdirs.vonet=runs/vonet_quick`), and are
 reused when finished: sweeping fusion parameters never retrains them.
@@ -17,7 +19,8 @@ from jtopo import topometric
 
 from experiments.configs import baselines, common, locnet, vonet
 
-VO_BASELINES = ("deepvo", "cnnbspp")  # configs made for these; none is trained by default
+# The learned VO that can be fused beside VONet; none is trained by default.
+VO_BASELINES = ("deepvo", "cnnbspp", "vonet_rgbd")
 
 
 def get_config(arg: str = "quick"):
@@ -40,8 +43,11 @@ def get_config(arg: str = "quick"):
   c.locnet = locnet.get_config(net_arg)
   # Learned VO baselines trained and fused beside VONet, e.g. `--config.vo_baselines=deepvo,cnnbspp`.
   c.vo_baselines = ()
-  c.baseline_configs = ml_collections.ConfigDict(
-      {name: baselines.get_config(f"{name},{net_arg}") for name in VO_BASELINES})
+  others = {name: baselines.get_config(f"{name},{net_arg}") for name in ("deepvo", "cnnbspp")}
+  # The RGB-D VONet (vonet.py's `rgbd`) keeps each image's own statistics: the depth gives its
+  # steps their length.
+  others["vonet_rgbd"] = vonet.get_config(f"{net_arg},{vonet.RGBD}")
+  c.baseline_configs = ml_collections.ConfigDict(others)
   c.networks_dir = ""
   # Explicit workdirs of finished `experiments.vonet` / `locnet` / `baselines` runs to reuse.
   c.workdirs = ml_collections.ConfigDict({name: "" for name in ("vonet", "locnet") +

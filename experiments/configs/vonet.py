@@ -42,6 +42,10 @@ def get_config(arg: str = "quick"):
   # contrast rather than of everything; or "dataset" (ImageNet statistics). With "image"
   # VONet's t % is 7-33 points lower on three maps (docs/results.md, Tables 1-2).
   k.input_norm = "image"
+  # A jtopo option (jtopo.models.VONet, `correlation`): the radius (rows, columns) of a cost
+  # volume of the two frames' stem features, or None for the paper's network.
+  k.correlation = None
+  k.correlation_features = 32
   if variant == "smoke":
     k.stem_features = (4, 8)
     k.block_layers = (1, 1, 1)

@@ -66,6 +66,12 @@ def _positive_int_or_ints(v):
     return f"must be a positive integer or a sequence of them, got {v!r}"
 
 
+def _optional_radius(v):
+  if v is not None and not (isinstance(v, (tuple, list)) and len(v) == 2
+                            and all(_is_int(x) and x >= 0 for x in v)):
+    return f"must be None or two integers >= 0 (rows, columns), got {v!r}"
+
+
 def _fraction(v):
   if not (_is_number(v) and 0.0 < v <= 1.0):
     return f"must be in (0, 1], got {v!r}"
@@ -104,6 +110,7 @@ RULES: dict[str, Callable[[Any], str | None]] = {
     "num_places": _positive_int, "num_classes": _positive_int, "max_depth_m": _positive,
     "act": _choice(tuple(sorted(L.ACTIVATIONS))), "impl": _choice(("buffer", "concat")),
     "fuse": _boolean, "fc_norm": _boolean, "input_norm": _choice(L.INPUT_NORMS),
+    "correlation": _optional_radius, "correlation_features": _positive_int,
 }
 
 # Arguments that `jtopo.models.build_model` sets itself from the name (a DenseNet's or ResNet's

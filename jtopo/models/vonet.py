@@ -6,6 +6,13 @@ concatenated along the channels, passed through one more dense block and a spati
 pooling layer (so any input resolution gives the same vector), then fully connected layers that
 split into a translation head (dx, dy) and a rotation head (sin dθ, cos dθ).
 
+With `correlation=(ry, rx)` (a jtopo option, off in the paper's network) the two frames' stem
+features, at a quarter of the input resolution, are also compared pixel by pixel over every
+shift of up to `ry` rows and `rx` columns (a cost volume, as FlowNetC's correlation layer). A
+turn moves the whole image sideways, by `fx * tan(dθ)` pixels; the cost volume shows that shift
+where the Siamese streams have already pooled it below a pixel. Two small convolutions bring it
+to the streams' resolution and it joins their concatenation.
+
 Where the camera has depth (the paper's RGB-D Seq-1), `VONet(with_depth=True)` (registered as
 `vonet_rgbd`) reads each frame's depth image as a fourth channel of the same stream.
 """
@@ -57,12 +64,68 @@ class VONetStream(nnx.Module):
     self.out_features = c
 
   def __call__(self, x: jax.Array) -> jax.Array:
+    return self.body(self.stem(x))
+
+  def stem(self, x: jax.Array) -> jax.Array:
+    """The two stem convolutions: `[B, H, W, C] -> [B, H/4, W/4, stem_features[1]]`."""
     x = self.conv7(x)
-    x = self.conv5(L.activation(self.act)(self.norm7(x)))
+    return self.conv5(L.activation(self.act)(self.norm7(x)))
+
+  def body(self, x: jax.Array) -> jax.Array:
+    """The dense blocks and transitions after the stem: `/4 -> /16`."""
     for i, block in enumerate(self.blocks):
       x = block(x)
       if i < len(self.transitions):
         x = self.transitions[i](x)
+    return x
+
+
+def cost_volume(a: jax.Array, b: jax.Array, radius: Sequence[int]) -> jax.Array:
+  """The correlation of two feature maps over shifts: `[B, H, W, (2ry+1)(2rx+1)]`.
+
+  Channel `(dy + ry) * (2rx + 1) + (dx + rx)` at pixel (y, x) holds the cosine similarity of
+  `a[y, x]` and `b[y + dy, x + dx]` (0 where the shifted pixel lies outside `b`).
+  """
+  ry, rx = (int(r) for r in radius)
+  if ry < 0 or rx < 0:
+    raise ValueError(f"the correlation's radius must be >= 0 rows and columns, got {radius}")
+  eps = 1e-6
+  a = a * jax.lax.rsqrt(jnp.sum(a * a, axis=-1, keepdims=True) + eps)
+  b = b * jax.lax.rsqrt(jnp.sum(b * b, axis=-1, keepdims=True) + eps)
+  h, w = a.shape[1:3]
+  bp = jnp.pad(b, ((0, 0), (ry, ry), (rx, rx), (0, 0)))
+  shifts = [jnp.sum(a * bp[:, dy:dy + h, dx:dx + w], axis=-1)
+            for dy in range(2 * ry + 1) for dx in range(2 * rx + 1)]
+  return jnp.stack(shifts, axis=-1)
+
+
+class CorrelationBranch(nnx.Module):
+  """The cost volume of two stem feature maps, brought to the streams' resolution.
+
+  `cost_volume` -> (3x3 conv -> BN -> act -> 2x2 average pooling) per stream transition, so
+  that its output lines up with the streams' `/16` maps whatever the input size.
+  """
+
+  def __init__(self, radius: Sequence[int], features: int, downsamplings: int, *,
+               act: str = "elu", rngs: nnx.Rngs):
+    if len(radius) != 2:
+      raise ValueError(f"correlation holds the radius in rows and columns, got {radius}")
+    self.radius = tuple(int(r) for r in radius)
+    self.act = act
+    c = (2 * self.radius[0] + 1) * (2 * self.radius[1] + 1)
+    convs, norms = [], []
+    for _ in range(downsamplings):
+      convs.append(L.conv(c, features, 3, rngs=rngs))
+      norms.append(L.batch_norm(features, rngs))
+      c = features
+    self.convs = nnx.List(convs)
+    self.norms = nnx.List(norms)
+    self.out_features = c
+
+  def __call__(self, a: jax.Array, b: jax.Array) -> jax.Array:
+    x = cost_volume(a, b, self.radius)
+    for conv, norm in zip(self.convs, self.norms):
+      x = L.avg_pool(L.activation(self.act)(norm(conv(x))), 2, 2)
     return x
 
 
@@ -106,6 +169,9 @@ class VONet(nnx.Module):
       `"dataset"` (ImageNet statistics, the default) or `"image"` (each image by its own
       per-channel mean and std: invariant to a global change of brightness and colour cast).
       The depth channel is scaled by `max_depth_m` whatever the mode: its scale is the cue.
+    correlation: `None` (the paper's network), or the radius `(rows, columns)` of the cost
+      volume of the two frames' stem features (a jtopo option, e.g. `(2, 6)`).
+    correlation_features: the width of the cost volume's convolutions.
     with_depth: read a depth image beside each image (`vonet_rgbd` sets it).
     max_depth_m: the depth that the depth channel's scale saturates at.
   """
@@ -115,8 +181,9 @@ class VONet(nnx.Module):
                growth_rate: int = 16, bn_size: int | None = None, compression: float = 0.5,
                spp_levels: Sequence[int] = (1, 2, 4), hidden: int = 256, head_hidden: int = 128,
                dropout: float = 0.2, act: str = "elu", impl: str = "buffer",
-               fc_norm: bool = False, input_norm: str = "dataset", with_depth: bool = False,
-               max_depth_m: float = 10.0, rngs: nnx.Rngs):
+               fc_norm: bool = False, input_norm: str = "dataset",
+               correlation: Sequence[int] | None = None, correlation_features: int = 32,
+               with_depth: bool = False, max_depth_m: float = 10.0, rngs: nnx.Rngs):
     self.act = act
     self.input_norm = L.check_input_norm(input_norm)
     self.with_depth = bool(with_depth)
@@ -126,6 +193,10 @@ class VONet(nnx.Module):
                               bn_size=bn_size, compression=compression, dropout=dropout, act=act,
                               impl=impl, rngs=rngs)
     c = 2 * self.stream.out_features
+    self.correlation = None if correlation is None else CorrelationBranch(
+        correlation, correlation_features, len(self.stream.transitions), act=act, rngs=rngs)
+    if self.correlation is not None:
+      c += self.correlation.out_features
     self.fusion = DenseBlock(fusion_layers, c, growth_rate, bn_size=bn_size, dropout=dropout,
                              act=act, impl=impl, rngs=rngs)
     c = self.fusion.out_features
@@ -148,8 +219,12 @@ class VONet(nnx.Module):
       d = jnp.concatenate([_depth_channel(depth_prev), _depth_channel(depth_cur)], axis=0)
       d = jnp.clip(d.astype(x.dtype) / self.max_depth_m, 0.0, 1.0)
       x = jnp.concatenate([x, (d - 0.5) / 0.25], axis=-1)
-    f = self.stream(x)
-    f = jnp.concatenate([f[:b], f[b:]], axis=-1)  # I_{t-1}'s channels first: order matters
+    s = self.stream.stem(x)
+    f = self.stream.body(s)
+    parts = [f[:b], f[b:]]  # I_{t-1}'s channels first: order matters
+    if self.correlation is not None:
+      parts.append(self.correlation(s[:b], s[b:]))
+    f = jnp.concatenate(parts, axis=-1)
     f = L.activation(self.act)(self.norm(self.fusion(f)))
     return self.spp(f)
 
