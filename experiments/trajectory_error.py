@@ -212,7 +212,7 @@ def write_json(path, obj) -> None:
   except OSError as e:
     raise LocatedError(path, f"cannot create the file: {e.strerror or e}", key="--json") from None
   try:
-    atomic.write_text(path, text, mode=0o600)
+    atomic.write_text(path, text)
   except OSError as e:
     raise LocatedError(path, f"cannot write: {e.strerror or e}", key="--json") from None
 

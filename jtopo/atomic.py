@@ -21,14 +21,22 @@ import secrets
 def write_bytes(path, data: bytes, *, mode: int = 0o666) -> None:
   """Writes `data` to `path` atomically.
 
-  The file gets `mode` masked by the umask (`0o666` gives what `open(path, "w")` gives).
+  As `open(path, "w")` would: a new file gets `mode` masked by the umask (`0o666` gives
+  `0o644` under the usual umask 022), a file that exists keeps its permission bits, and a
+  symbolic link is written through (its target is replaced, the link stays).
   """
-  path = os.fspath(path)
-  folder, name = os.path.split(os.path.abspath(path))
+  path = os.path.realpath(os.fspath(path))
+  folder, name = os.path.split(path)
   tmp = os.path.join(folder, f".tmp-{os.getpid()}-{secrets.token_hex(4)}-{name}")
+  try:
+    keep = os.stat(path).st_mode & 0o7777
+  except OSError:
+    keep = None
   fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, mode)
   try:
     with os.fdopen(fd, "wb") as f:
+      if keep is not None:
+        os.fchmod(f.fileno(), keep)
       f.write(data)
     os.replace(tmp, path)
   except BaseException:

@@ -143,7 +143,8 @@ def _check_rotation(path, lineno: int, R: np.ndarray, tol: float):
     raise PoseFileError(path, f"rotation has determinant {det:.3f}, a reflection", line=lineno)
 
 
-def _check_increasing(path, linenos, values, what: str):
+def check_increasing(path, linenos, values, what: str):
+  """Raises `PoseFileError` at the line of the first value not above the one before it."""
   values = np.asarray(values)
   bad = np.nonzero(np.diff(values) <= 0)[0]
   if len(bad):
@@ -153,6 +154,21 @@ def _check_increasing(path, linenos, values, what: str):
     raise PoseFileError(path, f"{kind} {what}: {values[i].item()!r} after "
                         f"{values[i - 1].item()!r} (must be strictly increasing)",
                         line=linenos[i])
+
+
+def read_timestamps(path) -> np.ndarray:
+  """Reads a timestamps file (KITTI's `times.txt`): one finite number of seconds a line,
+  strictly increasing; returns them `[N]` float64."""
+  stamps, linenos = [], []
+  for lineno, fields in _lines(path):
+    if len(fields) != 1:
+      raise PoseFileError(path, f"expected 1 column (a timestamp in seconds), got {len(fields)}",
+                          line=lineno)
+    stamps += parse_floats(path, lineno, fields, ("timestamp",))
+    linenos.append(lineno)
+  _require_rows(path, len(stamps))
+  check_increasing(path, linenos, stamps, "timestamp")
+  return np.asarray(stamps, np.float64)
 
 
 def _require_rows(path, n: int):
@@ -184,7 +200,7 @@ def read_kitti(path, *, rotation_tol: float = ROTATION_TOL):
   stamps = None
   if ncols == 13:
     stamps, data = data[:, 0], data[:, 1:]
-    _check_increasing(path, linenos, stamps, "timestamp")
+    check_increasing(path, linenos, stamps, "timestamp")
   poses = np.tile(np.eye(4), (len(data), 1, 1))
   poses[:, :3, :] = data.reshape(-1, 3, 4)
   for lineno, T in zip(linenos, poses):
@@ -202,7 +218,7 @@ def write_kitti(path, poses, timestamps_s=None):
   for i, row in enumerate(flat):
     vals = ([float(timestamps_s[i])] if timestamps_s is not None else []) + row.tolist()
     lines.append(" ".join(f"{v:.9e}" for v in vals))
-  atomic.write_text(path, "\n".join(lines) + "\n", mode=0o600)
+  atomic.write_text(path, "\n".join(lines) + "\n")
 
 
 TUM_COLUMNS = ("timestamp", "tx", "ty", "tz", "qx", "qy", "qz", "qw")
@@ -230,7 +246,7 @@ def read_tum(path):
     poses.append(T)
     linenos.append(lineno)
   _require_rows(path, len(poses))
-  _check_increasing(path, linenos, stamps, "timestamp")
+  check_increasing(path, linenos, stamps, "timestamp")
   return np.asarray(stamps), np.stack(poses)
 
 
@@ -242,7 +258,7 @@ def write_tum(path, timestamps_s, poses):
   for t, T, qq in zip(timestamps_s, poses, q):
     vals = [float(t)] + T[:3, 3].tolist() + qq.tolist()
     lines.append(" ".join(f"{v:.9f}" for v in vals))
-  atomic.write_text(path, "\n".join(lines) + "\n", mode=0o600)
+  atomic.write_text(path, "\n".join(lines) + "\n")
 
 
 def read_route_csv(path) -> RouteTrajectory:
@@ -277,8 +293,8 @@ def read_route_csv(path) -> RouteTrajectory:
     raise PoseFileError(path, "is empty: expected the header "
                         f"{','.join(ROUTE_CSV_HEADER)!r} and one row a frame")
   _require_rows(path, len(poses))
-  _check_increasing(path, linenos, frames, "frame")
-  _check_increasing(path, linenos, stamps, "timestamp_s")
+  check_increasing(path, linenos, frames, "frame")
+  check_increasing(path, linenos, stamps, "timestamp_s")
   return RouteTrajectory(np.asarray(frames, np.int64), np.asarray(stamps, np.float64),
                          np.asarray(poses, np.float64).reshape(-1, 3))
 
@@ -292,7 +308,7 @@ def write_route_csv(path, traj: RouteTrajectory):
   lines = [",".join(ROUTE_CSV_HEADER)]
   for f, t, (x, y, yaw) in zip(traj.frames, traj.timestamps_s, poses):
     lines.append(f"{int(f)},{float(t):.6f},{x:.6f},{y:.6f},{yaw:.9f}")
-  atomic.write_text(path, "\n".join(lines) + "\n", mode=0o600)
+  atomic.write_text(path, "\n".join(lines) + "\n")
 
 
 # The SE(3) embedding of SE(2) poses that each export format gets by default: KITTI's camera

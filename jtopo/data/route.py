@@ -31,6 +31,7 @@ import json
 import os
 import pathlib
 import shutil
+import tempfile
 from typing import Any, Iterator
 
 import cv2
@@ -379,6 +380,17 @@ class TraversalWriter:
     if len(pose) != 3 or not np.all(np.isfinite(pose)):
       raise PoseFileError(self.root / POSES_CSV, f"non-finite or malformed pose {pose_m_rad}",
                           frame=frame)
+    # What `Route.open` refuses is never written: a finished route always opens.
+    stamp = float(timestamp_s)
+    if not np.isfinite(stamp):
+      raise PoseFileError(self.root / POSES_CSV, f"non-finite timestamp {timestamp_s}",
+                          frame=frame)
+    if self._frames and frame <= self._frames[-1]:
+      raise PoseFileError(self.root / POSES_CSV, f"frame id {frame} after {self._frames[-1]} "
+                          "(must be strictly increasing)", frame=frame)
+    if self._stamps and stamp <= self._stamps[-1]:
+      raise PoseFileError(self.root / POSES_CSV, f"timestamp {stamp!r} after "
+                          f"{self._stamps[-1]!r} (must be strictly increasing)", frame=frame)
     if (self.depth) != (depth_m is not None):
       raise ValueError(f"frame {frame}: depth must be given iff the traversal has depth")
     img = rgb if rgb.ndim == 2 else cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)
@@ -387,7 +399,7 @@ class TraversalWriter:
       mm = np.clip(np.round(np.asarray(depth_m, np.float64) * 1000.0), 0, 65535).astype(np.uint16)
       _write_png(self.root / "depth" / frame_name(frame), mm)
     self._frames.append(frame)
-    self._stamps.append(float(timestamp_s))
+    self._stamps.append(stamp)
     self._poses.append(pose)
 
   def close(self):
@@ -408,32 +420,76 @@ class TraversalWriter:
       self.close()
 
 
+def check_out_dir(root, overwrite: bool) -> bool:
+  """Checks that a route folder can be written at `root`; True if it replaces a route.
+
+  Raises:
+    RouteError: `root` is a file or lies under one, cannot be created, is a folder that is not
+      a route, or is a route and `overwrite` is false.
+  """
+  root = pathlib.Path(root).absolute()
+  if root.exists() and not root.is_dir():
+    raise RouteError(root, "is a file, not a route folder")
+  parent = next(p for p in root.parents if p.exists())
+  if not parent.is_dir():
+    raise RouteError(root, f"cannot create the route folder: {parent} is a file")
+  if not os.access(parent if not root.exists() else root, os.W_OK | os.X_OK):
+    raise RouteError(root, "cannot create the route folder: permission denied")
+  if not root.exists() or not any(root.iterdir()):
+    return False
+  if not overwrite:
+    raise RouteError(root, "exists and is not empty (pass overwrite=True to replace it)")
+  if not (root / ROUTE_JSON).exists():
+    raise RouteError(root, "refusing to overwrite a folder that is not a route folder")
+  if not os.access(root.parent, os.W_OK | os.X_OK):
+    raise RouteError(root, f"cannot replace the route: {root.parent} is not writable")
+  return True
+
+
+def _swap_in(new: pathlib.Path, root: pathlib.Path):
+  """Replaces the route folder `root` by the complete route folder `new` (a sibling)."""
+  old = pathlib.Path(tempfile.mkdtemp(prefix=f".{root.name}.old-", dir=root.parent))
+  try:
+    os.rename(root, old / "route")
+    try:
+      os.rename(new, root)
+    except BaseException:
+      os.rename(old / "route", root)
+      raise
+  finally:
+    shutil.rmtree(old, ignore_errors=True)
+
+
 class RouteWriter:
   """Writes a route folder; the route counts as complete only after `finish()`.
+
+  A new route is written in place, marked incomplete until `finish()`. A route that
+  `overwrite` replaces is written into a hidden sibling folder and swapped in by `finish()`:
+  until then, and when writing fails (`abort()`, or an exception leaving the `with`), the old
+  route stays as it was.
 
   Args:
     root: the route folder to create.
     name, source, metres_per_unit, intrinsics: as in `Route`.
-    overwrite: replace an existing folder (else an existing route folder is an error).
+    overwrite: replace an existing route folder (else an existing route folder is an error).
     meta: extra fields for `route.json` (renderer settings, conditions, seeds).
   """
 
   def __init__(self, root, *, name: str, source: str = "", metres_per_unit: float = 1.0,
                intrinsics: dict | None = None, overwrite: bool = False,
                meta: dict | None = None):
-    self.root = pathlib.Path(root).absolute()
-    if self.root.exists() and not self.root.is_dir():
-      raise RouteError(self.root, "is a file, not a route folder")
-    if self.root.exists() and any(self.root.iterdir()):
-      if not overwrite:
-        raise RouteError(self.root, "exists and is not empty (pass overwrite=True to replace it)")
-      if not (self.root / ROUTE_JSON).exists():
-        raise RouteError(self.root, "refusing to overwrite a folder that is not a route folder")
-      shutil.rmtree(self.root)
-    try:
-      self.root.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-      raise RouteError(self.root, f"cannot create the route folder: {e.strerror}") from None
+    self.target = pathlib.Path(root).absolute()
+    self.replacing = check_out_dir(self.target, overwrite)
+    if self.replacing:
+      # Same file system as the target, so the swap is two renames.
+      self.root = pathlib.Path(tempfile.mkdtemp(prefix=f".{self.target.name}.new-",
+                                                dir=self.target.parent))
+    else:
+      self.root = self.target
+      try:
+        self.root.mkdir(parents=True, exist_ok=True)
+      except OSError as e:
+        raise RouteError(self.root, f"cannot create the route folder: {e.strerror}") from None
     self.meta = dict(meta or {})
     self.meta.update(name=name, source=source, metres_per_unit=float(metres_per_unit),
                      intrinsics=intrinsics, traversals=[], complete=False,
@@ -450,11 +506,21 @@ class RouteWriter:
     return w
 
   def finish(self):
-    """Closes the traversals and marks the route complete."""
+    """Closes the traversals, marks the route complete and, when replacing, swaps it in."""
     for w in self._open:
       w.close()
     self.meta["complete"] = True
     _write_json_atomic(self.root / ROUTE_JSON, self.meta)
+    if self.replacing:
+      _swap_in(self.root, self.target)
+      self.root, self.replacing = self.target, False
+
+  def abort(self):
+    """Gives up: a route being replaced is left as it was (the new one is removed); a new
+    route stays marked incomplete, so `Route.open` refuses it."""
+    if self.replacing:
+      shutil.rmtree(self.root, ignore_errors=True)
+      self.root, self.replacing = self.target, False
 
   def __enter__(self):
     return self
@@ -462,3 +528,5 @@ class RouteWriter:
   def __exit__(self, exc_type, *_):
     if exc_type is None:
       self.finish()
+    else:
+      self.abort()

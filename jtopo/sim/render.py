@@ -312,7 +312,7 @@ def make_route(out_dir, spec: RouteSpec | None = None, *, overwrite: bool = Fals
   """
   s = (RouteSpec() if spec is None else spec).replace(**settings).checked()
   out_dir = pathlib.Path(out_dir).absolute()
-  replacing = _check_out_dir(out_dir, overwrite)
+  route_lib.check_out_dir(out_dir, overwrite)
   geom = load_map(s.wad, s.map_name, open_doors=s.open_doors)
   fs = free_space(geom)
   plan = plan_route(s.wad, s.map_name, seed=s.seed, open_doors=s.open_doors)
@@ -320,14 +320,12 @@ def make_route(out_dir, spec: RouteSpec | None = None, *, overwrite: bool = Fals
   meta = _route_meta(s, plan, length_units, runs)
   bar = (tqdm(total=sum(len(run.poses_units) for run in runs), unit="frame",
               desc=f"{s.wad}/{s.map_name}") if progress else None)
-  # An existing route is replaced only once the new one is complete: rendered into a hidden
-  # sibling folder (same file system, so the swap is two renames).
-  staging = (pathlib.Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.new-", dir=out_dir.parent))
-             if replacing else None)
-  target = staging if replacing else out_dir
+  # An existing route is replaced only once the new one is complete: `RouteWriter` renders it
+  # beside the old one and swaps it in at `finish()`.
+  writer = None
   try:
     writer = route_lib.RouteWriter(
-        target, name=f"vizdoom-{s.wad}-{s.map_name}-s{s.seed}",
+        out_dir, name=f"vizdoom-{s.wad}-{s.map_name}-s{s.seed}",
         source=f"vizdoom:{s.wad}/{s.map_name}", metres_per_unit=METRES_PER_UNIT,
         intrinsics=doom_intrinsics(*s.size), overwrite=overwrite,
         meta={**meta, "camera_se2": "flu"})
@@ -347,48 +345,14 @@ def make_route(out_dir, spec: RouteSpec | None = None, *, overwrite: bool = Fals
           f.cancel()  # the runs not started yet
         raise
     writer.finish()
-    if replacing:
-      _swap_in(staging, out_dir)
+  except BaseException:
+    if writer is not None:
+      writer.abort()
+    raise
   finally:
     if bar is not None:
       bar.close()
-    if staging is not None:
-      shutil.rmtree(staging, ignore_errors=True)
   return route_lib.Route.open(out_dir)
-
-
-def _check_out_dir(out_dir: pathlib.Path, overwrite: bool) -> bool:
-  """Checks that a route folder can be written at `out_dir`; True if it replaces a route."""
-  if out_dir.exists() and not out_dir.is_dir():
-    raise RouteError(out_dir, "is a file, not a route folder")
-  parent = next(p for p in out_dir.parents if p.exists())
-  if not parent.is_dir():
-    raise RouteError(out_dir, f"cannot create the route folder: {parent} is a file")
-  if not os.access(parent if not out_dir.exists() else out_dir, os.W_OK | os.X_OK):
-    raise RouteError(out_dir, "cannot create the route folder: permission denied")
-  if not out_dir.exists() or not any(out_dir.iterdir()):
-    return False
-  if not overwrite:
-    raise RouteError(out_dir, "exists and is not empty (pass overwrite=True to replace it)")
-  if not (out_dir / route_lib.ROUTE_JSON).exists():
-    raise RouteError(out_dir, "refusing to overwrite a folder that is not a route folder")
-  if not os.access(out_dir.parent, os.W_OK | os.X_OK):
-    raise RouteError(out_dir, f"cannot replace the route: {out_dir.parent} is not writable")
-  return True
-
-
-def _swap_in(new: pathlib.Path, out_dir: pathlib.Path):
-  """Replaces the route folder `out_dir` by the complete route folder `new` (a sibling)."""
-  old = pathlib.Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.old-", dir=out_dir.parent))
-  try:
-    os.rename(out_dir, old / "route")
-    try:
-      os.rename(new, out_dir)
-    except BaseException:
-      os.rename(old / "route", out_dir)
-      raise
-  finally:
-    shutil.rmtree(old, ignore_errors=True)
 
 
 def routes_cache_dir() -> pathlib.Path:

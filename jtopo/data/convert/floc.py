@@ -29,7 +29,7 @@ def read_floc_nodes(path) -> tuple[list[str], np.ndarray, np.ndarray]:
   path = os.fspath(path)
   if not os.path.exists(path):
     raise PoseFileError(path, "file not found")
-  names, stamps, poses = [], [], []
+  names, stamps, poses, linenos = [], [], [], []
   header = None
   with open(path, encoding="utf-8") as f:
     for lineno, raw in enumerate(f, start=1):
@@ -54,8 +54,10 @@ def read_floc_nodes(path) -> tuple[list[str], np.ndarray, np.ndarray]:
       names.append(parts[0])
       stamps.append(v[0])
       poses.append(T)
+      linenos.append(lineno)
   if not names:
     raise PoseFileError(path, "contains no nodes")
+  poses_lib.check_increasing(path, linenos, stamps, "timestamp_s")
   return names, np.asarray(stamps), np.stack(poses)
 
 

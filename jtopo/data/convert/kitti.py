@@ -15,7 +15,7 @@ from jtopo import poses as poses_lib
 from jtopo.data import route as route_lib
 from jtopo.data.convert.common import (frame_selection, read_image, scaled_intrinsics,
                                        write_traversal)
-from jtopo.errors import PoseFileError, RouteError
+from jtopo.errors import ConfigError, PoseFileError, RouteError
 
 KITTI_HZ = 10.0
 
@@ -96,7 +96,14 @@ def find_kitti_sequence(root, sequence: str | int | None, camera: str = "gray") 
                    f"poses/) nor a sequence folder (no {img_dir}/ with poses.txt)")
 
 
-def _kitti_traversal(seq: KittiSequence, frames, size):
+def _show_range(frames) -> str:
+  """`(0, 1)` as the `0:1` a user typed (other selections as given)."""
+  if isinstance(frames, tuple) and len(frames) in (2, 3):
+    return ":".join("" if v is None else str(v) for v in frames)
+  return repr(frames)
+
+
+def _kitti_traversal(seq: KittiSequence, frames, size, frames_flag: str):
   T, stamps = poses_lib.read_kitti(seq.poses)
   images = sorted(seq.images.glob("*.png")) if seq.images.is_dir() else []
   if not images:
@@ -105,7 +112,7 @@ def _kitti_traversal(seq: KittiSequence, frames, size):
     raise RouteError(seq.images, f"{len(images)} frames but {seq.poses} has {len(T)} poses "
                      "(one a frame)")
   if stamps is None and seq.times is not None:
-    stamps = np.loadtxt(seq.times, dtype=np.float64, ndmin=1)
+    stamps = poses_lib.read_timestamps(seq.times)
     if len(stamps) != len(T):
       raise PoseFileError(seq.times, f"{len(stamps)} timestamps for {len(T)} poses")
   if stamps is None:
@@ -120,6 +127,11 @@ def _kitti_traversal(seq: KittiSequence, frames, size):
     offset[:3, 3] = -np.linalg.solve(P[:, :3], P[:, 3])
     T = T @ offset
   idx = frame_selection(len(T), frames)
+  if len(idx) < 2 and frames is None:
+    raise PoseFileError(seq.poses, f"has {len(T)} pose(s); a traversal needs at least 2")
+  if len(idx) < 2:
+    raise ConfigError(None, f"{frames_flag} {_show_range(frames)}: selects {len(idx)} of the "
+                      f"{len(T)} frames of {seq.poses}; a traversal needs at least 2")
   first = read_image(images[idx[0]])
   intr = scaled_intrinsics(P[0, 0], P[1, 1], P[0, 2], P[1, 2], first.shape[1],
                             first.shape[0], size)
@@ -143,15 +155,19 @@ def convert_kitti(root, sequence, out, *, frames=None, query_sequence=None, quer
     overwrite: replace an existing route folder.
   """
   size = None if size is None else tuple(int(v) for v in size)
+  if query_frames is not None and query_sequence is None:
+    raise ConfigError(None, "--query-frames: selects frames of the query run, but no "
+                      "--query-sequence is given, so there is no query run; pass "
+                      "--query-sequence (it may be the mapping run's sequence)")
   seq = find_kitti_sequence(root, sequence, camera)
-  imgs, se2, stamps, idx, intr = _kitti_traversal(seq, frames, size)
+  imgs, se2, stamps, idx, intr = _kitti_traversal(seq, frames, size, "--frames")
   runs = [("map_run", imgs, se2, stamps, idx)]
   meta = {"converter": {"dataset": "kitti_odometry", "root": os.fspath(root),
                         "camera": camera, "map_run": {"sequence": str(sequence),
                                                       "frames": [int(idx[0]), int(idx[-1])]}}}
   if query_sequence is not None:
     qseq = find_kitti_sequence(root, query_sequence, camera)
-    qi, qse2, qst, qidx, _ = _kitti_traversal(qseq, query_frames, size)
+    qi, qse2, qst, qidx, _ = _kitti_traversal(qseq, query_frames, size, "--query-frames")
     runs.append(("query_run", qi, qse2, qst, qidx))
     meta["converter"]["query_run"] = {"sequence": str(query_sequence),
                                       "frames": [int(qidx[0]), int(qidx[-1])]}
