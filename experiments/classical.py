@@ -38,6 +38,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import pathlib
 import sys
 import time
 
@@ -348,6 +349,29 @@ def write_fusion_inputs(route, out_dir, run_name: str = "query_run", vo: bool = 
   return summary
 
 
+def check_json_path(route, path) -> None:
+  """Refuses a `--json` path that is one of the route's files (`route.json`, `topomap.json`,
+  anything in a traversal's folder) or that cannot be written, before any work is done."""
+  from experiments import trajectory_error
+  from jtopo.data import keyframes
+  from jtopo.data import route as route_lib
+  from jtopo.errors import LocatedError
+
+  real = pathlib.Path(os.path.realpath(path))
+  root = pathlib.Path(os.path.realpath(route.root))
+  own = {root / route_lib.ROUTE_JSON: "the route's route.json",
+         root / keyframes.TOPOMAP_JSON: "the route's topological map"}
+  if real in own:
+    raise LocatedError(path, f"is {own[real]}; write the results to a file outside the route",
+                       key="--json")
+  for name in route.traversals:
+    folder = root / name
+    if real == folder or folder in real.parents:
+      raise LocatedError(path, f"lies in the route's traversal {name}/; write the results to a "
+                         "file outside the route", key="--json")
+  trajectory_error.check_json_path(path, {})
+
+
 def main(argv=None) -> int:
   p = argparse.ArgumentParser(prog="python -m experiments.classical", description=__doc__,
                               formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -371,6 +395,8 @@ def main(argv=None) -> int:
       from experiments.configs import vonet
       from jtopo import sim
       route = sim.default_route(**dict(vonet.get_config("quick").route_kwargs))
+    if args.json:
+      check_json_path(route, args.json)
     if args.fuse_inputs:
       out = write_fusion_inputs(route, args.fuse_inputs, args.run, vo=not args.no_vo,
                                 seed=args.seed)
@@ -381,8 +407,7 @@ def main(argv=None) -> int:
     return 2
   if args.json:
     os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
-    with open(args.json, "w") as f:
-      json.dump(out, f, indent=2)
+    atomic.write_text(args.json, json.dumps(out, indent=2) + "\n")
   return 0
 
 

@@ -50,6 +50,8 @@ def main(_):
   extra = ["condition"] + (["mirror"] if FLAGS.mirror_average else [])
   print(evaluation.format_tables(rows, extra_columns=extra))
   for r in rows:
+    if r.get("warning"):
+      print(f"warning: {r['tag']}: {r['warning']}", file=sys.stderr)
     warning = evaluation.collapse_warning(r)
     if warning:
       print(f"{warning} [{r['overrides']['condition']}]")

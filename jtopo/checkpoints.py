@@ -4,7 +4,8 @@
 <workdir>/checkpoints/<step>/
   model/   params + model_state (BatchNorm statistics)        what inference needs
   train/   step + optimiser state                             what resuming also needs
-  meta/    JSON: format_version, model name and kwargs, task, parameter shapes
+  meta/    JSON: format_version, model name and kwargs, task, parameter shapes, the run's
+           config and its training time up to this step
   data/    the training data iterator's position (Grain iterator state, one file a process)
   jtopo_sha256.json   the SHA-256 of every file above, written when the step is complete
 ```
@@ -128,6 +129,21 @@ def set_aside_steps_after(directory, step: int, dest) -> list[int]:
   return later
 
 
+def read_step_meta(directory, step: int) -> dict | None:
+  """The metadata of a saved step whose files are intact, or None where it cannot be read
+  (a damaged step is reported by the restore, with the steps to fall back to)."""
+  directory = pathlib.Path(directory)
+  if verify_step(directory / str(step)) is not None:
+    return None
+  ckpts = Checkpoints(directory, read_only=True, keep_best=False)
+  try:
+    return ckpts.read_meta(step)
+  except CheckpointError:
+    return None
+  finally:
+    ckpts.close()
+
+
 def _remove_partial_steps(directory: pathlib.Path, step: int | None = None) -> None:
   """Deletes the temporary folders of unfinished saves (of `step`, or of every step).
 
@@ -208,8 +224,11 @@ class Checkpoints:
   def latest_step(self) -> int | None:
     return self.manager.latest_step()
 
-  def save(self, step: int, state, *, data_iter=None, metrics: dict | None = None) -> bool:
+  def save(self, step: int, state, *, data_iter=None, metrics: dict | None = None,
+           meta: dict | None = None) -> bool:
     """Saves `state` (a `TrainState`) as `step`; `data_iter` with get_state/set_state.
+
+    `meta` adds fields of this step alone (e.g. the training time so far) to its metadata.
 
     Raises:
       CheckpointError: when the folder cannot be written (e.g. a full disk); the checkpoints
@@ -221,7 +240,7 @@ class Checkpoints:
         "model": ocp.args.StandardSave({"params": state.params,
                                         "model_state": state.model_state}),
         "train": ocp.args.StandardSave({"step": state.step, "opt_state": state.opt_state}),
-        "meta": ocp.args.JsonSave(self.meta),
+        "meta": ocp.args.JsonSave({**self.meta, **_jsonable(meta or {})}),
     }
     if data_iter is not None:
       items["data"] = self._data_save(data_iter)

@@ -126,3 +126,130 @@ def test_a_route_writer_never_marks_unsorted_timestamps_complete(tmp_path):
         for i, stamp in enumerate((0.0, 0.1, 0.05)):
           t.add(np.zeros((4, 4, 3), np.uint8), (i, 0.0, 0.0), timestamp_s=stamp)
   assert not json.loads((tmp_path / "r" / "route.json").read_text())["complete"]
+
+
+# ------------------------------------------------------------------------ training runs
+
+LOCNET = "experiments/configs/locnet.py:smoke"
+
+
+def _route(root, *, n_map: int = 24, source: str | None = None):
+  """A synthetic route named `synth` (every one of them: like routes of one map and seed);
+  `source` replaces its `route.json` source (another map)."""
+  synthetic_routes.make_route(root, n_map=n_map, n_query=16, step_m=0.5, hw=(32, 32))
+  if source is not None:
+    meta = json.loads((root / "route.json").read_text())
+    (root / "route.json").write_text(json.dumps(dict(meta, source=source)))
+  return root
+
+
+def _config(route, **overrides):
+  from jtopo import configs
+  return configs.load(LOCNET, [f"route={route}", "progress=False"] +
+                      [f"{k}={v}" for k, v in overrides.items()])
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+  """A LocNet trained 4 smoke steps on a synthetic route: `(route, workdir, results)`."""
+  from jtopo.train import loop
+  base = tmp_path_factory.mktemp("trained")
+  route = _route(base / "a")
+  workdir = base / "w_loc1"
+  results = loop.train_and_evaluate(_config(route), workdir)
+  return route, workdir, results
+
+
+def test_evaluations_on_two_routes_of_one_name_keep_both_results(trained, tmp_path):
+  from jtopo.train import reevaluation
+  _, workdir, _ = trained
+  a = reevaluation.evaluate_workdir(workdir, route=_route(tmp_path / "A", n_map=20))
+  b = reevaluation.evaluate_workdir(workdir, route=_route(tmp_path / "B", n_map=28))
+  assert a["route_name"] == b["route_name"] == "synth" and a["tag"] != b["tag"]
+  for r, folder in ((a, "A"), (b, "B")):
+    saved = json.loads((workdir / f"results_{r['tag']}.json").read_text())
+    assert saved["route"] == str(tmp_path / folder)
+    assert (workdir / f"place_predictions_{r['tag']}.csv").exists()
+  # The training route keeps the plain tag.
+  assert reevaluation.evaluate_workdir(workdir)["tag"] == "synth_query_run"
+
+
+def test_a_place_network_on_a_route_of_another_map_is_refused(trained, tmp_path):
+  from jtopo.errors import ConfigError
+  from jtopo.train import reevaluation
+  _, workdir, _ = trained
+  other = _route(tmp_path / "other", source="vizdoom:freedoom1/E1M5")
+  with pytest.raises(ConfigError, match=r"other/route.json \[source\]: is a route of "
+                     r"'vizdoom:freedoom1/E1M5', but the place network's classes are key-frames "
+                     r"of 'synthetic'"):
+    reevaluation.evaluate_workdir(workdir, route=other)
+  assert not list(workdir.glob("results_synth-*_query_run.json")) or all(
+      json.loads(p.read_text())["route"] != str(other) for p in workdir.glob("results_*.json"))
+
+
+def test_evaluate_nets_on_a_run_trained_on_says_so(trained):
+  _, workdir, _ = trained
+  r = _cli("experiments.evaluate_nets", "--workdir", str(workdir), "--run", "map_run")
+  assert r.returncode == 0, r.stderr[-2000:]
+  assert ("warning: synth_map_run: map_run is a run the network trained on (train_runs "
+          "map_run): its scores are training scores") in r.stderr
+
+
+def test_a_rerun_and_a_resume_keep_the_whole_training_time(trained, tmp_path):
+  import shutil
+  from jtopo.train import loop
+  route, workdir, first = trained
+  assert first["train_time_s"] > 0
+  wd = tmp_path / "w"
+  shutil.copytree(workdir, wd)
+  again = loop.train_and_evaluate(_config(route), wd)  # already trained: evaluates only
+  assert again["train_steps"] == 4
+  assert again["train_time_s"] == pytest.approx(first["train_time_s"])
+  assert json.loads((wd / "results.json").read_text())["train_time_s"] == pytest.approx(
+      first["train_time_s"])
+  more = loop.train_and_evaluate(_config(route, num_steps=6), wd, allow_config_change=True)
+  assert more["train_steps"] == 6 and more["train_time_s"] > first["train_time_s"]
+
+
+def test_a_resume_without_config_json_is_checked_against_the_checkpoint(trained, tmp_path):
+  import shutil
+  from jtopo.errors import ConfigError
+  from jtopo.train import loop
+  route, workdir, _ = trained
+  wd = tmp_path / "w"
+  shutil.copytree(workdir, wd)
+  (wd / "config.json").unlink()
+  with pytest.raises(ConfigError, match=r"checkpoints/4/meta \[batch_size\]: the checkpoint "
+                     r"\(step 4\) was trained with another config: batch_size 4 -> 2, "
+                     r"learning_rate 0.01 -> 0.1; rerun with the recorded values"):
+    loop.train_and_evaluate(_config(route, batch_size=2, learning_rate=0.1, num_steps=9), wd)
+  assert not (wd / "config.json").exists()
+
+
+def test_a_data_dir_holding_another_routes_build_is_refused_and_kept(trained, tmp_path):
+  from jtopo.data import tfds_builders
+  from jtopo.errors import DataDirError
+  route, _, _ = trained
+  data_dir = route.parent / f"{route.name}.tfds"
+  other = _route(tmp_path / "other", n_map=20)
+  with pytest.raises(DataDirError, match=r"jtopo_build.json \[route_dir\]: holds the build of "
+                     rf"another route \({route}\); give this route \({other}\) its own data_dir"):
+    tfds_builders.build_datasets(other, data_dir, kinds=("places",))
+  # The build is still the first route's.
+  assert len(tfds_builders.open_datasets(route, data_dir, kinds=("places",)).frames["map_run"]) \
+      == 24
+
+
+# ------------------------------------------------------------------------ outputs
+
+@pytest.mark.parametrize("target", ["route.json", "topomap.json", "map_run/poses.csv"])
+def test_classical_json_onto_a_file_of_the_route_is_refused(tmp_path, capsys, target):
+  from experiments import classical
+  route = synthetic_routes.make_route(tmp_path / "R", n_map=6, n_query=4, hw=(12, 16))
+  (route / "topomap.json").write_text("{}\n")
+  before = (route / target).read_bytes()
+  assert classical.main(["--route", str(route), "--no-vo", "--json", str(route / target)]) == 2
+  err = capsys.readouterr().err
+  assert err.count("\n") == 1 and err.startswith(f"error: {route / target} [--json]: ")
+  assert (route / target).read_bytes() == before
+  route_lib.Route.open(route)

@@ -356,6 +356,8 @@ def build_datasets(route_dir, data_dir, *, kinds=("vo", "places"), keyframe_kwar
 
   Raises:
     RouteError, ImageError, PoseFileError: a bad route (naming the file and frame).
+    DataDirError: `data_dir` holds the complete build of another route folder (routes of one
+      map and seed have the same name): it is kept, and this route needs another data_dir.
   """
   route = route_lib.Route.open(route_dir)
   data_dir = pathlib.Path(data_dir).absolute()
@@ -368,6 +370,7 @@ def build_datasets(route_dir, data_dir, *, kinds=("vo", "places"), keyframe_kwar
     keyframes_lib.load_or_select(route, **(keyframe_kwargs or {}))
   vdir = _version_dir(data_dir, route)
   expected = _expected_stamp(route, route_fp)
+  _refuse_another_routes_build(vdir, expected)
   frames = None
   if not rebuild:
     try:
@@ -377,6 +380,28 @@ def build_datasets(route_dir, data_dir, *, kinds=("vo", "places"), keyframe_kwar
   if frames is None:
     _write_build(route, data_dir, vdir, expected, progress, shuffle_buffer_bytes)
   return _open(route, data_dir, kinds, route_fp, frames)
+
+
+def _refuse_another_routes_build(vdir: pathlib.Path, expected: dict) -> None:
+  """Refuses to replace a complete build of another route folder (routes of one map and seed
+  share the build's folder name): only a build of this folder, stale or damaged, is rebuilt.
+
+  Raises:
+    DataDirError: `vdir` holds the build of another route that still exists.
+  """
+  try:
+    stamp = json.loads((vdir / STAMP).read_text())
+    other = stamp["route_dir"]
+    same_data = stamp["route_fingerprint"] == expected["route_fingerprint"]
+  except (OSError, ValueError, KeyError, TypeError):
+    return  # no complete build, or a damaged one: nothing of value to keep
+  if same_data or other == expected["route_dir"] or not isinstance(other, str):
+    return
+  if not (pathlib.Path(other) / route_lib.ROUTE_JSON).exists():
+    return  # the route it was built from is gone
+  raise DataDirError(vdir / STAMP, f"holds the build of another route ({other}); give this "
+                     f"route ({expected['route_dir']}) its own data_dir, or remove that build",
+                     key="route_dir")
 
 
 def _write_build(route, data_dir: pathlib.Path, vdir: pathlib.Path, expected: dict,

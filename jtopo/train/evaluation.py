@@ -247,8 +247,8 @@ def format_tables(results: Sequence[dict], extra_columns: Sequence[str] = ()) ->
 
 
 def _opt(result: dict, key: str, fmt: str) -> str:
-  """`result[key]` formatted, or "-" for a result without it."""
-  return format(result[key], fmt) if key in result else "-"
+  """`result[key]` formatted, or "-" for a result without it (or where it is unknown)."""
+  return format(result[key], fmt) if result.get(key) is not None else "-"
 
 
 def _runs(results) -> str:

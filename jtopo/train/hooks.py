@@ -136,8 +136,9 @@ class CheckpointCadence:
   """Saves every `every` steps and at `total_steps`, with the data iterator's position and the
   mean training loss since the previous save (which ranks the kept checkpoints)."""
 
-  def __init__(self, ckpts, every: int, total_steps: int, data_iter):
+  def __init__(self, ckpts, every: int, total_steps: int, data_iter, step_meta=dict):
     self.ckpts, self.every, self.total_steps, self.data_iter = ckpts, every, total_steps, data_iter
+    self.step_meta = step_meta  # () -> the fields of the step's metadata (the time so far)
     self._losses: list[float] = []
 
   def due(self, step: int) -> bool:
@@ -154,5 +155,5 @@ class CheckpointCadence:
 
   def save(self, step: int, state) -> None:
     self.ckpts.save(step, state, data_iter=self.data_iter,
-                    metrics={"loss": float(np.mean(self._losses))})
+                    metrics={"loss": float(np.mean(self._losses))}, meta=self.step_meta())
     self._losses = []

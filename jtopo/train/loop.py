@@ -41,7 +41,7 @@ from jax.experimental import multihost_utils
 from tqdm import tqdm
 
 from jtopo import checkpoints as ckpt_lib
-from jtopo import models, pure
+from jtopo import configs, models, pure
 from jtopo.errors import ConfigError
 from jtopo.train import checks, evaluation, hooks, input_pipeline, optim, steps, stopping, tasks
 from jtopo.train import workdir as workdir_lib
@@ -83,8 +83,8 @@ def _train_and_evaluate(config, workdir: pathlib.Path, t_start: float,
                         allow_config_change: bool, resume_step: int | None) -> dict:
   main = jax.process_index() == 0
   say = print if main else (lambda *a, **k: None)
-  start, latest, config_changes = _resume_point(workdir, config, allow_config_change,
-                                                resume_step)
+  start, latest, config_changes, start_meta = _resume_point(workdir, config,
+                                                            allow_config_change, resume_step)
   task, depth = tasks.for_model(config.model), _reads_depth(config)
 
   # The data: the route, its datasets, this process's training batches.
@@ -108,9 +108,11 @@ def _train_and_evaluate(config, workdir: pathlib.Path, t_start: float,
   # The checkpoints, and the state resumed from one.
   if start is not None and start != latest:
     _set_aside_after(workdir, start, say)
+  # The config travels with every checkpoint: a resume is checked against it even where
+  # config.json is gone.
   meta = ckpt_lib.checkpoint_meta(config.model, model_kwargs, task.name, params, extra={
       "inputs": models.spec(config.model).inputs, "image_hw": list(config.image_hw),
-      "method": config.method})
+      "method": config.method, "config": configs.to_dict(config)})
   ckpts = ckpt_lib.Checkpoints(workdir / ckpt_lib.CHECKPOINT_DIR, meta=meta,
                                max_to_keep=config.keep_checkpoints,
                                async_save=config.async_checkpointing)
@@ -138,8 +140,12 @@ def _train_and_evaluate(config, workdir: pathlib.Path, t_start: float,
   log = hooks.MetricsLog(workdir, enabled=main)
   if int(state.step) >= total_steps:
     say(f"already trained to step {int(state.step)} (>= {total_steps}); evaluating")
+  train_time_before = _train_time_at(workdir, start, start_meta)
   state, train_time = train_loop(config, trainer, state, train_iter, ckpts=ckpts, log=log,
-                                 total_steps=total_steps, steps_per_epoch=steps_per_epoch)
+                                 total_steps=total_steps, steps_per_epoch=steps_per_epoch,
+                                 train_time_s=train_time_before or 0.0)
+  if train_time_before is None:
+    train_time = None  # the time of the steps resumed from is not known: the total is not
   if trainer.num_traces["train_step"] > 1:
     raise RuntimeError(f"the train step compiled {trainer.num_traces['train_step']} times; "
                        "batches must have one static shape")
@@ -177,8 +183,9 @@ def _reads_depth(config) -> bool:
 
 def _resume_point(workdir: pathlib.Path, config, allow_config_change: bool,
                   resume_step: int | None):
-  """`(step to resume or None, latest saved step, allowed config changes)`, checked before
-  any data is built: the step exists, and the config is the one it was trained with."""
+  """`(step to resume or None, latest saved step, allowed config changes, the step's metadata
+  or None)`, checked before any data is built: the step exists, and the config is the one it
+  was trained with (the one in its metadata, else `config.json`'s)."""
   saved = ckpt_lib.saved_steps(workdir / ckpt_lib.CHECKPOINT_DIR)
   latest = saved[-1] if saved else None
   start = latest
@@ -188,10 +195,28 @@ def _resume_point(workdir: pathlib.Path, config, allow_config_change: bool,
                         f"{resume_step} to resume from; saved steps: "
                         f"{', '.join(map(str, saved)) or 'none'}", key="resume_step")
     start = resume_step
-  changes = {}
+  changes, meta = {}, None
   if start is not None:
-    changes = workdir_lib.check_resume_config(workdir, config, start, allow_config_change)
-  return start, latest, changes
+    meta = ckpt_lib.read_step_meta(workdir / ckpt_lib.CHECKPOINT_DIR, start)
+    changes = workdir_lib.check_resume_config(
+        workdir, config, start, allow_config_change,
+        checkpoint_config=(meta or {}).get("config"))
+  return start, latest, changes, meta
+
+
+def _train_time_at(workdir: pathlib.Path, start: int | None, meta: dict | None) -> float | None:
+  """The training time of the steps up to `start` (0 for a run from scratch): recorded in the
+  step's metadata, or by a `results.json` of that very step; None where neither has it."""
+  if start is None:
+    return 0.0
+  t = (meta or {}).get("train_time_s")
+  if isinstance(t, (int, float)):
+    return float(t)
+  results = workdir_lib.read_results(workdir)
+  if results.get("train_steps") == start and isinstance(results.get("train_time_s"),
+                                                        (int, float)):
+    return float(results["train_time_s"])
+  return None
 
 
 def _set_aside_after(workdir: pathlib.Path, step: int, say) -> None:
@@ -206,15 +231,19 @@ def _set_aside_after(workdir: pathlib.Path, step: int, say) -> None:
 
 def train_loop(config, trainer: steps.Trainer, state: steps.TrainState, train_iter, *,
                ckpts: ckpt_lib.Checkpoints, log: hooks.MetricsLog, total_steps: int,
-               steps_per_epoch: int) -> tuple[steps.TrainState, float]:
+               steps_per_epoch: int,
+               train_time_s: float = 0.0) -> tuple[steps.TrainState, float]:
   """Steps `trainer` on batches of `train_iter` from `state` until `total_steps`.
 
   Uses `config.{log_every_steps, checkpoint_every_steps, batch_size, progress, method}`. The
   step's metrics stay on the device until a log step, a checkpoint step or a stop
   (`hooks.PendingMetrics`), so the host does not wait for the device at every step.
 
+  `train_time_s` is the training time of the steps before `state` (those of the runs this one
+  resumes); each checkpoint records the time up to its step (`train_time_s` in its metadata).
+
   Returns:
-    `(state, seconds spent)`: the state after the last step.
+    `(state, seconds)`: the state after the last step, and the training time up to it.
 
   Raises:
     NumericalError: a non-finite loss or gradient norm, naming the step; nothing is saved
@@ -223,8 +252,15 @@ def train_loop(config, trainer: steps.Trainer, state: steps.TrainState, train_it
   """
   step = int(state.step)
   if step >= total_steps:
-    return state, 0.0
+    return state, train_time_s
   t0 = time.time()
+  saved = {}
+
+  def step_meta() -> dict:
+    # The time up to a checkpoint's step, in its metadata: a rerun resumes the count there.
+    saved["train_time_s"] = train_time_s + time.time() - t0
+    return dict(saved)
+
   bar = tqdm(total=total_steps, initial=step,
              disable=not (config.progress and jax.process_index() == 0),
              dynamic_ncols=True, desc=config.method, file=sys.stderr)
@@ -232,7 +268,7 @@ def train_loop(config, trainer: steps.Trainer, state: steps.TrainState, train_it
   logs = hooks.LogCadence(log, config.log_every_steps, total_steps, config.batch_size,
                           steps_per_epoch, bar)
   saves = hooks.CheckpointCadence(ckpts, config.checkpoint_every_steps, total_steps,
-                                  train_iter)
+                                  train_iter, step_meta)
 
   def fetch():
     rows = pending.fetch(saves.latest())
@@ -280,7 +316,7 @@ def train_loop(config, trainer: steps.Trainer, state: steps.TrainState, train_it
       if ckpts.latest_step() != step_done:
         if position is not None and position[0] == step_done:
           train_iter.set_state(position[1])
-        ckpts.save(step_done, state, data_iter=train_iter)
+        ckpts.save(step_done, state, data_iter=train_iter, meta=step_meta())
       raise Interrupted(f"interrupted at step {step_done}; checkpoint saved in "
                         f"{ckpts.directory}; rerun the same command to resume",
                         signal.SIGINT) from None
@@ -289,4 +325,5 @@ def train_loop(config, trainer: steps.Trainer, state: steps.TrainState, train_it
       # loop returns or raises; a synchronous one already has.
       ckpts.wait()
   bar.close()
-  return state, time.time() - t0
+  # The last step is always saved: its checkpoint and the results record the same time.
+  return state, saved.get("train_time_s", train_time_s + time.time() - t0)

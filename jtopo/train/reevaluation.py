@@ -18,6 +18,7 @@ import ml_collections
 
 from jtopo import inference, pure
 from jtopo import sim
+from jtopo.data import keyframes
 from jtopo.data import route as route_lib
 from jtopo.errors import ConfigError
 from jtopo.train import input_pipeline, steps, tasks
@@ -39,8 +40,14 @@ def evaluate_workdir(workdir, *, route=None, eval_run: str = "query_run",
       (`jtopo.inference.mirror_averaged`); the results' tag and file end in `_mirror`.
 
   Writes `results_<tag>.json` and the predictions (`vo_predictions_<tag>.csv`, ...) beside the
-  training results, `<tag>` being `<route>_<run>[_<conditions>][_mirror]`; returns the results,
-  `tag` among them.
+  training results, `<tag>` being `<route>_<run>[_<conditions>][_mirror]`, `<route>` the
+  route's name, followed by `-` and the first 8 digits of its fingerprint for any route but the
+  training route; returns the results, `tag` among them, and a `warning` when `eval_run` is a
+  run the network trained on.
+
+  Raises:
+    ConfigError: a place network evaluated on a route of another source (another map): its
+      classes are the training route's places.
   """
   workdir = pathlib.Path(workdir).absolute()
   recorded = workdir_lib.read_config(workdir)  # config.json with the recorded changes
@@ -59,6 +66,13 @@ def evaluate_workdir(workdir, *, route=None, eval_run: str = "query_run",
   else:
     train_route = input_pipeline.resolve_route(config)
   eval_route = _eval_route(config, workdir, train_route, route, query_conditions)
+  same_route = eval_route.root.resolve() == train_route.root.resolve()
+  if net.task == "place" and not same_route and eval_route.source != train_route.source:
+    raise ConfigError(eval_route.root / route_lib.ROUTE_JSON, f"is a route of "
+                      f"{eval_route.source or 'an unnamed source'!r}, but the place network's "
+                      f"classes are key-frames of {train_route.source or 'an unnamed source'!r} "
+                      f"({train_route.root}): its places are not on this route's map",
+                      key="source")
   input_pipeline.check_depth(config, eval_route, (eval_run,))
   with config.unlocked():
     config.eval_run = eval_run
@@ -74,6 +88,10 @@ def evaluate_workdir(workdir, *, route=None, eval_run: str = "query_run",
   variables = jax.device_put(net.state, jax.sharding.NamedSharding(
       mesh, jax.sharding.PartitionSpec()))
   name = "".join(c if c.isalnum() or c in "-_" else "_" for c in eval_route.name)
+  if not same_route:
+    # Routes of one map and seed share their name (other frames, doors or conditions): the
+    # route's fingerprint keeps their results apart.
+    name += f"-{keyframes.route_fingerprint(eval_route)[:8]}"
   tag = f"{name}_{eval_run}" + (f"_{query_conditions}" if query_conditions else "")
   tag += "_mirror" if mirror_average else ""
   out = task.evaluate(predict, variables, source, eval_route[eval_run], config=config,
@@ -83,6 +101,10 @@ def evaluate_workdir(workdir, *, route=None, eval_run: str = "query_run",
              query_conditions=query_conditions or eval_route.meta.get("query_conditions"),
              train_steps=net.step, num_params=net.meta.get("num_params", 0),
              mirror_average=bool(mirror_average), tag=tag)
+  if same_route and eval_run in list(config.get("train_runs", ())):
+    out["warning"] = (f"{eval_run} is a run the network trained on (train_runs "
+                      f"{', '.join(config.train_runs)}): its scores are training scores, not "
+                      "those of unseen frames")
   train_time = workdir_lib.read_train_time(workdir)
   if train_time is not None:
     out["train_time_s"] = train_time

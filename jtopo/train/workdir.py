@@ -36,7 +36,7 @@ import ml_collections
 import numpy as np
 from jax.experimental import multihost_utils
 
-from jtopo import atomic, configs, inference
+from jtopo import atomic, checkpoints, configs, inference
 from jtopo.errors import ConfigError
 
 LOCK_FILE = ".lock"
@@ -218,11 +218,16 @@ def config_differences(recorded: dict, config) -> dict[str, tuple]:
 
 
 def check_resume_config(workdir: pathlib.Path, config: ml_collections.ConfigDict, step: int,
-                        allow_change: bool = False) -> dict[str, tuple]:
+                        allow_change: bool = False,
+                        checkpoint_config: dict | None = None) -> dict[str, tuple]:
   """Refuses (`ConfigError`, one line naming the keys) a resume of checkpoint `step` with a
-  config that differs from the workdir's in force; returns the allowed changes (fields of
-  `CHANGEABLE`, with `allow_change`), which `record_config` then appends."""
-  recorded = read_config(workdir)
+  config that differs from the one it was trained with; returns the allowed changes (fields
+  of `CHANGEABLE`, with `allow_change`), which `record_config` then appends.
+
+  The config trained with is `checkpoint_config` (the one the checkpoint's metadata carries),
+  else the workdir's config in force (`read_config`); with neither, nothing is refused.
+  """
+  recorded = checkpoint_config or read_config(workdir)
   if not recorded:
     return {}
   diff = config_differences(recorded, config)
@@ -233,6 +238,8 @@ def check_resume_config(workdir: pathlib.Path, config: ml_collections.ConfigDict
   changeable = {k: v for k, v in diff.items() if _top(k) not in fixed}
   shown = lambda d: ", ".join(f"{k} {_show(a)} -> {_show(b)}" for k, (a, b) in d.items())
   path = workdir / CONFIG_JSON
+  if not path.exists():
+    path = workdir / checkpoints.CHECKPOINT_DIR / str(step) / "meta"
   if fixed:
     raise ConfigError(path, f"the checkpoint (step {step}) was trained with another config: "
                       f"{shown(fixed)}; rerun with the recorded values, or use another "
@@ -302,6 +309,15 @@ def write_train_route(workdir: pathlib.Path, route, node_poses=None) -> None:
   if node_poses is not None:
     rec["node_poses"] = np.asarray(node_poses, np.float64).tolist()
   write_json(pathlib.Path(workdir) / TRAIN_ROUTE_JSON, rec)
+
+
+def read_results(workdir: pathlib.Path) -> dict:
+  """The run's `results.json`, or `{}` where it has none (or it cannot be read)."""
+  try:
+    rec = json.loads((pathlib.Path(workdir) / RESULTS_JSON).read_text())
+  except (OSError, json.JSONDecodeError):
+    return {}
+  return rec if isinstance(rec, dict) else {}
 
 
 def read_train_time(workdir: pathlib.Path) -> float | None:
