@@ -78,8 +78,10 @@ def parse_args(argv=None):
                  help="pose file format of both files (default: guessed from each file)")
   p.add_argument("--se2", action="store_true",
                  help="project SE(3) poses to SE(2) before evaluating (see --axes)")
-  p.add_argument("--axes", choices=sorted(geometry.PROJECTIONS), default="kitti",
-                 help="SE(3)->SE(2) projection: kitti (camera z forward, y down) or z_up")
+  p.add_argument("--axes", choices=sorted(geometry.PROJECTIONS), default=None,
+                 help="SE(3)->SE(2) projection: kitti (camera z forward, y down) or z_up "
+                      "(default: each file's format's, as export_trajectory writes it: kitti "
+                      "for KITTI files, z_up for TUM files)")
   p.add_argument("--lengths", type=_metres("--lengths"), default=metrics.KITTI_LENGTHS_M,
                  help="segment lengths in metres, comma-separated (default 100,...,800)")
   p.add_argument("--step", type=_positive_int, default=10,
@@ -126,15 +128,22 @@ def _pair(args, gt, gt_t, est, est_t):
   return gt, est, "index"
 
 
+def _axes(args, path) -> str | None:
+  """The SE(3) -> SE(2) projection of the file `path`: `--axes`, else its format's."""
+  fmt = args.format or poses.guess_format(path)
+  return args.axes or poses.EXPORT_AXES[fmt]
+
+
 def evaluate(args) -> dict:
   gt, gt_t = poses.read_trajectory(args.gt, args.format)
   est, est_t = poses.read_trajectory(args.est, args.format)
+  gt_axes, est_axes = _axes(args, args.gt), _axes(args, args.est)
   if (gt.ndim == 2) != (est.ndim == 2):
     # One SE(2) route CSV, one SE(3) file: compare in SE(2).
-    gt = geometry.se3_to_se2(gt, args.axes) if gt.ndim == 3 else gt
-    est = geometry.se3_to_se2(est, args.axes) if est.ndim == 3 else est
+    gt = geometry.se3_to_se2(gt, gt_axes) if gt.ndim == 3 else gt
+    est = geometry.se3_to_se2(est, est_axes) if est.ndim == 3 else est
   elif args.se2 and gt.ndim == 3:
-    gt, est = geometry.se3_to_se2(gt, args.axes), geometry.se3_to_se2(est, args.axes)
+    gt, est = geometry.se3_to_se2(gt, gt_axes), geometry.se3_to_se2(est, est_axes)
   num_est = len(est)
   gt, est, pairing = _pair(args, gt, gt_t, est, est_t)
   result = metrics.kitti_errors(gt, est, lengths=args.lengths, step=args.step)
@@ -144,14 +153,15 @@ def evaluate(args) -> dict:
              path_length_m=float(metrics.trajectory_distances(gt)[-1]),
              gt=os.path.abspath(args.gt), est=os.path.abspath(args.est),
              space="se2" if gt.ndim == 2 else "se3", pairing=pairing,
+             axes={"gt": gt_axes, "est": est_axes},
              num_est_poses=int(num_est))
   if args.decompose:
     if gt.ndim != 2:
       raise ValueError("--decompose: needs SE(2) trajectories; pass --se2 to project SE(3) poses")
     out.update(decompose(gt, est, args.lengths, args.step))
   if args.within:
-    plane = lambda t: t if t.ndim == 2 else geometry.se3_to_se2(t, args.axes)
-    gt_xy, est_xy = plane(gt)[:, :2], plane(est)[:, :2]
+    plane = lambda t, axes: t if t.ndim == 2 else geometry.se3_to_se2(t, axes)
+    gt_xy, est_xy = plane(gt, gt_axes)[:, :2], plane(est, est_axes)[:, :2]
     for radius in args.within:
       out[f"within_{radius:g}m_percent"] = 100.0 * metrics.place_accuracy(est_xy, gt_xy, radius)
   return out

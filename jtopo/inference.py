@@ -14,9 +14,10 @@ returns the same function object on every access, so `jax.jit(net.predict_vo)` t
 compiles once per input shape. Loading reads the checkpoint (`jtopo.checkpoints.load`) and never
 imports the training code.
 
-Images are `[B, H, W, C]`, uint8 (0..255) or float in [0, 1]; an unbatched image is refused
-with a ValueError naming the argument, and float images outside [0, 1] give a `UserWarning` at
-run time, also inside `jit`.
+Images are `[B, H, W, C]`, uint8 (0..255) or float in [0, 1], of the size the network was
+trained on (`Network.image_hw`); an unbatched image or one of another size is refused with a
+ValueError naming the argument, and float images outside [0, 1] or holding NaN or infinite
+values give a `UserWarning` at run time, also inside `jit`.
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ import dataclasses
 import functools
 import json
 import pathlib
+import warnings
 from typing import Any, Callable
 
 import jax
@@ -40,8 +42,17 @@ from jtopo.models import layers
 TRAIN_ROUTE_JSON = "train_route.json"
 
 
-def _check_inputs(fn_name: str, input_keys, arrays) -> None:
-  """Shape checks with the argument's name, and a run-time range warning for float images.
+def _warn_nonfinite(fn_name: str, key: str, count) -> None:
+  """Warns (`UserWarning`) when an input holds NaN or infinite values; a host callback."""
+  count = int(count)
+  if count:
+    warnings.warn(f"{fn_name}: {key} holds {count} NaN or infinite value(s); the predictions "
+                  "of the images holding them are NaN", UserWarning, stacklevel=3)
+
+
+def _check_inputs(fn_name: str, input_keys, arrays, image_hw=None) -> None:
+  """Shape checks with the argument's name (and the network's image size `image_hw`, where
+  known), and run-time warnings for float inputs that are not finite or images outside [0, 1].
 
   Depth inputs (`[B, H, W]` or `[B, H, W, 1]` metres) have no range to check.
   """
@@ -50,21 +61,35 @@ def _check_inputs(fn_name: str, input_keys, arrays) -> None:
       if getattr(x, "ndim", None) not in (3, 4):
         raise ValueError(f"{fn_name}: {key} must be a batch [B, H, W] or [B, H, W, 1], got "
                          f"shape {tuple(getattr(x, 'shape', ()))}")
+    else:
+      layers.check_image_batch(x, f"{fn_name}: {key}")
+    if image_hw is not None and tuple(x.shape[1:3]) != tuple(image_hw):
+      raise ValueError(f"{fn_name}: {key} has images of {x.shape[1]}x{x.shape[2]} (HxW), but the "
+                       f"network was trained on {image_hw[0]}x{image_hw[1]}; resize them to "
+                       "that size")
+    if jnp.issubdtype(x.dtype, jnp.floating):
+      bad = jnp.sum(~jnp.isfinite(x))
+      if isinstance(bad, jax.core.Tracer):
+        jax.debug.callback(functools.partial(_warn_nonfinite, fn_name, key), bad)
+      else:
+        _warn_nonfinite(fn_name, key, bad)
+    if key.startswith("depth"):
       continue
-    layers.check_image_batch(x, f"{fn_name}: {key}")
     if jnp.issubdtype(x.dtype, jnp.floating) and isinstance(x, jax.core.Tracer):
       # Traced values are unknown here: check them when the compiled function runs. Concrete
       # ones are checked by `layers.normalize_image` itself.
       jax.debug.callback(layers.warn_image_range, jnp.min(x), jnp.max(x))
 
 
-def make_predict_vo(model_def: pure.ModelDef) -> Callable:
+def make_predict_vo(model_def: pure.ModelDef, image_hw=None) -> Callable:
   """`predict_vo(state, *inputs) -> [B, 4]` `[dx, dy, sin dθ, cos dθ]` (eval mode).
 
   The inputs are the network's `model_def.input_keys`, in order: `(img_prev, img_cur)` for an
   image network, `(depth_prev, depth_cur)` for a depth one and `(img_prev, img_cur,
   depth_prev, depth_cur)` for an RGB-D one. Images are `[B, H, W, C]`, uint8 or float in
-  [0, 1]; depth images `[B, H, W, 1]` (or `[B, H, W]`) in metres.
+  [0, 1]; depth images `[B, H, W, 1]` (or `[B, H, W]`) in metres. With `image_hw` (the size
+  the network was trained on) inputs of another size are a ValueError; NaN or infinite input
+  values give a `UserWarning` at run time.
   """
   if model_def.task != "vo":
     raise ValueError(f"this network is a {model_def.task!r} network, not visual odometry")
@@ -74,7 +99,7 @@ def make_predict_vo(model_def: pure.ModelDef) -> Callable:
     if len(inputs) != len(keys):
       raise TypeError(f"predict_vo takes the network's {len(keys)} inputs ({', '.join(keys)}) "
                       f"after state, got {len(inputs)}")
-    _check_inputs("predict_vo", keys, inputs)
+    _check_inputs("predict_vo", keys, inputs, image_hw)
     out, _ = pure.apply_model(model_def, state["params"], state["model_state"], inputs,
                               train=False)
     return out
@@ -107,13 +132,16 @@ def mirror_averaged(predict_vo: Callable) -> Callable:
   return predict
 
 
-def make_predict_places(model_def: pure.ModelDef) -> Callable:
-  """`predict_places(state, img) -> [B, K]` softmax probabilities over the route's places."""
+def make_predict_places(model_def: pure.ModelDef, image_hw=None) -> Callable:
+  """`predict_places(state, img) -> [B, K]` softmax probabilities over the route's places.
+
+  `image_hw` and the warnings as in `make_predict_vo`.
+  """
   if model_def.task != "place":
     raise ValueError(f"this network is a {model_def.task!r} network, not a place classifier")
 
   def predict_places(state, img):
-    _check_inputs("predict_places", model_def.input_keys, (img,))
+    _check_inputs("predict_places", model_def.input_keys, (img,), image_hw)
     logits, _ = pure.apply_model(model_def, state["params"], state["model_state"], (img,),
                                  train=False)
     return jax.nn.softmax(logits, axis=-1)
@@ -297,12 +325,12 @@ class Network:
   def predict_vo(self) -> Callable:
     """`predict_vo(state, *inputs) -> [B, 4]` (`make_predict_vo`): one function object per
     network."""
-    return make_predict_vo(self.model_def)
+    return make_predict_vo(self.model_def, self.image_hw)
 
   @functools.cached_property
   def predict_places(self) -> Callable:
     """`predict_places(state, img) -> [B, K]`: one function object per network."""
-    return make_predict_places(self.model_def)
+    return make_predict_places(self.model_def, self.image_hw)
 
 
 def load(workdir, *, step: int | None = None) -> Network:

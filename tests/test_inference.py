@@ -35,8 +35,9 @@ def _save_workdir(tmp_path, name, kwargs, task, batch):
   state = trainer.init_state(params, model_state)
   for _ in range(2):
     state, _ = trainer.train_step(state, trainer.shard_batch(batch))
+  hw = list(batch["img_prev" if task == "vo" else "image"].shape[1:3])
   meta = checkpoints.checkpoint_meta(name, kwargs, task, params, extra={"inputs": "image",
-                                                                       "image_hw": [24, 32]})
+                                                                       "image_hw": hw})
   ck = checkpoints.Checkpoints(tmp_path / "checkpoints", meta=meta)
   ck.save(2, state)
   ck.close()
@@ -365,3 +366,27 @@ def test_place_sequence_jits_differentiates_and_rejects_bad_arguments():
                   (dict(floor=1.0), r"floor: must be in \[0, 1\), got 1.0")):
     with pytest.raises(ValueError, match=msg):
       inference.place_sequence(probs, nodes, **kw)
+
+
+def test_images_of_another_size_than_the_networks_are_refused(vo_workdir, place_workdir):
+  net = inference.load(vo_workdir[0])
+  assert net.image_hw == (24, 32)
+  img = _images(1, hw=(48, 64))[0]
+  with pytest.raises(ValueError, match=r"predict_vo: img_prev has images of 48x64 \(HxW\), but "
+                     r"the network was trained on 24x32; resize them to that size"):
+    jax.jit(net.predict_vo)(net.state, img, img)
+  places = inference.load(place_workdir[0])
+  with pytest.raises(ValueError, match=r"predict_places: image has images of 24x32 \(HxW\), "
+                     r"but the network was trained on 32x32"):
+    places.predict_places(places.state, _images(1)[0])
+
+
+def test_nan_pixels_warn_eagerly_and_inside_jit(vo_workdir):
+  net = inference.load(vo_workdir[0])
+  prev, cur = np.array(_images(1, seed=2)[0]), np.array(_images(1, seed=3)[0])
+  prev[1, 3, 4, 0] = np.nan
+  for fn in (net.predict_vo, jax.jit(net.predict_vo)):
+    with pytest.warns(UserWarning, match=r"predict_vo: img_prev holds 1 NaN or infinite "
+                      r"value\(s\); the predictions of the images holding them are NaN"):
+      out = jax.block_until_ready(fn(net.state, prev, cur))
+    assert np.isnan(np.asarray(out)[1]).all() and np.isfinite(np.asarray(out)[0]).all()

@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import inspect
 import json
 import os
 import pathlib
@@ -291,16 +292,20 @@ def select_keyframes(route: route_lib.Route, *, d_th_m: float = 1.5, min_spacing
 
 
 def load_or_select(route: route_lib.Route, **kwargs) -> TopologicalMap:
-  """Loads `<route>/topomap.json` if it matches the route (and `kwargs`), else selects anew.
+  """Loads `<route>/topomap.json` if it matches the route and the selection's parameters
+  (`kwargs` of `select_keyframes`, its defaults for the others), else selects anew.
 
   A map made with other parameters, or from another version of the route, is replaced.
   """
   fp = route_fingerprint(route)
   path = route.root / TOPOMAP_JSON
+  wanted = {name: p.default for name, p in inspect.signature(select_keyframes).parameters.items()
+            if p.default is not inspect.Parameter.empty}
+  wanted.update(kwargs)
   if path.exists():
     try:
       tm = TopologicalMap.load(route, fingerprint=fp)
-      if all(_same(tm.params.get(k), v) for k, v in kwargs.items()):
+      if all(_same(tm.params.get(k), v) for k, v in wanted.items()):
         return tm
     except RouteError:
       pass  # stale or damaged: selected again and overwritten below

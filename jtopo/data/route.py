@@ -328,7 +328,40 @@ def read_route_json(root) -> dict:
                      "it again", key="complete")
   if not meta["traversals"]:
     raise RouteError(path, "route has no traversals", key="traversals")
+  check_intrinsics(meta.get("intrinsics"), path)
   return meta
+
+
+def check_intrinsics(k, path=None) -> None:
+  """Refuses pinhole intrinsics that no camera has: `fx`, `fy` finite and positive, `cx`, `cy`
+  finite, `width`, `height` (where given) positive integers. None (unknown) is accepted.
+
+  Raises:
+    RouteError naming `path` and the field (`intrinsics.fx`, ...).
+  """
+  if k is None:
+    return
+  if not isinstance(k, dict):
+    raise RouteError(path, f"expected an object with fx, fy, cx, cy (or null), got "
+                     f"{type(k).__name__} {k!r:.40}", key="intrinsics")
+  for name in ("fx", "fy", "cx", "cy", "width", "height"):
+    if name not in k:
+      if name in ("width", "height"):
+        continue
+      raise RouteError(path, "missing field (the intrinsics need fx, fy, cx, cy)",
+                       key=f"intrinsics.{name}")
+    v = k[name]
+    ok = isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v)
+    if name in ("fx", "fy"):
+      ok = ok and v > 0
+      want = "a finite focal length in pixels > 0"
+    elif name in ("cx", "cy"):
+      want = "a finite principal point coordinate in pixels"
+    else:
+      ok = ok and float(v).is_integer() and v > 0
+      want = "a positive integer number of pixels"
+    if not ok:
+      raise RouteError(path, f"expected {want}, got {v!r}", key=f"intrinsics.{name}")
 
 
 def _write_json_atomic(path: pathlib.Path, obj: Any):
@@ -479,6 +512,7 @@ class RouteWriter:
                intrinsics: dict | None = None, overwrite: bool = False,
                meta: dict | None = None):
     self.target = pathlib.Path(root).absolute()
+    check_intrinsics(intrinsics, self.target / ROUTE_JSON)
     self.replacing = check_out_dir(self.target, overwrite)
     if self.replacing:
       # Same file system as the target, so the swap is two renames.

@@ -346,7 +346,7 @@ def build_datasets(route_dir, data_dir, *, kinds=("vo", "places"), keyframe_kwar
     kinds: which views: `"vo"`, `"places"` (the frames are built either way).
     keyframe_kwargs: arguments of `keyframes.select_keyframes`. The places use the route's
       `topomap.json`, selected anew when it is missing, stale, or was made with values other
-      than those given here (None: any valid map of this route is kept).
+      than those given here (and `select_keyframes`' defaults for the others).
     rebuild: build even when an intact build of the unchanged route exists.
     progress: show TFDS's progress bars.
     shuffle_buffer_bytes: TFDS writer memory (see the module docstring).

@@ -255,6 +255,14 @@ def _plan_runs(s: RouteSpec, plan: RoutePlan) -> tuple[list[_Run], float]:
     run_seed, spec, cond = train_run_settings(s.seed, k, s.train_conditions)
     poses, _ = run_trajectory(plan, spec, length_units, np.random.default_rng([run_seed, 2]))
     runs.append(_Run(train_run_name(k), poses, spec, cond, run_seed))
+  for run in runs:
+    if len(run.poses_units) < 2:
+      key = "length_m" if s.length_m is not None else "frames"
+      raise ConfigError(None, f"{key}={getattr(s, key):g} gives {run.name} "
+                        f"{len(run.poses_units)} frame(s) on a route of "
+                        f"{length_units * METRES_PER_UNIT:.3g} m (its frames are "
+                        f"{run.spec.spacing_m:.3g} m apart); every run needs at least 2 frames",
+                        key=key)
   return runs, length_units
 
 
