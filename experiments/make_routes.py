@@ -73,9 +73,9 @@ def parse_args(argv=None) -> argparse.Namespace:
   p.add_argument("--map-conditions", default="clean", help="mapping-run conditions")
   p.add_argument("--train-runs", type=int, default=0,
                  help="extra training runs train_run_1..N (default 0)")
-  p.add_argument("--train-conditions", default="random",
+  p.add_argument("--train-conditions", default=None,
                  help=f"training-run conditions: {', '.join(sim.TRAIN_CONDITIONS)} "
-                      "(random: drawn per run)")
+                      "(random, the default: drawn per run); needs --train-runs")
   p.add_argument("--closed-doors", action="store_true",
                  help="render the map as shipped (default: manual doors open for good)")
   p.add_argument("--overwrite", action="store_true", help="replace an existing route folder")
@@ -101,7 +101,7 @@ def main(argv=None) -> int:
     # jtopo is imported here, after the handlers are set: importing JAX takes seconds.
     from jtopo.data import route as route_lib
     from jtopo import sim
-    from jtopo.errors import JtopoError, RouteError
+    from jtopo.errors import ConfigError, JtopoError, RouteError
 
     args = parse_args(argv)
     out = pathlib.Path(args.out)
@@ -110,12 +110,16 @@ def main(argv=None) -> int:
         if not args.overwrite:
           raise RouteError(out, "exists and is not empty (pass --overwrite to replace it)")
         replacing = (out / route_lib.ROUTE_JSON).exists()
+      if args.train_conditions is not None and not args.train_runs:
+        raise ConfigError(None, f"--train-conditions {args.train_conditions}: sets the "
+                          "conditions of the training runs, and there are none; pass "
+                          "--train-runs N")
       route = sim.make_route(
           args.out, wad=args.wad, map_name=args.map_name, frames=args.frames,
           length_m=args.length_m, size=args.size, depth=args.depth, seed=args.seed,
           query_conditions=args.conditions, map_conditions=args.map_conditions,
           open_doors=not args.closed_doors, train_runs=args.train_runs,
-          train_conditions=args.train_conditions, overwrite=args.overwrite,
+          train_conditions=args.train_conditions or "random", overwrite=args.overwrite,
           progress=not args.no_progress)
     except JtopoError as e:
       print(f"error: {e}", file=sys.stderr)

@@ -54,9 +54,16 @@ def _num(value, fmt: str) -> str:
   return format(value, fmt)
 
 
+def _cell(text) -> str:
+  """A Markdown table cell: a `|` of the text escaped, so it stays in its column; line breaks
+  become spaces."""
+  return " ".join(str(text).replace("|", "\\|").split())
+
+
 def _markdown(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
-  lines = ["| " + " | ".join(header) + " |", "| " + " | ".join("---" for _ in header) + " |"]
-  lines += ["| " + " | ".join(r) + " |" for r in rows]
+  lines = ["| " + " | ".join(map(_cell, header)) + " |",
+           "| " + " | ".join("---" for _ in header) + " |"]
+  lines += ["| " + " | ".join(map(_cell, r)) + " |" for r in rows]
   return "\n".join(lines)
 
 
@@ -356,10 +363,15 @@ def main(argv=None) -> int:
     if args.update:
       path = pathlib.Path(args.update)
       try:
-        text = path.read_text()
+        # Read and written with the file's own line endings (a CRLF file stays CRLF).
+        text = path.read_bytes().decode("utf-8")
       except OSError as e:
         raise ReportError(f"{path}: cannot read ({e.strerror})") from None
-      atomic.write_text(path, update_block(text, block, table, str(path)))
+      except UnicodeDecodeError as e:
+        raise ReportError(f"{path}: not UTF-8 text ({e.reason} at byte {e.start})") from None
+      crlf = "\r\n" in text
+      updated = update_block(text.replace("\r\n", "\n"), block, table, str(path))
+      atomic.write_text(path, updated.replace("\n", "\r\n") if crlf else updated)
   except ReportError as e:
     print(f"error: {e}", file=sys.stderr)
     return 2
