@@ -13,6 +13,10 @@ Poses are paired by timestamp whenever both files have timestamps (TUM, 13-colum
 CSV) and they do not already agree pose by pose within `--max-dt`; by index otherwise, which
 needs files of equal length. Bad input prints one line `error: ...` and exits with status 2.
 
+SE(3) poses go to SE(2) (`--se2`, or a route CSV against a KITTI or TUM file) with `--axes`, by
+default each file's format's: KITTI's camera axes for KITTI files, a z-up world for TUM files,
+as `experiments.export_trajectory` writes them (the JSON's `axes` says which).
+
 `--decompose` (SE(2) trajectories) tells whether the heading or the step lengths limit an
 odometry: it also scores the estimate's per-frame translations turned by the true heading
 changes (`true_heading`) and the true translations turned by the estimate's heading changes

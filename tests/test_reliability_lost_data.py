@@ -78,17 +78,17 @@ def _make_kitti_clip(root: pathlib.Path, n: int = 6, times: list[str] | None = N
 
 # ------------------------------------------------------------------------ conversions
 
-def test_a_bad_conversion_with_overwrite_keeps_the_old_route(tmp_path):
+def test_a_bad_conversion_with_overwrite_keeps_the_old_route(tmp_path, capsys):
+  from experiments import convert as convert_cli
   _make_floc(tmp_path / "ok")
   _make_floc(tmp_path / "uns", unsorted_line=6)
   out = tmp_path / "fr_ok"
-  assert _cli("experiments.convert", "floc", "--root", str(tmp_path / "ok"), "--out",
-              str(out)).returncode == 0
+  assert convert_cli.main(["floc", "--root", str(tmp_path / "ok"), "--out", str(out)]) == 0
+  capsys.readouterr()
   before = sorted(p.relative_to(out).as_posix() for p in out.rglob("*"))
-  r = _cli("experiments.convert", "floc", "--root", str(tmp_path / "uns"), "--out", str(out),
-           "--overwrite")
-  assert r.returncode == 2 and "Traceback" not in r.stderr
-  assert r.stderr.strip().splitlines() == [
+  assert convert_cli.main(["floc", "--root", str(tmp_path / "uns"), "--out", str(out),
+                           "--overwrite"]) == 2
+  assert capsys.readouterr().err.splitlines() == [
       f"error: {tmp_path / 'uns' / 'map_run' / 'nodes.csv'}:6: unsorted timestamp_s: 1.4 after "
       "1.5 (must be strictly increasing)"]
   # The old route opens as before, and nothing is left beside it.

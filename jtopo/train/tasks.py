@@ -14,6 +14,7 @@ evaluation, the prediction function of `jtopo.inference`, and its evaluation on 
 
 from __future__ import annotations
 
+import io
 import operator
 import pathlib
 from typing import Any, Callable
@@ -22,7 +23,7 @@ import jax
 import numpy as np
 from jax.experimental import multihost_utils
 
-from jtopo import errors, inference, models, pure
+from jtopo import atomic, errors, inference, models, pure
 from jtopo import poses as poses_lib
 from jtopo.data import keyframes, pipeline
 from jtopo.errors import ConfigError
@@ -246,7 +247,7 @@ def predict_dataset(predict: Callable, variables, dataset, keys) -> tuple[np.nda
 
 
 def write_csv(path: pathlib.Path, header: str, rows: np.ndarray) -> None:
-  """`rows` as a CSV with `header`, written to a temporary name and renamed."""
-  tmp = path.with_name(f".tmp-{path.name}")
-  np.savetxt(tmp, rows, delimiter=",", header=header, comments="", fmt="%.9g")
-  tmp.replace(path)
+  """`rows` as a CSV with `header`, written atomically (`jtopo.atomic`)."""
+  text = io.StringIO()
+  np.savetxt(text, rows, delimiter=",", header=header, comments="", fmt="%.9g")
+  atomic.write_text(path, text.getvalue())
