@@ -13,9 +13,9 @@
 from __future__ import annotations
 
 import json
-import math
 import os
 import pathlib
+import shutil
 import subprocess
 import sys
 
@@ -170,8 +170,6 @@ def test_evaluations_on_two_routes_of_one_name_keep_both_results(trained, tmp_pa
     saved = json.loads((workdir / f"results_{r['tag']}.json").read_text())
     assert saved["route"] == str(tmp_path / folder)
     assert (workdir / f"place_predictions_{r['tag']}.csv").exists()
-  # The training route keeps the plain tag.
-  assert reevaluation.evaluate_workdir(workdir)["tag"] == "synth_query_run"
 
 
 def test_a_place_network_on_a_route_of_another_map_is_refused(trained, tmp_path):
@@ -188,15 +186,16 @@ def test_a_place_network_on_a_route_of_another_map_is_refused(trained, tmp_path)
 
 
 def test_evaluate_nets_on_a_run_trained_on_says_so(trained):
+  """The training route keeps the plain tag `<name>_<run>`."""
   _, workdir, _ = trained
   r = _cli("experiments.evaluate_nets", "--workdir", str(workdir), "--run", "map_run")
   assert r.returncode == 0, r.stderr[-2000:]
   assert ("warning: synth_map_run: map_run is a run the network trained on (train_runs "
           "map_run): its scores are training scores") in r.stderr
+  assert (workdir / "results_synth_map_run.json").exists()
 
 
 def test_a_rerun_and_a_resume_keep_the_whole_training_time(trained, tmp_path):
-  import shutil
   from jtopo.train import loop
   route, workdir, first = trained
   assert first["train_time_s"] > 0
@@ -212,7 +211,6 @@ def test_a_rerun_and_a_resume_keep_the_whole_training_time(trained, tmp_path):
 
 
 def test_a_resume_without_config_json_is_checked_against_the_checkpoint(trained, tmp_path):
-  import shutil
   from jtopo.errors import ConfigError
   from jtopo.train import loop
   route, workdir, _ = trained

@@ -16,7 +16,7 @@ import stat
 import numpy as np
 import pytest
 
-from jtopo import geometry, metrics, poses
+from jtopo import geometry, poses
 from jtopo.data import keyframes
 from jtopo.data import route as route_lib
 from jtopo.errors import RouteError
