@@ -54,7 +54,7 @@ def _restore(handlers: dict):
     signal.signal(s, h)
 
 
-def parse_args(argv=None) -> argparse.Namespace:
+def build_parser() -> argparse.ArgumentParser:
   from jtopo import sim
 
   p = argparse.ArgumentParser(prog="python -m experiments.make_routes",
@@ -80,7 +80,23 @@ def parse_args(argv=None) -> argparse.Namespace:
                  help="render the map as shipped (default: manual doors open for good)")
   p.add_argument("--overwrite", action="store_true", help="replace an existing route folder")
   p.add_argument("--no-progress", action="store_true")
-  return p.parse_args(argv)
+  return p
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+  return build_parser().parse_args(argv)
+
+
+def _as_flag(e, parser: argparse.ArgumentParser):
+  """A `ConfigError` about a `RouteSpec` setting, with the key spelled as its flag
+  (`[train_runs]` -> `[--train-runs]`); other errors as they are."""
+  from jtopo.errors import ConfigError
+
+  flags = {a.dest: a.option_strings[0] for a in parser._actions if a.option_strings}
+  flags.update(map_name="--map", map="--map", query_conditions="--conditions")
+  if isinstance(e, ConfigError) and e.key in flags:
+    return ConfigError(e.path, e.reason, key=flags[e.key])
+  return e
 
 
 def _left_behind(out: pathlib.Path, replacing: bool) -> str:
@@ -103,7 +119,8 @@ def main(argv=None) -> int:
     from jtopo import sim
     from jtopo.errors import ConfigError, JtopoError, RouteError
 
-    args = parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
     out = pathlib.Path(args.out)
     try:
       if out.is_dir() and any(out.iterdir()):
@@ -122,7 +139,7 @@ def main(argv=None) -> int:
           train_conditions=args.train_conditions or "random", overwrite=args.overwrite,
           progress=not args.no_progress)
     except JtopoError as e:
-      print(f"error: {e}", file=sys.stderr)
+      print(f"error: {_as_flag(e, parser)}", file=sys.stderr)
       return 2
   except KeyboardInterrupt as e:
     signum = getattr(e, "signum", signal.SIGINT)

@@ -33,6 +33,14 @@ FORMATS = ("kitti", "tum", "route")
 # a matrix off by more than this is not a rotation.
 ROTATION_TOL = 1e-3
 
+# Largest position and angle a pose file may hold: beyond them, float32 arithmetic (the networks,
+# the fusion) overflows to inf and NaN. 1e8 m is well past any georeferenced coordinate.
+MAX_ABS_M = 1e8
+MAX_ABS_RAD = 1e6
+LIMITS = {"x_m": MAX_ABS_M, "y_m": MAX_ABS_M, "yaw_rad": MAX_ABS_RAD, "tx": MAX_ABS_M,
+          "ty": MAX_ABS_M, "tz": MAX_ABS_M}
+"""The bound of each named column, by its name in the file's header or documentation."""
+
 
 @dataclasses.dataclass(frozen=True)
 class RouteTrajectory:
@@ -60,6 +68,12 @@ class RouteTrajectory:
 
 def _lines(path) -> Iterator[tuple[int, list[str]]]:
   """Yields (1-based line number, fields) for each non-blank, non-comment line."""
+  for lineno, fields, _ in _lines_text(path):
+    yield lineno, fields
+
+
+def _lines_text(path) -> Iterator[tuple[int, list[str], str]]:
+  """`_lines` with each line's text as written (for messages that quote it)."""
   try:
     # utf-8-sig: a byte-order mark (as spreadsheet programs write) is not part of the header.
     with open(path, "r", encoding="utf-8-sig") as f:
@@ -67,13 +81,15 @@ def _lines(path) -> Iterator[tuple[int, list[str]]]:
         text = raw.strip()
         if not text or text.startswith("#"):
           continue
-        yield lineno, text.replace(",", " ").split()
+        yield lineno, text.replace(",", " ").split(), text
   except FileNotFoundError:
     raise PoseFileError(path, "file not found") from None
   except IsADirectoryError:
     raise PoseFileError(path, "is a directory, expected a pose file") from None
   except UnicodeDecodeError as e:
     raise PoseFileError(path, f"not a text file ({e.reason} at byte {e.start})") from None
+  except OSError as e:
+    raise PoseFileError(path, f"cannot read the file: {e.strerror or e}") from None
 
 
 # Frame ids and other integers are int64 everywhere; float notation (`12.0`, `1e3`) is exact only
@@ -129,13 +145,18 @@ def parse_floats(path, lineno: int, fields: Sequence[str], names=None,
     if not math.isfinite(v):
       raise PoseFileError(path, f"column {col + first_column}{name}: {text} is not finite",
                           line=lineno)
+    limit = LIMITS.get(names[col]) if names else None
+    if limit is not None and abs(v) > limit:
+      raise PoseFileError(path, f"column {col + first_column}{name}: {text} is beyond "
+                          f"{limit:g} in magnitude", line=lineno)
     values.append(v)
   return values
 
 
 def _check_rotation(path, lineno: int, R: np.ndarray, tol: float):
-  err = np.abs(R @ R.T - np.eye(3)).max()
-  if err > tol:
+  with np.errstate(over="ignore", invalid="ignore"):
+    err = np.abs(R @ R.T - np.eye(3)).max()
+  if not err <= tol:  # NaN too: entries so large that R Rᵀ overflows
     raise PoseFileError(path, f"rotation is not orthonormal (max |R Rᵀ - I| = {err:.3g} > {tol})",
                         line=lineno)
   det = np.linalg.det(R)
@@ -194,6 +215,10 @@ def read_kitti(path, *, rotation_tol: float = ROTATION_TOL):
       raise PoseFileError(path, f"expected {ncols} columns like the lines before, got "
                           f"{len(fields)}", line=lineno)
     rows.append(parse_floats(path, lineno, fields))
+    for col in range(len(fields) - 9, len(fields), 4):  # the translation, t_x t_y t_z
+      if abs(rows[-1][col]) > MAX_ABS_M:
+        raise PoseFileError(path, f"column {col + 1}: {fields[col]} (a translation) is beyond "
+                            f"{MAX_ABS_M:g} in magnitude", line=lineno)
     linenos.append(lineno)
   _require_rows(path, len(rows))
   data = np.asarray(rows, np.float64)
@@ -265,11 +290,11 @@ def read_route_csv(path) -> RouteTrajectory:
   """Reads a route CSV `frame,timestamp_s,x_m,y_m,yaw_rad` (header line required)."""
   frames, stamps, poses, linenos = [], [], [], []
   header_seen = False
-  for lineno, fields in _lines(path):
+  for lineno, fields, text in _lines_text(path):
     if not header_seen:
       if tuple(fields) != ROUTE_CSV_HEADER:
         raise PoseFileError(path, f"expected the header {','.join(ROUTE_CSV_HEADER)!r}, got "
-                            f"{','.join(fields)!r}", line=lineno)
+                            f"{text[:80]!r}", line=lineno)
       header_seen = True
       continue
     if len(fields) != 5:

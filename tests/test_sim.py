@@ -596,11 +596,11 @@ def test_cli_bad_out_and_seed_are_one_line(tmp_path, capsys):
       (["--out", str(a_file / "r")],
        f"error: {a_file / 'r'}: cannot create the route folder: {a_file} is a file"),
       (["--out", str(tmp_path / "r"), "--seed", "-1"],
-       "error: [seed]: seed=-1: must be a non-negative integer"),
+       "error: [--seed]: seed=-1: must be a non-negative integer"),
       (["--out", str(tmp_path / "r"), "--train-runs", "-1"],
-       "error: [train_runs]: train_runs=-1: must be a non-negative integer"),
+       "error: [--train-runs]: train_runs=-1: must be a non-negative integer"),
       (["--out", str(tmp_path / "r"), "--train-runs", "2", "--train-conditions", "rain"],
-       "error: [train_conditions]: unknown train conditions 'rain'; valid names: random, "
+       "error: [--train-conditions]: unknown train conditions 'rain'; valid names: random, "
        "clean, monsters, light, both"),
       (["--out", str(tmp_path / "stuff")],
        f"error: {tmp_path / 'stuff'}: exists and is not empty (pass --overwrite to replace it)"),

@@ -116,14 +116,16 @@ CONDITIONS: dict[str, Conditions] = {
 """Named query-run conditions: unchanged, with monsters, with dusk light and fog, both."""
 
 
-def resolve_conditions(c) -> Conditions:
-  """The `Conditions` of a name of `CONDITIONS`, a `Conditions` or a dict of its fields."""
+def resolve_conditions(c, key: str = "conditions") -> Conditions:
+  """The `Conditions` of a name of `CONDITIONS`, a `Conditions` or a dict of its fields.
+
+  `key` names the setting in the `ConfigError` of an unknown name."""
   if isinstance(c, Conditions):
     return c
   if isinstance(c, dict):
     return Conditions(**c)
   if c not in CONDITIONS:
     raise ConfigError(None, f"unknown conditions {c!r}; valid names: {', '.join(CONDITIONS)}",
-                      key="conditions")
+                      key=key)
   return CONDITIONS[c]
 

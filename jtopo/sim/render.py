@@ -31,11 +31,15 @@ from jtopo.sim.camera import (DEPTH_MAX_LEVEL, DEPTH_OFFSET_UNITS, DEPTH_SCALE_U
                               parse_size)
 from jtopo.sim.conditions import Conditions, resolve_conditions
 from jtopo.sim.planner import FreeSpace, RoutePlan, free_space, plan_route
-from jtopo.sim.trajectory import (MAP_RUN, QUERY_RUN, RunSpec, check_train_runs,
+from jtopo.sim.trajectory import (MAP_RUN, QUERY_RUN, TRAIN_STEP_M, RunSpec, check_train_runs,
                                   resolve_train_conditions, run_trajectory, train_run_name,
                                   train_run_settings)
 from jtopo.sim.wad import (EYE_HEIGHT_UNITS, METRES_PER_UNIT, TICRATE, MapGeometry, check_map,
                            load_map)
+
+# The most frames a run may have: 100k frames of 128x96 RGB are 3.7 GB of poses and PNGs in
+# memory while rendering, hours of rendering; beyond that a request is a typo.
+MAX_FRAMES = 100_000
 
 # Renderer version: part of the `default_route` cache key, bump it when the output changes.
 RENDERER_VERSION = 2
@@ -112,9 +116,19 @@ class RouteSpec:
       raise ConfigError(None, "give frames or length_m, not both", key="frames")
     if frames is not None and int(frames) < 2:
       raise ConfigError(None, f"frames={frames}: a route needs at least 2 frames", key="frames")
+    if frames is not None and int(frames) > MAX_FRAMES:
+      raise ConfigError(None, f"frames={frames}: at most {MAX_FRAMES} frames a run",
+                        key="frames")
     if length_m is not None and not (math.isfinite(float(length_m)) and float(length_m) > 0):
       raise ConfigError(None, f"length_m={length_m} must be positive and finite",
                         key="length_m")
+    if length_m is not None:
+      # The densest run (a training run's smallest step) has the most frames.
+      spacing = min(self.map_run.spacing_m, self.query_run.spacing_m, TRAIN_STEP_M[0])
+      if float(length_m) / spacing > MAX_FRAMES:
+        raise ConfigError(None, f"length_m={length_m}: at most {MAX_FRAMES * spacing:g} m "
+                          f"({MAX_FRAMES} frames a run at {spacing:g} m a frame)",
+                          key="length_m")
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
       raise ConfigError(None, f"seed={seed}: must be a non-negative integer", key="seed")
     for spec in (self.map_run, self.query_run):
@@ -125,8 +139,8 @@ class RouteSpec:
     return dataclasses.replace(
         self, map_name=check_map(self.wad, self.map_name), size=parse_size(self.size),
         depth=bool(self.depth), seed=int(seed), open_doors=bool(self.open_doors),
-        query_conditions=resolve_conditions(self.query_conditions),
-        map_conditions=resolve_conditions(self.map_conditions),
+        query_conditions=resolve_conditions(self.query_conditions, "query_conditions"),
+        map_conditions=resolve_conditions(self.map_conditions, "map_conditions"),
         train_runs=check_train_runs(self.train_runs),
         train_conditions=resolve_train_conditions(self.train_conditions))
 

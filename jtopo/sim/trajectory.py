@@ -141,11 +141,18 @@ def resolve_train_conditions(c):
   return c if c == "random" else resolve_conditions(c)
 
 
+# The most training runs a route may have (each is a full rendering of the mapping stretch).
+MAX_TRAIN_RUNS = 1000
+
+
 def check_train_runs(train_runs) -> int:
-  """`train_runs` as an int; a `ConfigError` unless it is a non-negative integer."""
+  """`train_runs` as an int; a `ConfigError` unless it is an integer in [0, MAX_TRAIN_RUNS]."""
   if (isinstance(train_runs, bool) or not isinstance(train_runs, (int, np.integer))
       or train_runs < 0):
     raise ConfigError(None, f"train_runs={train_runs}: must be a non-negative integer",
+                      key="train_runs")
+  if train_runs > MAX_TRAIN_RUNS:
+    raise ConfigError(None, f"train_runs={train_runs}: at most {MAX_TRAIN_RUNS} training runs",
                       key="train_runs")
   return int(train_runs)
 

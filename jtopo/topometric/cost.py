@@ -62,6 +62,11 @@ def _param(default, help_text: str, static: bool = False, **checks):
   return flax.struct.field(pytree_node=not static, default=default, metadata=meta)
 
 
+# The window's LOESS matrix and its Gram matrix are [t_w + 1, t_w + 1, 3] and a solve costs
+# O(t_w^2) a frame: about ten times the paper's 96 frames is the most a window holds.
+MAX_WINDOW = 1024
+
+
 @flax.struct.dataclass
 class FusionParams:
   """Parameters of the topometric fusion (floats are traced: changing them does not recompile).
@@ -144,13 +149,16 @@ class FusionParams:
                                   "before they re-localize [m] (0: at the first)", lo=0.0)
   learning_rate: float = _param(1.0, "factor on the sgd rate derived from the window's "
                                 "curvature", lo=0.0, open_lo=True)
-  window: int = _param(96, "t_w, free poses in the sliding window", static=True, lo=2)
+  window: int = _param(96, "t_w, free poses in the sliding window", static=True, lo=2,
+                       hi=MAX_WINDOW)
   stride: int = _param(24, "frames between two window solves (divides window)", static=True,
                        lo=1)
-  iterations: int = _param(8, "gradient steps per window solve", static=True, lo=0)
+  iterations: int = _param(8, "gradient steps per window solve", static=True, lo=0,
+                           hi=10_000)
   method: str = _param("sgd", "window solver", static=True, choices=("sgd", "lbfgs"))
-  memory_size: int = _param(8, "L-BFGS memory", static=True, lo=1)
-  linesearch_steps: int = _param(8, "L-BFGS zoom line-search steps", static=True, lo=1)
+  memory_size: int = _param(8, "L-BFGS memory", static=True, lo=1, hi=1000)
+  linesearch_steps: int = _param(8, "L-BFGS zoom line-search steps", static=True, lo=1,
+                                 hi=1000)
   span: float = _param(0.75, "LOESS span over the t_w + 1 window points", static=True, lo=0.0,
                        hi=1.0, open_lo=True)
   filter_neighbours: int = _param(24, "place filter: neighbours kept per state (node and "

@@ -124,7 +124,22 @@ def _float(path, lineno, name, text):
     raise FusionInputError(path, f"{name}: {text!r} is not a number", line=lineno) from None
   if not math.isfinite(v):
     raise FusionInputError(path, f"{name}: {text} is not finite", line=lineno)
+  limit = poses.LIMITS.get(name)
+  if limit is not None and abs(v) > limit:
+    raise FusionInputError(path, f"{name}: {text} is beyond {limit:g} in magnitude",
+                           line=lineno)
   return v
+
+
+def _check_magnitude(a: np.ndarray, name: str, what: str):
+  """Positions beyond `poses.MAX_ABS_M` or angles beyond `poses.MAX_ABS_RAD` (columns x, y,
+  yaw of `a` `[K, 3]`): the float32 solver would turn them into inf and NaN."""
+  limits = np.array([poses.MAX_ABS_M, poses.MAX_ABS_M, poses.MAX_ABS_RAD])
+  bad = (np.abs(a) > limits).any(axis=1)
+  if bad.any():
+    i = int(np.nonzero(bad)[0][0])
+    raise FusionInputError(None, f"{what} {i} is {a[i]}, beyond {poses.MAX_ABS_M:g} m or "
+                           f"{poses.MAX_ABS_RAD:g} rad in magnitude", key=name)
 
 
 def read_nodes_csv(path) -> Nodes:
@@ -202,6 +217,17 @@ def _where(det: Detections, i: int) -> dict:
   return {"line": line} if line is not None else {"key": f"detections[{i}]"}
 
 
+def _frames_text(frame_numbers: np.ndarray, frame: int) -> str:
+  """The odometry's frames for a message about `frame`, which is not one of them."""
+  n, first, last = len(frame_numbers), int(frame_numbers[0]), int(frame_numbers[-1])
+  if last - first + 1 == n:
+    return f"frames {first}..{last}"
+  k = int(np.searchsorted(frame_numbers, frame))
+  near = [int(frame_numbers[j]) for j in (k - 1, k) if 0 <= j < n]
+  return (f"{n} frames from {first} to {last}, not every frame; the nearest are "
+          + " and ".join(map(str, near)))
+
+
 def resolve_detections(det: Detections, frame_numbers, nodes: Nodes):
   """Maps detections' frame numbers and node ids to row indices, checking both exist.
 
@@ -222,7 +248,7 @@ def resolve_detections(det: Detections, frame_numbers, nodes: Nodes):
   if not ok.all():
     i = int(np.nonzero(~ok)[0][0])
     raise FusionInputError(det.path, f"frame {int(det.frames[i])} is not in the odometry "
-                           f"(frames {int(frame_numbers[0])}..{int(frame_numbers[-1])})",
+                           f"({_frames_text(frame_numbers, int(det.frames[i]))})",
                            **_where(det, i))
   ni = np.empty(len(det), np.int64)
   for i, n in enumerate(det.nodes.tolist()):
@@ -255,6 +281,7 @@ def check_increments(increments, name: str = "increments") -> np.ndarray:
     i = int(np.nonzero(bad)[0][0])
     raise FusionInputError(None, f"increment {i} (to frame {i + 1}) is not finite: {a[i]}",
                            key=name)
+  _check_magnitude(a, name, "increment")
   return a
 
 
@@ -270,6 +297,7 @@ def check_poses(poses, name: str, shape_text: str = "[K, 3]") -> np.ndarray:
   if bad.any():
     i = int(np.nonzero(bad)[0][0])
     raise FusionInputError(None, f"row {i} is not finite: {a[i]}", key=name)
+  _check_magnitude(a, name, "row")
   return a
 
 
@@ -305,6 +333,7 @@ def check_relative(relative, num_detections: int) -> np.ndarray:
     i = int(np.nonzero(bad)[0][0])
     raise FusionInputError(None, f"detection {i}: {a[i]} is neither a finite pose nor NaN "
                            "(not verified)", key="relative")
+  _check_magnitude(np.where(np.isnan(a), 0.0, a), "relative", "detection")
   return a
 
 
@@ -324,7 +353,13 @@ def check_detections(frame_index, node_index, probabilities, num_frames: int, nu
     raise FusionInputError(None, f"frame_index, node_index and probabilities differ in length: "
                            f"{len(fi)}, {len(ni)}, {len(p)}", key="detections")
   for name, a, n in (("frame_index", fi, num_frames), ("node_index", ni, num_nodes)):
-    bad = ~np.isfinite(a.astype(np.float64)) | (a != np.round(a)) | (a < 0) | (a >= n)
+    with np.errstate(invalid="ignore"):
+      whole = np.isfinite(a.astype(np.float64)) & (a == np.round(a))
+    if not whole.all():
+      i = int(np.nonzero(~whole)[0][0])
+      raise FusionInputError(None, f"detection {i}: {a[i]} is not a whole number (a row index "
+                             f"in [0, {n}))", key=name)
+    bad = (a < 0) | (a >= n)
     if bad.any():
       i = int(np.nonzero(bad)[0][0])
       raise FusionInputError(None, f"detection {i}: {a[i]} is not an index in [0, {n})",
