@@ -13,6 +13,7 @@ line or frame) and exits with status 2.
 from __future__ import annotations
 
 import argparse
+import pathlib
 import sys
 
 from jtopo.errors import JtopoError
@@ -68,8 +69,12 @@ def parse_args(argv=None) -> argparse.Namespace:
 def main(argv=None) -> int:
   a = parse_args(argv)
   from jtopo.data import convert
+  from jtopo.errors import RouteError
 
   try:
+    out = pathlib.Path(a.out)
+    if out.is_dir() and any(out.iterdir()) and not a.overwrite:
+      raise RouteError(out, "exists and is not empty (pass --overwrite to replace it)")
     if a.dataset == "kitti":
       route = convert.convert_kitti(a.root, a.sequence, a.out, frames=a.frames,
                                     query_sequence=a.query_sequence,

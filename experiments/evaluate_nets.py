@@ -33,6 +33,9 @@ def main(_):
   jtopo.enable_compilation_cache()
   rows = []
   try:
+    if not FLAGS.workdir:
+      raise JtopoError("--workdir: give at least one trained workdir (repeat --workdir for "
+                       "more)")
     for wd in FLAGS.workdir:
       for cond in (FLAGS.conditions or [None]):
         r = reevaluation.evaluate_workdir(wd, route=FLAGS.route, eval_run=FLAGS.run,

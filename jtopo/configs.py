@@ -68,7 +68,10 @@ def load_config_file(spec: str) -> ml_collections.ConfigDict:
     raise ConfigError(path, f"invalid Python: {e.msg}", line=e.lineno) from None
   if not hasattr(module, "get_config"):
     raise ConfigError(path, "defines no get_config(arg)")
-  config = module.get_config(arg)
+  try:
+    config = module.get_config(arg)
+  except ValueError as e:  # a variant the file does not know: its own message says which
+    raise ConfigError(path, f"get_config({arg!r}): {e}", key="config") from None
   if not isinstance(config, ml_collections.ConfigDict):
     raise ConfigError(path, f"get_config({arg!r}) returned {type(config).__name__}, expected "
                       f"an ml_collections.ConfigDict")

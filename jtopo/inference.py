@@ -75,6 +75,9 @@ def _check_inputs(fn_name: str, input_keys, arrays, image_hw=None) -> None:
         _warn_nonfinite(fn_name, key, bad)
     if key.startswith("depth"):
       continue
+    if x.shape[-1] != 3:
+      raise ValueError(f"{fn_name}: {key} must be RGB images [B, H, W, 3], got {x.shape[-1]} "
+                       f"channel(s) in shape {tuple(x.shape)}")
     if jnp.issubdtype(x.dtype, jnp.floating) and isinstance(x, jax.core.Tracer):
       # Traced values are unknown here: check them when the compiled function runs. Concrete
       # ones are checked by `layers.normalize_image` itself.
@@ -100,6 +103,8 @@ def make_predict_vo(model_def: pure.ModelDef, image_hw=None) -> Callable:
       raise TypeError(f"predict_vo takes the network's {len(keys)} inputs ({', '.join(keys)}) "
                       f"after state, got {len(inputs)}")
     _check_inputs("predict_vo", keys, inputs, image_hw)
+    if inputs[0].shape[0] == 0:  # an empty batch: no motion to predict (the shape is static)
+      return jnp.zeros((0, 4), jnp.float32)
     out, _ = pure.apply_model(model_def, state["params"], state["model_state"], inputs,
                               train=False)
     return out

@@ -130,6 +130,19 @@ def fusion_params(config):
     raise ConfigError(None, str(e), key="fusion") from None
 
 
+def check_config(config: ml_collections.ConfigDict) -> None:
+  """Checks what `run_topometric` checks before any work: the fusion parameters and each
+  network's config (`ConfigError` naming the key)."""
+  from jtopo.train import checks
+
+  fusion_params(config)
+  for name in ("vonet", "locnet"):
+    try:
+      checks.check_config(config[name])
+    except ConfigError as e:
+      raise ConfigError(e.path, e.reason, key=f"{name}.{e.key}" if e.key else name) from None
+
+
 def _row(name: str, gt, est, lengths) -> dict:
   err = np.linalg.norm(est[:, :2] - gt[:, :2], axis=1)
   return {"method": name, "max_error_m": float(np.max(err)),

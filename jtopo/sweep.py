@@ -91,6 +91,19 @@ def resolve_entry(config) -> Callable:
     raise ConfigError(None, f"entry {spec!r} cannot be imported: {e}", key="entry") from None
 
 
+def check_config(config) -> None:
+  """Checks a grid point's config as its entry point would before any work: the `check_config`
+  of the entry's module (`jtopo.train.checks` for `train_and_evaluate`), if it has one."""
+  entry = resolve_entry(config)
+  module = importlib.import_module(entry.__module__)
+  if entry.__name__ == "train_and_evaluate":
+    from jtopo.train import checks
+    module = checks
+  check = getattr(module, "check_config", None)
+  if check is not None:
+    check(config)
+
+
 def run_sweep(config_spec: str, sweeps: Sequence[str], workdir, *,
               base_overrides: Sequence[str] = (), say=print) -> dict:
   """Runs the grid; returns (and writes to `<workdir>/sweep.json`) all runs' results.
@@ -104,8 +117,19 @@ def run_sweep(config_spec: str, sweeps: Sequence[str], workdir, *,
   plans = []
   for combo in grid(parsed):
     config = configs.load(config_spec, list(base_overrides) + combo)  # checks every field first
+    try:
+      check_config(config)  # and every value, before any run trains
+    except ConfigError as e:
+      raise ConfigError(e.path, f"{e.reason} (grid point {' '.join(combo)})",
+                        key=e.key) from None
     plans.append((combo, config))
-  workdir.mkdir(parents=True, exist_ok=True)
+  from jtopo.train import workdir as workdir_lib
+  workdir_lib.check_folder(workdir, "--workdir")
+  try:
+    workdir.mkdir(parents=True, exist_ok=True)
+  except OSError as e:
+    raise ConfigError(workdir, f"cannot create the folder: {e.strerror or e}",
+                      key="--workdir") from None
   for i, (combo, config) in enumerate(plans):
     sub = workdir / run_name(combo)
     say(f"[sweep {i + 1}/{len(plans)}] {' '.join(combo)} -> {sub}")

@@ -122,6 +122,6 @@ def test_missing_and_malformed_maps(tmp_path):
 @pytest.mark.parametrize("kwargs", [{"d_th_m": 0.0}, {"min_spacing_m": -1.0},
                                     {"min_corr": 1.5}])
 def test_bad_parameters(loop_route, kwargs):
-  with pytest.raises(ArgumentError, match="key-frame selection needs") as e:
+  with pytest.raises(ArgumentError, match="must be") as e:
     keyframes.select_keyframes(loop_route, **kwargs)
-  assert e.value.arg == "keyframe_kwargs"
+  assert e.value.arg == next(iter(kwargs))

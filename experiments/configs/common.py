@@ -107,7 +107,10 @@ def base(model: str, method: str, variant: str) -> ml_collections.ConfigDict:
   c.train_runs = ("map_run",)
   c.eval_run = "query_run"
   c.eval_lengths_m = ()        # KITTI segment lengths; empty -> scaled to the route
-  c.keyframe_kwargs = ml_collections.ConfigDict()
+  # Key-frame selection (`jtopo.data.keyframes.select_keyframes`; these are its defaults, the
+  # paper's 1 m spacing), e.g. `--config.keyframe_kwargs.min_spacing_m=3.0`.
+  c.keyframe_kwargs = ml_collections.ConfigDict(
+      {"d_th_m": 1.5, "min_spacing_m": 1.0, "min_corr": 0.7, "descriptor_hw": (12, 16)})
   c.log_every_steps = 50
   c.checkpoint_every_steps = 1000
   c.keep_checkpoints = 3

@@ -204,6 +204,39 @@ class TopologicalMap:
                           fingerprint=stored_fp, params=params)
 
 
+SELECTION_DEFAULTS = {"d_th_m": 1.5, "min_spacing_m": 1.0, "min_corr": 0.7,
+                      "descriptor_hw": (12, 16)}
+"""The defaults of `select_keyframes`' selection arguments (the configs' `keyframe_kwargs`)."""
+
+
+def check_selection_args(**kwargs) -> None:
+  """Raises `ArgumentError` naming the first of `select_keyframes`' arguments out of range.
+
+  >>> check_selection_args(min_spacing_m=-1.0)
+  Traceback (most recent call last):
+  jtopo.errors.ArgumentError: must be a finite number >= 0 (metres), got -1.0
+  """
+  for name, v in kwargs.items():
+    if name not in SELECTION_DEFAULTS:
+      raise ArgumentError(name, f"is not a key-frame selection argument; known: "
+                          f"{', '.join(SELECTION_DEFAULTS)}")
+    if name == "descriptor_hw":
+      if not (isinstance(v, (tuple, list)) and len(v) == 2 and all(
+          isinstance(x, (int, np.integer)) and not isinstance(x, bool) and 1 <= x <= 1024
+          for x in v)):
+        raise ArgumentError(name, f"must be (height, width) in pixels, each in [1, 1024], "
+                            f"got {v!r}")
+      continue
+    if isinstance(v, bool) or not isinstance(v, (int, float, np.number)) or not np.isfinite(v):
+      raise ArgumentError(name, f"must be a finite number, got {v!r}")
+    if name == "d_th_m" and not v > 0:
+      raise ArgumentError(name, f"must be a positive number (metres), got {v!r}")
+    if name == "min_spacing_m" and not v >= 0:
+      raise ArgumentError(name, f"must be a finite number >= 0 (metres), got {v!r}")
+    if name == "min_corr" and not -1 <= v <= 1:
+      raise ArgumentError(name, f"must be in [-1, 1], got {v!r}")
+
+
 def select_keyframes(route: route_lib.Route, *, d_th_m: float = 1.5, min_spacing_m: float = 1.0,
                      min_corr: float = 0.7, descriptor_hw: tuple[int, int] = (12, 16),
                      map_run: str = "map_run") -> TopologicalMap:
@@ -231,10 +264,8 @@ def select_keyframes(route: route_lib.Route, *, d_th_m: float = 1.5, min_spacing
   >>> bool(np.all(np.diff(tm.node_poses[:, 0]) >= 1.0)), tm.labels["map_run"].shape
   (True, (30,))
   """
-  if not (d_th_m > 0 and min_spacing_m >= 0 and -1 <= min_corr <= 1):
-    raise ArgumentError("keyframe_kwargs", f"key-frame selection needs d_th_m > 0, "
-                        f"min_spacing_m >= 0 and min_corr in [-1, 1]; got {d_th_m}, "
-                        f"{min_spacing_m}, {min_corr}")
+  check_selection_args(d_th_m=d_th_m, min_spacing_m=min_spacing_m, min_corr=min_corr,
+                       descriptor_hw=descriptor_hw)
   trav = route[map_run]
   poses = trav.poses
 

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import os
 import pathlib
 import shutil
@@ -300,6 +301,43 @@ class Route:
                  intrinsics=meta.get("intrinsics"), traversals=traversals, meta=meta)
 
 
+INTRINSICS_KEYS = ("fx", "fy", "cx", "cy")
+
+
+def _number(v) -> bool:
+  return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _check_fields(path: pathlib.Path, meta: dict) -> None:
+  """The optional fields of `route.json`: of the right type where present (`RouteError`)."""
+  if not all(isinstance(t, str) and t for t in meta["traversals"]):
+    raise RouteError(path, f"expected a list of traversal names, got {meta['traversals']!r}"[:200],
+                     key="traversals")
+  version = meta.get("format_version", FORMAT_VERSION)
+  if isinstance(version, bool) or not isinstance(version, int):
+    raise RouteError(path, f"expected an integer, got {version!r}"[:200], key="format_version")
+  if "source" in meta and not isinstance(meta["source"], str):
+    raise RouteError(path, f"expected a string, got {meta['source']!r}"[:200], key="source")
+  mpu = meta.get("metres_per_unit", 1.0)
+  if not (_number(mpu) and mpu > 0):
+    raise RouteError(path, f"expected a positive number, got {mpu!r}"[:200],
+                     key="metres_per_unit")
+  k = meta.get("intrinsics")
+  if k is None:
+    return
+  if not isinstance(k, dict):
+    raise RouteError(path, f"expected null or an object with {', '.join(INTRINSICS_KEYS)}, "
+                     f"got {k!r}"[:200], key="intrinsics")
+  for name in INTRINSICS_KEYS + ("width", "height"):
+    if name not in k:
+      if name in INTRINSICS_KEYS:
+        raise RouteError(path, "missing required field", key=f"intrinsics.{name}")
+      continue
+    if not _number(k[name]):
+      raise RouteError(path, f"expected a finite number, got {k[name]!r}"[:200],
+                       key=f"intrinsics.{name}")
+
+
 def read_route_json(root) -> dict:
   """Reads and checks `<root>/route.json`."""
   root = pathlib.Path(root)
@@ -309,9 +347,13 @@ def read_route_json(root) -> dict:
   if not path.exists():
     raise RouteError(path, "missing: not a route folder (or rendering never started)")
   try:
-    meta = json.loads(path.read_text())
+    meta = json.loads(path.read_text(encoding="utf-8"))
   except json.JSONDecodeError as e:
     raise RouteError(path, f"invalid JSON: {e.msg}", line=e.lineno) from None
+  except UnicodeDecodeError as e:
+    raise RouteError(path, f"not UTF-8 text ({e.reason} at byte {e.start})") from None
+  except OSError as e:
+    raise RouteError(path, f"cannot read the file: {e.strerror or e}") from None
   if not isinstance(meta, dict):
     raise RouteError(path, "expected a JSON object")
   for key, typ in (("name", str), ("traversals", list), ("complete", bool)):
@@ -319,6 +361,7 @@ def read_route_json(root) -> dict:
       raise RouteError(path, "missing required field", key=key)
     if not isinstance(meta[key], typ):
       raise RouteError(path, f"expected {typ.__name__}, got {type(meta[key]).__name__}", key=key)
+  _check_fields(path, meta)
   version = meta.get("format_version", FORMAT_VERSION)
   if version > FORMAT_VERSION:
     raise RouteError(path, f"format_version {version} is newer than this jtopo reads "

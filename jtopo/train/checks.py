@@ -18,14 +18,15 @@ import jax
 import ml_collections
 
 from jtopo import errors, models
-from jtopo.data import augment, pipeline
+from jtopo.data import augment, keyframes, pipeline
 from jtopo.errors import ConfigError
 from jtopo.models import checks as model_checks
 from jtopo.train import optim, tasks
 
 # The config key of a data-library argument, where the names differ.
 _ARGUMENT_KEYS = {"source": "train_runs", "shard_index": "batch_size",
-                  "intrinsics": "turn_deg"}
+                  "intrinsics": "turn_deg",
+                  **{k: f"keyframe_kwargs.{k}" for k in keyframes.SELECTION_DEFAULTS}}
 
 
 def config_errors(**keys: str):
@@ -93,6 +94,8 @@ def check_config(config: ml_collections.ConfigDict) -> None:
   check_train_runs(config)
   _check_model(config)
   make_augmentation(config)
+  with config_errors():
+    keyframes.check_selection_args(**dict(config.keyframe_kwargs))
   optim.check_schedule(config.lr_schedule)
   if config.label_sigma_m > 0 and task.name != "place":
     raise ConfigError(None, f"soft place targets are for place models; {config.model!r} "

@@ -74,9 +74,15 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir, *,
   """
   t_start = time.time()
   checks.check_config(config)
+  fresh = not pathlib.Path(workdir).expanduser().exists() if workdir else False
   workdir = workdir_lib.prepare(workdir)
-  with workdir_lib.exclusive(workdir):
-    return _train_and_evaluate(config, workdir, t_start, allow_config_change, resume_step)
+  try:
+    with workdir_lib.exclusive(workdir):
+      return _train_and_evaluate(config, workdir, t_start, allow_config_change, resume_step)
+  except BaseException:
+    if fresh and jax.process_index() == 0:
+      workdir_lib.remove_if_unused(workdir)
+    raise
 
 
 def _train_and_evaluate(config, workdir: pathlib.Path, t_start: float,

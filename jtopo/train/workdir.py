@@ -37,6 +37,7 @@ import numpy as np
 from jax.experimental import multihost_utils
 
 from jtopo import atomic, checkpoints, configs, inference
+from jtopo.data import keyframes
 from jtopo.errors import ConfigError
 
 LOCK_FILE = ".lock"
@@ -60,11 +61,34 @@ CHANGEABLE = ("num_steps", "num_epochs", "eval_batch_size", "eval_run", "eval_le
 
 # ----------------------------------------------------------------------------- the folder
 
+def check_folder(path: pathlib.Path, key: str) -> None:
+  """`ConfigError` naming `key` where `path` is a file, or lies under one."""
+  if path.exists() and not path.is_dir():
+    raise ConfigError(path, "is a file, not a folder", key=key)
+  above = next((p for p in path.parents if p.exists()), None)
+  if above is not None and not above.is_dir():
+    raise ConfigError(path, f"cannot create the folder: {above} is a file", key=key)
+
+
+def remove_if_unused(path: pathlib.Path) -> None:
+  """Removes the workdir `path` if it holds nothing but the lock: a run refused before it
+  wrote anything leaves no folder behind."""
+  try:
+    entries = [e.name for e in path.iterdir()]
+    if set(entries) <= {LOCK_FILE}:
+      for name in entries:
+        (path / name).unlink()
+      path.rmdir()
+  except OSError:
+    pass  # another process wrote into it meanwhile: it stays
+
+
 def prepare(workdir) -> pathlib.Path:
   """The absolute workdir, created; `ConfigError` if it cannot be written."""
   if not workdir:
     raise ConfigError(None, "no workdir given", key="workdir")
   path = pathlib.Path(workdir).expanduser().absolute()
+  check_folder(path, "workdir")
   try:
     path.mkdir(parents=True, exist_ok=True)
     probe = path / f".write-test-{os.getpid()}"
@@ -185,6 +209,10 @@ def read_config(workdir) -> dict:
   if isinstance(config, dict) and "model" in config:
     config.setdefault("label_sigma_m", 0.0)
     config.setdefault("turn_deg", 0.0)
+    # An empty `keyframe_kwargs` selected key-frames with `select_keyframes`' defaults.
+    if config.get("keyframe_kwargs", {}) == {}:
+      config["keyframe_kwargs"] = {k: list(v) if isinstance(v, tuple) else v
+                                   for k, v in keyframes.SELECTION_DEFAULTS.items()}
   changes = workdir / CONFIG_CHANGES
   if changes.exists():
     for row in _read_json_lines(changes):

@@ -10,7 +10,7 @@ import numpy as np
 from jtopo import geometry
 from jtopo import poses as poses_lib
 from jtopo.data import route as route_lib
-from jtopo.data.convert.common import camera_to_body, level_world, natural_key, write_traversal
+from jtopo.data.convert.common import open_text, camera_to_body, level_world, natural_key, write_traversal
 from jtopo.errors import PoseFileError
 
 CAMBRIDGE_FIELDS = ("image", "X", "Y", "Z", "W", "P", "Q", "R")
@@ -30,7 +30,7 @@ def read_cambridge_split(path) -> tuple[list[str], np.ndarray]:
   if not os.path.exists(path):
     raise PoseFileError(path, "file not found")
   names, poses = [], []
-  with open(path, encoding="utf-8") as f:
+  with open_text(path) as f:
     lines = f.read().splitlines()
   for lineno, raw in enumerate(lines, start=1):
     if lineno <= 3 or not raw.strip():

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import io
 import os
 import re
 from typing import Sequence
@@ -14,6 +15,32 @@ from jtopo.errors import ImageError, PoseFileError
 
 # Body axes (x forward, y left, z up) in camera-optical coordinates (x right, y down, z forward).
 _R_CAM_BODY = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]])
+
+
+def open_text(path) -> io.StringIO:
+  """A dataset's text file (a pose list, a calibration) for reading, decoded as UTF-8.
+
+  Raises:
+    PoseFileError: naming the file where it is missing, a folder, or not text, and the line
+      of a byte that is not UTF-8.
+  """
+  path = os.fspath(path)
+  try:
+    with open(path, "rb") as f:
+      data = f.read()
+  except FileNotFoundError:
+    raise PoseFileError(path, "file not found") from None
+  except IsADirectoryError:
+    raise PoseFileError(path, "is a directory, expected a text file") from None
+  except OSError as e:
+    raise PoseFileError(path, f"cannot read the file: {e.strerror or e}") from None
+  try:
+    return io.StringIO(data.decode("utf-8-sig"))
+  except UnicodeDecodeError as e:
+    line = data.count(b"\n", 0, e.start) + 1
+    column = e.start - data.rfind(b"\n", 0, e.start)
+    raise PoseFileError(path, f"not UTF-8 text (byte 0x{data[e.start]:02X} at column {column})",
+                        line=line) from None
 
 
 def read_image(path, *, gray_ok: bool = True) -> np.ndarray:

@@ -11,7 +11,7 @@ import numpy as np
 from jtopo import geometry
 from jtopo import poses as poses_lib
 from jtopo.data import route as route_lib
-from jtopo.data.convert.common import write_traversal
+from jtopo.data.convert.common import open_text, write_traversal
 from jtopo.errors import PoseFileError
 
 FLOC_HEADER = ("image", "timestamp_s", "x", "y", "z", "qw", "qx", "qy", "qz")
@@ -31,7 +31,7 @@ def read_floc_nodes(path) -> tuple[list[str], np.ndarray, np.ndarray]:
     raise PoseFileError(path, "file not found")
   names, stamps, poses, linenos = [], [], [], []
   header = None
-  with open(path, encoding="utf-8") as f:
+  with open_text(path) as f:
     for lineno, raw in enumerate(f, start=1):
       text = raw.strip()
       if not text or text.startswith("#"):

@@ -13,7 +13,7 @@ import numpy as np
 from jtopo import geometry
 from jtopo import poses as poses_lib
 from jtopo.data import route as route_lib
-from jtopo.data.convert.common import (frame_selection, read_image, scaled_intrinsics,
+from jtopo.data.convert.common import (open_text, frame_selection, read_image, scaled_intrinsics,
                                        write_traversal)
 from jtopo.errors import ConfigError, PoseFileError, RouteError
 
@@ -30,7 +30,7 @@ def read_kitti_calib(path) -> dict[str, np.ndarray]:
   if not os.path.exists(path):
     raise PoseFileError(path, "calibration file not found")
   out, unlabelled = {}, 0
-  with open(path, encoding="utf-8") as f:
+  with open_text(path) as f:
     for lineno, raw in enumerate(f, start=1):
       text = raw.strip()
       if not text:

@@ -12,7 +12,7 @@ import numpy as np
 from jtopo import geometry
 from jtopo import poses as poses_lib
 from jtopo.data import route as route_lib
-from jtopo.data.convert.common import (camera_to_body, level_world, read_image, scaled_intrinsics,
+from jtopo.data.convert.common import (open_text, camera_to_body, level_world, read_image, scaled_intrinsics,
                                        write_traversal)
 from jtopo.errors import PoseFileError, RouteError
 
@@ -33,7 +33,7 @@ def _read_tum_list(path) -> tuple[np.ndarray, list[str]]:
   path = os.fspath(path)
   if not os.path.exists(path):
     raise PoseFileError(path, "file not found")
-  with open(path, encoding="utf-8") as f:
+  with open_text(path) as f:
     for lineno, raw in enumerate(f, start=1):
       text = raw.strip()
       if not text or text.startswith("#"):
