@@ -44,6 +44,11 @@ def _check_out(args) -> str | None:
     return f"error: {args.out}: --out is the input file; choose another path"
   parent = os.path.dirname(out)
   if not os.path.isdir(parent):
+    above = parent
+    while not os.path.exists(above):
+      above = os.path.dirname(above)
+    if not os.path.isdir(above):
+      return f"error: {args.out}: {above} is a file, not a folder"
     return f"error: {args.out}: the folder {parent} does not exist"
   if not os.access(parent, os.W_OK):
     return f"error: {args.out}: the folder {parent} is not writable"

@@ -153,7 +153,7 @@ def test_cli_prints_one_line_and_exits_2(case, tmp_path):
                           f"--workdir={tmp_path}/w"),
                          r"experiments/configs/nope.py: config file not found"),
       "unwritable_workdir": (_vonet(f"--workdir={blocker}/w"),
-                             rf"{blocker}/w \[workdir\]: workdir is not writable"),
+                             rf"{blocker}/w \[workdir\]: cannot create the folder: {blocker} is a file"),
       "missing_route": (_vonet(f"--config.route={tmp_path}/no_route", f"--workdir={tmp_path}/w"),
                         rf"{tmp_path}/no_route"),
       "locnet_group_override": (("experiments.locnet", "--config",
@@ -162,7 +162,7 @@ def test_cli_prints_one_line_and_exits_2(case, tmp_path):
                                 r"\[model_kwargs\]: is a group of fields"),
       "make_routes_size": (("experiments.make_routes", "--out", str(tmp_path / "r"),
                             "--size", "100x100"),
-                           r"\[size\]: size 100x100: ViZDoom frames are 4:3"),
+                           r"\[--size\]: size 100x100: ViZDoom frames are 4:3"),
       "half_set_cluster_env": (_vonet(f"--workdir={tmp_path}/w"),
                                r"\[JAX_NUM_PROCESSES\]: the coordinator address is set "
                                r"\(127.0.0.1:1\), so JAX_NUM_PROCESSES must be an integer"),

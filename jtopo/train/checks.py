@@ -120,6 +120,11 @@ RANGES = (
 )
 
 
+# Soft place targets narrower than this are one-hot targets, and far narrower ones underflow
+# (exp(-d² / 2σ²) is 0 for every node, itself included: 0 / 0).
+MIN_LABEL_SIGMA_M = 0.01
+
+
 def _interval(lo, hi, lo_in, hi_in) -> str:
   if hi == math.inf:
     return f">= {lo:g}" if lo_in else f"> {lo:g}" if lo else "positive"
@@ -134,6 +139,10 @@ def _check_ranges(config) -> None:
     if not ok:
       raise ConfigError(None, f"must be {_interval(lo, hi, lo_in, hi_in)}, got {config[key]}",
                         key=key)
+  if 0 < config.label_sigma_m < MIN_LABEL_SIGMA_M:
+    raise ConfigError(None, f"must be 0 (one-hot targets) or at least {MIN_LABEL_SIGMA_M:g} m "
+                      f"(key-frames lie metres apart), got {config.label_sigma_m}",
+                      key="label_sigma_m")
   for v in config.eval_lengths_m:
     if not (isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
             and v > 0):
