@@ -168,7 +168,12 @@ def fuse_files(odometry, nodes, detections, out, mode: str = "default",
 
   `out` is checked first (`check_output`), so a bad output path costs no fusion.
   """
-  check_output(out, {"--odometry": odometry, "--nodes": nodes, "--detections": detections})
+  inputs = {"--odometry": odometry, "--nodes": nodes, "--detections": detections}
+  check_output(out, inputs)
+  for flag, path in inputs.items():
+    if not os.path.isfile(path):
+      what = "is a directory, expected a CSV file" if os.path.isdir(path) else "file not found"
+      raise FusionInputError(path, what, key=flag)
   vo = poses.read_route_csv(odometry)
   if len(vo) < 2:
     raise FusionInputError(odometry, "needs at least 2 poses to fuse")

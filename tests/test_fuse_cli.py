@@ -236,7 +236,7 @@ def test_every_fusion_param_is_a_flag():
     (["--odo-weight-tr", "0"], "error: --odo-weight-tr: must be in (0, inf), got 0\n"),
     (["--filter-init-sigma-m=-inf"], "error: --filter-init-sigma-m: must be in (0, inf), got "
      "-inf\n"),
-    (["--window", "1"], "error: --window: must be in [2, inf), got 1\n"),
+    (["--window", "1"], "error: --window: must be in [2, 1024], got 1\n"),
 ])
 def test_a_bad_parameter_is_one_line_naming_its_flag(tmp_path, capsys, no_fusion, flags,
                                                      message):

@@ -939,4 +939,4 @@ def test_kitti_benchmark_refuses_a_bad_parameter(capsys):
   from experiments.benchmarks import fusion_kitti
 
   assert fusion_kitti.main(["--set", "window=1"]) == 2
-  assert capsys.readouterr().err == "error: [--set]: window: must be in [2, inf), got 1\n"
+  assert capsys.readouterr().err == "error: [--set]: window: must be in [2, 1024], got 1\n"

@@ -65,6 +65,9 @@ def _param(default, help_text: str, static: bool = False, **checks):
 # The window's LOESS matrix and its Gram matrix are [t_w + 1, t_w + 1, 3] and a solve costs
 # O(t_w^2) a frame: about ten times the paper's 96 frames is the most a window holds.
 MAX_WINDOW = 1024
+# The largest traced parameter: float32 holds 3.4e38, and the cost multiplies parameters with
+# squared residuals and with each other.
+FLOAT32_PARAM_LIMIT = 1e30
 
 
 @flax.struct.dataclass
@@ -91,7 +94,7 @@ class FusionParams:
                                    lo=0.0, open_lo=True)
   odo_robust_scale: float = _param(1.0, "Cauchy kernel scale of O's whitened step "
                                    "errors, in standard deviations (inf: Gaussian)", lo=0.0,
-                                   open_lo=True, allow_inf=True)
+                                   hi=1e6, open_lo=True, allow_inf=True)
   odo_failure_factor: float = _param(4.0, "a VO step this many times the typical step is a "
                                      "tracking failure, replaced by the typical step straight "
                                      "ahead (inf: off)", lo=1.0, open_lo=True, allow_inf=True)
@@ -110,7 +113,7 @@ class FusionParams:
                                      "verified where the detections are metric (their "
                                      "verification failed)", lo=0.0, hi=1.0)
   robust_scale: float = _param(3.0, "Cauchy kernel scale of the place terms, in standard "
-                               "deviations", lo=0.0, open_lo=True)
+                               "deviations", lo=0.0, hi=1e6, open_lo=True)
   filter_obs_gain: float = _param(30.0, "place filter: likelihood gain of a detection "
                                   "(1 + gain * probability)", lo=0.0)
   filter_obs_sigma: float = _param(0.7, "place filter: blur of a detection over neighbouring "
@@ -148,7 +151,7 @@ class FusionParams:
   reset_persist_m: float = _param(5.0, "far near-certain matches must go on for this travel "
                                   "before they re-localize [m] (0: at the first)", lo=0.0)
   learning_rate: float = _param(1.0, "factor on the sgd rate derived from the window's "
-                                "curvature", lo=0.0, open_lo=True)
+                                "curvature", lo=0.0, hi=100.0, open_lo=True)
   window: int = _param(96, "t_w, free poses in the sliding window", static=True, lo=2,
                        hi=MAX_WINDOW)
   stride: int = _param(24, "frames between two window solves (divides window)", static=True,
@@ -196,6 +199,12 @@ class FusionParams:
         raise ValueError(f"{f.name}: must be a number, got {v!r}") from None
       if math.isnan(x) or (math.isinf(x) and not meta.get("allow_inf")):
         raise ValueError(f"{f.name}: must be a finite number, got {x:g}")
+      if math.isinf(x):
+        continue  # allowed: the term is off
+      if f.metadata.get("pytree_node", True) and abs(x) > FLOAT32_PARAM_LIMIT:
+        # Traced parameters are float32: beyond this, products with them overflow to inf.
+        raise ValueError(f"{f.name}: must be at most {FLOAT32_PARAM_LIMIT:g} in magnitude "
+                         f"(the fusion computes in float32), got {x:g}")
       lo, hi = meta.get("lo"), meta.get("hi")
       bad_lo = lo is not None and (x < lo or (meta.get("open_lo") and x == lo))
       bad_hi = hi is not None and (x > hi or (meta.get("open_hi") and x == hi))
