@@ -44,6 +44,7 @@ import time
 
 import numpy as np
 
+from experiments import cli
 from jtopo import atomic, geometry, metrics
 from jtopo.errors import JtopoError
 
@@ -375,11 +376,11 @@ def check_json_path(route, path) -> None:
 def main(argv=None) -> int:
   p = argparse.ArgumentParser(prog="python -m experiments.classical", description=__doc__,
                               formatter_class=argparse.RawDescriptionHelpFormatter)
-  p.add_argument("--route", default="", help="route folder (default: the quick default route)")
+  p.add_argument("--route", default=None, type=cli.path, help="route folder (default: the quick default route)")
   p.add_argument("--run", default="query_run")
   p.add_argument("--no-vo", action="store_true", help="place recognition only")
-  p.add_argument("--json", default="", help="write the rows to this JSON file")
-  p.add_argument("--fuse-inputs", default="", metavar="DIR",
+  p.add_argument("--json", default=None, type=cli.path, help="write the rows to this JSON file")
+  p.add_argument("--fuse-inputs", default=None, type=cli.path, metavar="DIR",
                  help="write the run's odometry and place probabilities as experiments.fuse "
                       "inputs into DIR (see above; --json also gets their summary); "
                       "vo_orb_mono.csv takes its step lengths from the ground truth, so it "

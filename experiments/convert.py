@@ -16,6 +16,7 @@ import argparse
 import pathlib
 import sys
 
+from experiments import cli
 from jtopo.errors import JtopoError
 
 
@@ -39,31 +40,35 @@ def _size(text: str | None):
 
 
 def parse_args(argv=None) -> argparse.Namespace:
+  return build_parser().parse_args(argv)
+
+
+def build_parser() -> argparse.ArgumentParser:
   p = argparse.ArgumentParser(prog="python -m experiments.convert",
                               description=__doc__.split("\n")[0])
   sub = p.add_subparsers(dest="dataset", required=True)
   common = argparse.ArgumentParser(add_help=False)
-  common.add_argument("--out", required=True, help="the route folder to write")
+  common.add_argument("--out", required=True, type=cli.path, help="the route folder to write")
   common.add_argument("--size", type=_size, help="resize frames to WIDTHxHEIGHT")
   common.add_argument("--overwrite", action="store_true")
   k = sub.add_parser("kitti", parents=[common], help="KITTI odometry")
-  k.add_argument("--root", required=True, help="holds sequences/ and poses/ (or a clip folder)")
+  k.add_argument("--root", required=True, type=cli.path, help="holds sequences/ and poses/ (or a clip folder)")
   k.add_argument("--sequence", required=True)
   k.add_argument("--frames", type=_range, help="START:STOP[:STEP] of the mapping run")
   k.add_argument("--query-sequence", help="sequence of the query run (may be the same)")
   k.add_argument("--query-frames", type=_range)
   k.add_argument("--camera", choices=("gray", "color"), default="gray")
   t = sub.add_parser("tum", parents=[common], help="TUM RGB-D (one traversal a sequence)")
-  t.add_argument("--sequence", action="append", required=True, help="a sequence folder")
+  t.add_argument("--sequence", action="append", required=True, type=cli.path, help="a sequence folder")
   t.add_argument("--no-depth", action="store_true")
   t.add_argument("--max-diff-s", type=float, default=0.02, help="association tolerance")
   c = sub.add_parser("cambridge", parents=[common], help="Cambridge Landmarks (train/test)")
-  c.add_argument("--scene", required=True)
+  c.add_argument("--scene", required=True, type=cli.path)
   c.add_argument("--no-level", action="store_true", help="keep the SfM world's z as up")
   f = sub.add_parser("floc", parents=[common], help="FLOC-like <root>/<run>/nodes.csv")
-  f.add_argument("--root", required=True)
+  f.add_argument("--root", required=True, type=cli.path)
   f.add_argument("--runs", nargs="+", default=["map_run", "query_run"])
-  return p.parse_args(argv)
+  return p
 
 
 def main(argv=None) -> int:
@@ -90,7 +95,7 @@ def main(argv=None) -> int:
       route = convert.convert_floc(a.root, a.out, runs=a.runs, size=a.size,
                                    overwrite=a.overwrite)
   except JtopoError as e:
-    print(f"error: {e}", file=sys.stderr)
+    print(f"error: {cli.as_flag(e, build_parser())}", file=sys.stderr)
     return 2
   from jtopo import metrics
 

@@ -17,6 +17,7 @@ import argparse
 import os
 import sys
 
+from experiments import cli
 from jtopo import geometry, poses
 from jtopo.errors import JtopoError
 
@@ -26,10 +27,10 @@ EXPORT_FORMATS = ("tum", "kitti", "route")
 def parse_args(argv=None) -> argparse.Namespace:
   p = argparse.ArgumentParser(prog="python -m experiments.export_trajectory",
                               description=__doc__.split("\n\n")[0])
-  p.add_argument("--traj", required=True,
+  p.add_argument("--traj", required=True, type=cli.path,
                  help="route CSV to export (frame,timestamp_s,x_m,y_m,yaw_rad)")
   p.add_argument("--format", required=True, choices=EXPORT_FORMATS, help="the file to write")
-  p.add_argument("--out", required=True, help="file to write")
+  p.add_argument("--out", required=True, type=cli.path, help="file to write")
   p.add_argument("--axes", choices=sorted(geometry.PROJECTIONS), default=None,
                  help="SE(2) -> SE(3) embedding (default: kitti for --format kitti, z_up for tum)")
   return p.parse_args(argv)

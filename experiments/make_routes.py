@@ -55,13 +55,14 @@ def _restore(handlers: dict):
 
 
 def build_parser() -> argparse.ArgumentParser:
+  from experiments import cli
   from jtopo import sim
 
   p = argparse.ArgumentParser(prog="python -m experiments.make_routes",
                               description=__doc__.split("\n")[0])
   p.add_argument("--wad", default="freedoom2", help=f"one of {', '.join(sim.WADS)}")
   p.add_argument("--map", dest="map_name", default="MAP01", help="e.g. MAP01 or E1M1")
-  p.add_argument("--out", required=True, help="the route folder to write")
+  p.add_argument("--out", required=True, type=cli.path, help="the route folder to write")
   n = p.add_mutually_exclusive_group()
   n.add_argument("--frames", type=int, help="frames of the mapping run")
   n.add_argument("--length-m", type=float, help="route length in metres (default: one lap)")
@@ -85,18 +86,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 def parse_args(argv=None) -> argparse.Namespace:
   return build_parser().parse_args(argv)
-
-
-def _as_flag(e, parser: argparse.ArgumentParser):
-  """A `ConfigError` about a `RouteSpec` setting, with the key spelled as its flag
-  (`[train_runs]` -> `[--train-runs]`); other errors as they are."""
-  from jtopo.errors import ConfigError
-
-  flags = {a.dest: a.option_strings[0] for a in parser._actions if a.option_strings}
-  flags.update(map_name="--map", map="--map", query_conditions="--conditions")
-  if isinstance(e, ConfigError) and e.key in flags:
-    return ConfigError(e.path, e.reason, key=flags[e.key])
-  return e
 
 
 def _left_behind(out: pathlib.Path, replacing: bool) -> str:
@@ -139,7 +128,10 @@ def main(argv=None) -> int:
           train_conditions=args.train_conditions or "random", overwrite=args.overwrite,
           progress=not args.no_progress)
     except JtopoError as e:
-      print(f"error: {_as_flag(e, parser)}", file=sys.stderr)
+      from experiments import cli
+      flag = cli.as_flag(e, parser, map_name="--map", map="--map",
+                         query_conditions="--conditions")
+      print(f"error: {flag}", file=sys.stderr)
       return 2
   except KeyboardInterrupt as e:
     signum = getattr(e, "signum", signal.SIGINT)

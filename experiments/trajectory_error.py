@@ -33,6 +33,7 @@ import sys
 
 import numpy as np
 
+from experiments import cli
 from jtopo import atomic, geometry, metrics, poses
 from jtopo.errors import JtopoError, LocatedError, PoseFileError
 
@@ -76,8 +77,8 @@ def _seconds(text: str) -> float:
 def parse_args(argv=None):
   p = argparse.ArgumentParser(prog="python -m experiments.trajectory_error", description=__doc__,
                               formatter_class=argparse.RawDescriptionHelpFormatter)
-  p.add_argument("--gt", required=True, help="ground-truth pose file")
-  p.add_argument("--est", required=True, help="estimated pose file (same frames)")
+  p.add_argument("--gt", required=True, type=cli.path, help="ground-truth pose file")
+  p.add_argument("--est", required=True, type=cli.path, help="estimated pose file (same frames)")
   p.add_argument("--format", choices=poses.FORMATS, default=None,
                  help="pose file format of both files (default: guessed from each file)")
   p.add_argument("--se2", action="store_true",
@@ -100,7 +101,7 @@ def parse_args(argv=None):
   p.add_argument("--decompose", action="store_true",
                  help="also score the estimate with the true heading changes and with the true "
                       "translations (SE(2) trajectories)")
-  p.add_argument("--json", default=None, help="write the results to this JSON file")
+  p.add_argument("--json", default=None, type=cli.path, help="write the results to this JSON file")
   return p.parse_args(argv)
 
 

@@ -140,7 +140,10 @@ class Tries:
     before = _digest(self.inputs)
     rc, _, err = _call(main, list(argv))
     self.count += 1
-    names = [flag, *[os.fspath(p) for p in paths], *[a for a in argv if os.sep in a]]
+    # A file or folder is named by its path as typed (`error: 0/rgb.txt: file not found`).
+    value = argv[argv.index(flag) + 1] if flag in argv[:-1] else ""
+    typed = [f"error: {value}{end}" for end in (":", "/", " [")] if value else []
+    names = [flag, *typed, *[os.fspath(p) for p in paths], *[a for a in argv if os.sep in a]]
     why = _judge(rc, err, names)
     after = _digest(self.inputs)
     if after != before:
@@ -284,7 +287,9 @@ def test_convert_every_dataset_and_flag(workspace):
       "cambridge": ["cambridge", "--scene", str(inputs / "cambridge")],
       "floc": ["floc", "--root", str(inputs / "floc"), "--runs", "map_run", "query_run"],
   }
-  parser = _parser_of(convert.main, bases["floc"])
+  parser = convert.build_parser()
+  unchanged = inputs.parent / "unchanged"
+  unchanged.mkdir()
   for dataset, base in bases.items():
     base = base + ["--out", fresh()]
     _fuzz_flags(tries, convert.main, base, _options(parser, dataset), fresh=fresh,
@@ -305,7 +310,7 @@ def test_convert_every_dataset_and_flag(workspace):
       fields[col] = value
       rows[line] = sep.join(fields)
       src.write_text("\n".join(rows) + "\n")
-      tries.inputs = out  # the input is edited on purpose here; out/ must stay as it is
+      tries.inputs = unchanged  # the input is edited on purpose here
       tries.run(convert.main, bases[dataset] + ["--out", fresh()], rel, paths=[src])
       tries.inputs = inputs
     src.write_bytes(keep)

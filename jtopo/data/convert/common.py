@@ -11,7 +11,7 @@ import cv2
 import numpy as np
 
 from jtopo.data import route as route_lib
-from jtopo.errors import ImageError, PoseFileError
+from jtopo.errors import ConfigError, ImageError, PoseFileError
 
 # Body axes (x forward, y left, z up) in camera-optical coordinates (x right, y down, z forward).
 _R_CAM_BODY = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]])
@@ -68,17 +68,27 @@ def scaled_intrinsics(fx, fy, cx, cy, width, height, size) -> dict:
           "cy": float((cy + 0.5) * sy - 0.5), "width": int(size[0]), "height": int(size[1])}
 
 
-def frame_selection(n: int, frames) -> np.ndarray:
-  """Indices `[M]` of the frames to convert: all, a `slice`, `(start, stop[, step])` or a list."""
+def frame_selection(n: int, frames, key: str = "frames") -> np.ndarray:
+  """Indices `[M]` of the frames to convert: all, a `slice`, `(start, stop[, step])` or a list.
+
+  Raises:
+    ConfigError naming `key`: a zero step, or indices outside the `n` frames.
+  """
   if frames is None:
     return np.arange(n)
+  if not isinstance(frames, slice):
+    frames = list(frames)
+    if len(frames) in (2, 3) and all(isinstance(v, (int, np.integer)) or v is None
+                                     for v in frames) and not isinstance(frames[0], list):
+      frames = slice(*frames)
   if isinstance(frames, slice):
+    if frames.step == 0:
+      raise ConfigError(None, "the step of a frame range must not be 0", key=key)
     return np.arange(n)[frames]
-  frames = list(frames)
-  if len(frames) in (2, 3) and all(isinstance(v, (int, np.integer)) or v is None
-                                   for v in frames) and not isinstance(frames[0], list):
-    return np.arange(n)[slice(*frames)]
-  return np.asarray(frames, np.int64)
+  idx = np.asarray(frames, np.int64)
+  if idx.size and (idx.min() < 0 or idx.max() >= n):
+    raise ConfigError(None, f"frames {frames} are not all among the {n} frames", key=key)
+  return idx
 
 
 def camera_to_body(T_wc: np.ndarray) -> np.ndarray:

@@ -124,9 +124,13 @@ def _kitti_traversal(seq: KittiSequence, frames, size, frames_flag: str):
   if seq.camera_key != "P0":
     # KITTI poses are of the left gray camera; the colour camera sits at -K⁻¹ P[:, 3] in it.
     offset = np.eye(4)
-    offset[:3, 3] = -np.linalg.solve(P[:, :3], P[:, 3])
+    try:
+      offset[:3, 3] = -np.linalg.solve(P[:, :3], P[:, 3])
+    except np.linalg.LinAlgError:
+      raise PoseFileError(seq.calib, f"{seq.camera_key}'s 3x3 part is singular: not a "
+                          "camera matrix") from None
     T = T @ offset
-  idx = frame_selection(len(T), frames)
+  idx = frame_selection(len(T), frames, frames_flag)
   if len(idx) < 2 and frames is None:
     raise PoseFileError(seq.poses, f"has {len(T)} pose(s); a traversal needs at least 2")
   if len(idx) < 2:
