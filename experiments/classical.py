@@ -376,7 +376,8 @@ def check_json_path(route, path) -> None:
 def main(argv=None) -> int:
   p = argparse.ArgumentParser(prog="python -m experiments.classical", description=__doc__,
                               formatter_class=argparse.RawDescriptionHelpFormatter)
-  p.add_argument("--route", default=None, type=cli.path, help="route folder (default: the quick default route)")
+  p.add_argument("--route", default=None, type=cli.path,
+                 help="route folder (default: the quick default route)")
   p.add_argument("--run", default="query_run")
   p.add_argument("--no-vo", action="store_true", help="place recognition only")
   p.add_argument("--json", default=None, type=cli.path, help="write the rows to this JSON file")

@@ -52,14 +52,16 @@ def build_parser() -> argparse.ArgumentParser:
   common.add_argument("--size", type=_size, help="resize frames to WIDTHxHEIGHT")
   common.add_argument("--overwrite", action="store_true")
   k = sub.add_parser("kitti", parents=[common], help="KITTI odometry")
-  k.add_argument("--root", required=True, type=cli.path, help="holds sequences/ and poses/ (or a clip folder)")
+  k.add_argument("--root", required=True, type=cli.path,
+                 help="holds sequences/ and poses/ (or a clip folder)")
   k.add_argument("--sequence", required=True)
   k.add_argument("--frames", type=_range, help="START:STOP[:STEP] of the mapping run")
   k.add_argument("--query-sequence", help="sequence of the query run (may be the same)")
   k.add_argument("--query-frames", type=_range)
   k.add_argument("--camera", choices=("gray", "color"), default="gray")
   t = sub.add_parser("tum", parents=[common], help="TUM RGB-D (one traversal a sequence)")
-  t.add_argument("--sequence", action="append", required=True, type=cli.path, help="a sequence folder")
+  t.add_argument("--sequence", action="append", required=True, type=cli.path,
+                 help="a sequence folder")
   t.add_argument("--no-depth", action="store_true")
   t.add_argument("--max-diff-s", type=float, default=0.02, help="association tolerance")
   c = sub.add_parser("cambridge", parents=[common], help="Cambridge Landmarks (train/test)")

@@ -66,9 +66,11 @@ def _param_fields():
 def build_parser() -> argparse.ArgumentParser:
   ap = argparse.ArgumentParser(prog="python -m experiments.fuse",
                                description=__doc__.split("\n\n")[0])
-  ap.add_argument("--odometry", required=True, type=cli.path, help="VO.csv, absolute poses (route CSV)")
+  ap.add_argument("--odometry", required=True, type=cli.path,
+                  help="VO.csv, absolute poses (route CSV)")
   ap.add_argument("--nodes", required=True, type=cli.path, help="NODES.csv: node,x_m,y_m,yaw_rad")
-  ap.add_argument("--detections", required=True, type=cli.path, help="DET.csv: frame,node,probability")
+  ap.add_argument("--detections", required=True, type=cli.path,
+                  help="DET.csv: frame,node,probability")
   ap.add_argument("--out", required=True, type=cli.path, help="FUSED.csv to write (route CSV)")
   ap.add_argument("--mode", choices=topometric.solver.MODES, default="default")
   params = ap.add_argument_group("fusion parameters (jtopo.topometric.FusionParams)")

@@ -36,6 +36,7 @@ import sys
 from typing import Sequence
 
 from jtopo import atomic
+from jtopo.errors import JtopoError
 
 TABLE5_HEADER = ("inputs", "metric t % / r °/m", "topometric t % / r °/m", "improvement",
                  "within 1 m / 2 m", "ATE m", "matches (of {frames})", "paper mode t %")
@@ -44,7 +45,7 @@ ROUTES_HEADER = ("map", "query", "odometry", "places (best node within 1 m)",
                  "ATE m: VO / default", "matches", "paper t %", "paper within 2 m")
 
 
-class ReportError(Exception):
+class ReportError(JtopoError):
   """Bad input of the report: the message names the file and the field or block."""
 
 
@@ -76,6 +77,24 @@ def _field(row: dict, path: str, source: str, index: int):
   return value
 
 
+def _number_field(row: dict, path: str, source: str, index: int):
+  """A field that must be a number, or null (an undefined value)."""
+  value = _field(row, path, source, index)
+  if value is not None and (isinstance(value, bool) or not isinstance(value, (int, float))):
+    raise ReportError(f"{source}: row {index}: {path!r} is {value!r}, not a number"[:200])
+  return value
+
+
+def _num_field(row: dict, path: str, source: str, index: int, fmt: str) -> str:
+  """`_num` of a field that must be a number (or null, or NaN: printed as a dash)."""
+  value = _number_field(row, path, source, index)
+  if "," in fmt and isinstance(value, float) and math.isfinite(value):
+    if value != int(value):
+      raise ReportError(f"{source}: row {index}: {path!r} is {value!r}, not a whole number")
+    value = int(value)
+  return _num(value, fmt)
+
+
 def table5(results: dict, source: str = "results.json") -> str:
   """The Markdown Table 5 of a topometric run's `results.json` (as a dict).
 
@@ -95,19 +114,20 @@ def table5(results: dict, source: str = "results.json") -> str:
   cells = []
   for i, r in enumerate(rows):
     f = lambda path: _field(r, path, source, i)  # pylint: disable=cell-var-from-loop
+    n = lambda path, fmt: _num_field(r, path, source, i, fmt)  # noqa: E731
     cells.append([
         str(f("method")),
-        f"{_num(f('metric.t_err_percent'), '.1f')} / {_num(f('metric.r_err_deg_per_m'), '.2f')}",
-        f"{_num(f('topometric.t_err_percent'), '.1f')} / "
-        f"{_num(f('topometric.r_err_deg_per_m'), '.2f')}",
-        f"{_num(f('improvement_t'), '.2f')}x",
-        f"{_num(f('topometric.within_1m_percent'), '.0f')} / "
-        f"{_num(f('topometric.within_2m_percent'), '.0f')} %",
-        _num(f("topometric.ate_m"), ".1f"),
-        f"{f('accepted_matches'):,}",
-        _num(f("paper_mode.t_err_percent"), ".1f")])
+        f"{n('metric.t_err_percent', '.1f')} / {n('metric.r_err_deg_per_m', '.2f')}",
+        f"{n('topometric.t_err_percent', '.1f')} / "
+        f"{n('topometric.r_err_deg_per_m', '.2f')}",
+        f"{n('improvement_t', '.2f')}x",
+        f"{n('topometric.within_1m_percent', '.0f')} / "
+        f"{n('topometric.within_2m_percent', '.0f')} %",
+        n('topometric.ate_m', ".1f"),
+        n('accepted_matches', ","),
+        n('paper_mode.t_err_percent', ".1f")])
   header = list(TABLE5_HEADER)
-  header[6] = header[6].format(frames=f"{_field(rows[0], 'num_frames', source, 0):,}")
+  header[6] = header[6].format(frames=_num_field(rows[0], "num_frames", source, 0, ","))
   return _markdown(header, cells)
 
 
@@ -127,21 +147,22 @@ def fusion_routes_rows(rows: Sequence[tuple[str, int, dict]], places: Sequence[s
   cells = []
   for source, i, r in rows:
     f = lambda path: _field(r, path, source, i)  # pylint: disable=cell-var-from-loop
+    n = lambda path, fmt: _num_field(r, path, source, i, fmt)  # noqa: E731
     if (places and f("places") not in places) or (maps and f("map") not in maps):
       continue
     cells.append([
         str(f("map")), str(f("condition")), str(f("odometry")),
-        f"{f('places')} ({_num(f('place_accuracy_1m_percent'), '.0f')} %)",
-        f"{_num(f('vo_t_err_percent'), '.1f')} / {_num(f('vo_r_err_deg_per_m'), '.2f')}",
-        f"{_num(f('default_t_err_percent'), '.1f')} / "
-        f"{_num(f('default_r_err_deg_per_m'), '.2f')}",
-        f"{_num(f('default_improvement'), '.2f')}x",
-        f"{_num(f('default_within_1m_percent'), '.0f')} / "
-        f"{_num(f('default_within_2m_percent'), '.0f')} %",
-        f"{_num(f('vo_ate_m'), '.1f')} / {_num(f('default_ate_m'), '.1f')}",
+        f"{f('places')} ({n('place_accuracy_1m_percent', '.0f')} %)",
+        f"{n('vo_t_err_percent', '.1f')} / {n('vo_r_err_deg_per_m', '.2f')}",
+        f"{n('default_t_err_percent', '.1f')} / "
+        f"{n('default_r_err_deg_per_m', '.2f')}",
+        f"{n('default_improvement', '.2f')}x",
+        f"{n('default_within_1m_percent', '.0f')} / "
+        f"{n('default_within_2m_percent', '.0f')} %",
+        f"{n('vo_ate_m', '.1f')} / {n('default_ate_m', '.1f')}",
         f"{f('default_matches_used')} of {f('frames')}",
-        _num(f("paper_t_err_percent"), ".1f"),
-        f"{_num(f('paper_within_2m_percent'), '.0f')} %"])
+        n('paper_t_err_percent', ".1f"),
+        f"{n('paper_within_2m_percent', '.0f')} %"])
   if not cells:
     sources = ", ".join(dict.fromkeys(src for src, _, _ in rows)) or "the input"
     raise ReportError(f"{sources}: no rows for places {list(places) or 'any'} and maps "
@@ -163,8 +184,9 @@ def fusion_summary(runs: Sequence[tuple[str, Sequence[tuple[str, int, dict]]]],
       key = (str(f("odometry")), str(f("condition")))
       if key not in columns:
         columns.append(key)
-      groups.setdefault(key, []).append((float(f("default_improvement")),
-                                         float(f("default_within_2m_percent"))))
+      groups.setdefault(key, []).append(
+          (float(_number_field(r, "default_improvement", source, i)),
+           float(_number_field(r, "default_within_2m_percent", source, i))))
     if not groups:
       raise ReportError(f"{label}: no rows for places {list(places) or 'any'}")
     cells.append((label, groups))
@@ -311,9 +333,10 @@ def _labelled(specs: Sequence[str], flag: str, form: str) -> list[tuple[str, lis
   out = []
   for spec in specs:
     label, sep, items = spec.partition("=")
-    if not sep or not label or not items:
+    names = [item for item in items.split(",") if item.strip()]
+    if not sep or not label or not names:
       raise ReportError(f"{flag}: expected {form}, got {spec!r}")
-    out.append((label, items.split(",")))
+    out.append((label, names))
   return out
 
 

@@ -142,8 +142,10 @@ class Tries:
     self.count += 1
     # A file or folder is named by its path as typed (`error: 0/rgb.txt: file not found`).
     value = argv[argv.index(flag) + 1] if flag in argv[:-1] else ""
-    typed = [f"error: {value}{end}" for end in (":", "/", " [")] if value else []
-    names = [flag, *typed, *[os.fspath(p) for p in paths], *[a for a in argv if os.sep in a]]
+    typed = [f"error: {v}{end}" for v in (value, os.path.abspath(value))
+             for end in (":", "/", " [")] if value else []
+    parts = [part for a in argv for part in a.replace("=", ",").split(",")]
+    names = [flag, *typed, *[os.fspath(p) for p in paths], *[a for a in parts if os.sep in a]]
     why = _judge(rc, err, names)
     after = _digest(self.inputs)
     if after != before:
