@@ -36,6 +36,10 @@ def main(_):
     if not FLAGS.workdir:
       raise JtopoError("--workdir: give at least one trained workdir (repeat --workdir for "
                        "more)")
+    if FLAGS.conditions:
+      from jtopo import sim
+      for cond in FLAGS.conditions:
+        sim.conditions.resolve_conditions(cond, "--conditions")
     for wd in FLAGS.workdir:
       for cond in (FLAGS.conditions or [None]):
         r = reevaluation.evaluate_workdir(wd, route=FLAGS.route, eval_run=FLAGS.run,

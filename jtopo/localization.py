@@ -127,6 +127,10 @@ def fusion_params(config):
   try:
     return topometric.FusionParams(**kw).validate()
   except ValueError as e:
+    # validate's message starts with the field: `delta: must be in [0, 1], got -1`.
+    field, sep, reason = str(e).partition(": ")
+    if sep and field in fields:
+      raise ConfigError(None, reason, key=f"fusion.{field}") from None
     raise ConfigError(None, str(e), key="fusion") from None
 
 
@@ -337,6 +341,7 @@ def run_topometric(config: ml_collections.ConfigDict, workdir, say=print) -> dic
   from jtopo.train import workdir as workdir_lib
 
   t0 = time.time()
+  check_config(config)  # every network's config, before the first one trains
   workdir = workdir_lib.prepare(workdir)
   if not config.networks_dir:
     config.networks_dir = os.fspath(workdir.parent / "networks")

@@ -128,6 +128,16 @@ def _judge(rc, err, names) -> str | None:
   return None
 
 
+def _names(argv, flag: str, extra=()) -> list[str]:
+  """What an error line of a try may name: the flag, a path in `argv` (as typed, absolute, or
+  inside `A=B,C` values), or one of `extra`."""
+  value = argv[argv.index(flag) + 1] if flag in argv[:-1] else ""
+  typed = [f"error: {v}{end}" for v in (value, os.path.abspath(value))
+           for end in (":", "/", " [")] if value else []
+  parts = [part for a in argv for part in a.replace("=", ",").split(",")]
+  return [flag, *typed, *[os.fspath(p) for p in extra], *[a for a in parts if os.sep in a]]
+
+
 class Tries:
   """Runs tries and collects the broken ones, to report them all at once."""
 
@@ -140,12 +150,7 @@ class Tries:
     before = _digest(self.inputs)
     rc, _, err = _call(main, list(argv))
     self.count += 1
-    # A file or folder is named by its path as typed (`error: 0/rgb.txt: file not found`).
-    value = argv[argv.index(flag) + 1] if flag in argv[:-1] else ""
-    typed = [f"error: {v}{end}" for v in (value, os.path.abspath(value))
-             for end in (":", "/", " [")] if value else []
-    parts = [part for a in argv for part in a.replace("=", ",").split(",")]
-    names = [flag, *typed, *[os.fspath(p) for p in paths], *[a for a in parts if os.sep in a]]
+    names = _names(argv, flag, paths)
     why = _judge(rc, err, names)
     after = _digest(self.inputs)
     if after != before:
@@ -402,7 +407,7 @@ def test_training_entry_points_every_config_field(workspace, monkeypatch, spec):
   monkeypatch.setattr(loop, "_train_and_evaluate", lambda *a, **k: {})
   topometric = "topometric" in spec
   main = None
-  if topometric:  # its entry point checks its config, then trains each network and fuses
+  if topometric:  # its entry point checks its config first, then trains each network and fuses
     def main(config, workdir):
       localization.check_config(config)
   tries = Tries(inputs)
@@ -412,7 +417,7 @@ def test_training_entry_points_every_config_field(workspace, monkeypatch, spec):
     for value in BAD + ("(1,nan)", "map_run,nope", "abc"):
       wd = os.fspath(out / f"w{next(counter)}")
       tries.run(lambda argv: launch.execute(spec, argv, wd, main), [f"{field}={value}"],
-                f"[{field}]")
+                f"[{field}]", paths=[field, field.rsplit(".", 1)[-1]])
   tries.check()
 
 
@@ -474,7 +479,10 @@ def test_sweep_and_evaluate_nets_every_flag(workspace):
   eresults = _batch("experiments.evaluate_nets", [a for a, _ in etries], out)
   broken = []
   for (argv, flag), (rc, err) in zip(tries + etries, results + eresults):
-    why = _judge(rc, err, [flag, wd, "config.json"])
+    swept = [f"[{a.partition('=')[0]}]" for a in argv if "=" in a]
+    # A misspelled condition is refused before the workdir is read.
+    extra = [] if flag == "--conditions" else [wd, "config.json", *swept]
+    why = _judge(rc, err, _names(argv, flag, extra))
     if why:
       broken.append(f"{' '.join(argv)}\n    -> {why}")
   assert not broken, f"{len(broken)} tries broke the rule:\n" + "\n".join(broken)
