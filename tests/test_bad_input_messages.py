@@ -8,9 +8,9 @@ from __future__ import annotations
 import json
 import os
 import pathlib
+import signal
 import subprocess
 import sys
-import time
 
 import cv2
 import numpy as np
@@ -48,11 +48,20 @@ def _one_error_line(capsys) -> str:
     (["--map-conditions", "clen"], "error: [--map-conditions]: unknown conditions 'clen'"),
 ])
 def test_make_routes_refuses_sizes_it_cannot_render_at_once(tmp_path, capsys, args, expected):
-  t0 = time.monotonic()
-  assert make_routes.main(["--wad", "freedoom1", "--map", "E1M6", "--out",
-                           str(tmp_path / "r"), "--no-progress", *args]) == 2
+  def too_slow(*_):
+    raise TimeoutError("make_routes did not refuse within 30 s")
+
+  previous = signal.signal(signal.SIGALRM, too_slow)
+  signal.alarm(30)
+  try:
+    rc = make_routes.main(["--wad", "freedoom1", "--map", "E1M6", "--out", str(tmp_path / "r"),
+                           "--no-progress", *args])
+  finally:
+    signal.alarm(0)
+    signal.signal(signal.SIGALRM, previous)
+  assert rc == 2
   assert _one_error_line(capsys).startswith(expected)
-  assert time.monotonic() - t0 < 30 and not (tmp_path / "r").exists()
+  assert not (tmp_path / "r").exists()
 
 
 def _fuse(d, *args, **files):
