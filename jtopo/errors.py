@@ -43,6 +43,8 @@ class LocatedError(JtopoError):
     self.line = line
     self.key = key
     self.frame = frame
+    # One line, whatever the message quotes (a value printed as YAML, a line of a file).
+    message = " ".join(part.strip() for part in str(message).strip().splitlines())
     self.reason = message
     where = _where(path, line=line, key=key, frame=frame)
     super().__init__(f"{where}: {message}" if where else message)

@@ -250,6 +250,18 @@ def test_keyframe_kwargs_are_config_fields_with_the_selection_defaults():
   assert {k: sig[k].default for k in defaults} == keyframes.SELECTION_DEFAULTS
 
 
+def test_a_workdir_recorded_with_empty_keyframe_kwargs_resumes_with_the_defaults(tmp_path):
+  from jtopo.train import workdir as workdir_lib
+
+  c = configs.load(VONET_SMOKE)
+  configs.write_json(c, tmp_path / "config.json")
+  recorded = json.loads((tmp_path / "config.json").read_text())
+  recorded["keyframe_kwargs"] = {}  # {}: the selection with select_keyframes' defaults
+  (tmp_path / "config.json").write_text(json.dumps(recorded))
+  assert workdir_lib.read_config(tmp_path)["keyframe_kwargs"] == configs.to_dict(
+      c)["keyframe_kwargs"]
+
+
 def test_export_trajectory_out_under_a_file_and_a_tum_file_as_input(tmp_path, capsys):
   _write_inputs(tmp_path)
   (tmp_path / "a_file").write_text("keep")

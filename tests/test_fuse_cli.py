@@ -125,7 +125,7 @@ def test_malformed_files_are_reported(tmp_path, capsys, file, content, needle):
 def test_missing_file_and_bad_flags(tmp_path, capsys):
   _write_inputs(tmp_path)
   os.remove(tmp_path / "nodes.csv")
-  _expect_error(tmp_path, capsys, "nodes.csv: file not found")
+  _expect_error(tmp_path, capsys, "nodes.csv [--nodes]: file not found")
   _write_inputs(tmp_path)
   err = _expect_error(tmp_path, capsys, "", "--stride", "5")
   assert err == "error: --stride: must divide window 16, got 5\n"

@@ -199,20 +199,21 @@ class FusionParams:
         raise ValueError(f"{f.name}: must be a number, got {v!r}") from None
       if math.isnan(x) or (math.isinf(x) and not meta.get("allow_inf")):
         raise ValueError(f"{f.name}: must be a finite number, got {x:g}")
-      if math.isinf(x):
-        continue  # allowed: the term is off
-      if f.metadata.get("pytree_node", True) and abs(x) > FLOAT32_PARAM_LIMIT:
+      if (f.metadata.get("pytree_node", True) and math.isfinite(x)
+          and abs(x) > FLOAT32_PARAM_LIMIT):
         # Traced parameters are float32: beyond this, products with them overflow to inf.
         raise ValueError(f"{f.name}: must be at most {FLOAT32_PARAM_LIMIT:g} in magnitude "
                          f"(the fusion computes in float32), got {x:g}")
       lo, hi = meta.get("lo"), meta.get("hi")
       bad_lo = lo is not None and (x < lo or (meta.get("open_lo") and x == lo))
-      bad_hi = hi is not None and (x > hi or (meta.get("open_hi") and x == hi))
+      off = x == math.inf  # allowed (allow_inf): the term is off, whatever its finite range
+      bad_hi = hi is not None and not off and (x > hi or (meta.get("open_hi") and x == hi))
       if bad_lo or bad_hi:
         left = "(" if meta.get("open_lo") else "["
         right = ")" if meta.get("open_hi") or hi is None else "]"
+        also = " or inf" if meta.get("allow_inf") and hi is not None else ""
         raise ValueError(f"{f.name}: must be in {left}{lo:g}, "
-                         f"{'inf' if hi is None else format(hi, 'g')}{right}, got {x:g}")
+                         f"{'inf' if hi is None else format(hi, 'g')}{right}{also}, got {x:g}")
     if self.window % self.stride:
       raise ValueError(f"stride: must divide window {self.window}, got {self.stride}")
     loess.num_neighbours(self.window + 1, self.span)
