@@ -140,9 +140,14 @@ def check_config(config: ml_collections.ConfigDict) -> None:
   from jtopo.train import checks
 
   fusion_params(config)
-  for name in ("vonet", "locnet"):
+  nets = {"vonet": config.vonet, "locnet": config.locnet}
+  for name in config.vo_baselines:
+    if name not in config.baseline_configs:
+      raise ConfigError(None, f"no config for the VO baseline {name!r}", key="vo_baselines")
+    nets[f"baseline_configs.{name}"] = config.baseline_configs[name]
+  for name, net in nets.items():
     try:
-      checks.check_config(config[name])
+      checks.check_config(net)
     except ConfigError as e:
       raise ConfigError(e.path, e.reason, key=f"{name}.{e.key}" if e.key else name) from None
 

@@ -292,3 +292,20 @@ def test_absl_clis_without_workdir_or_with_a_bad_grid_point(tmp_path):
   assert p.returncode == 2 and p.stderr.strip() == (
       "error: [beta]: must be >= 0, got -1.0 (grid point beta=-1)"), p.stderr
   assert not (tmp_path / "sw").exists()
+
+
+@pytest.mark.parametrize("overrides,key", [
+    (["locnet.beta=-1"], "locnet.beta"),
+    (["vo_baselines=deepvo", "baseline_configs.deepvo.learning_rate=0"],
+     "baseline_configs.deepvo.learning_rate"),
+    (["fusion.delta=2"], "fusion.delta"),
+])
+def test_topometric_refuses_a_bad_network_config_before_any_network_trains(tmp_path, overrides,
+                                                                           key):
+  from jtopo import localization
+
+  config = configs.load("experiments/configs/topometric.py:smoke", overrides)
+  with pytest.raises(ConfigError) as e:
+    localization.run_topometric(config, tmp_path / "w", say=lambda *a: None)
+  assert e.value.key == key
+  assert not (tmp_path / "w").exists() and not (tmp_path / "networks").exists()
