@@ -412,6 +412,12 @@ def test_training_entry_points_every_config_field(workspace, monkeypatch, spec):
       localization.check_config(config)
   tries = Tries(inputs)
   fields = _leaves(configs.load_config_file(spec))
+  if topometric:
+    # Its networks' configs are those of the other specs, fuzzed there: here a field of each.
+    nets = ("vonet.", "locnet.", "baseline_configs.")
+    fields = [f for f in fields if not f.startswith(nets)] + [
+        "vonet.beta", "locnet.label_sigma_m", "baseline_configs.deepvo.learning_rate",
+        "baseline_configs.vonet_rgbd.model_kwargs.growth_rate"]
   counter = iter(range(10**6))
   for field in fields:
     for value in BAD + ("(1,nan)", "map_run,nope", "abc"):
