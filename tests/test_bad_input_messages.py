@@ -120,10 +120,10 @@ def _route_json(root: pathlib.Path, **fields):
 
 
 @pytest.mark.parametrize("field,value,expected", [
-    ("intrinsics", "oops", "[intrinsics]: expected null or an object with fx, fy, cx, cy, got "
-                           "'oops'"),
+    ("intrinsics", "oops", "[intrinsics]: expected an object with fx, fy, cx, cy (or null), "
+                           "got str 'oops'"),
     ("intrinsics", {"fx": "1", "fy": 1, "cx": 1, "cy": 1},
-     "[intrinsics.fx]: expected a finite number, got '1'"),
+     "[intrinsics.fx]: expected a finite focal length in pixels > 0, got '1'"),
     ("metres_per_unit", "x", "[metres_per_unit]: expected a positive number, got 'x'"),
     ("format_version", "1", "[format_version]: expected an integer, got '1'"),
 ])

@@ -80,7 +80,7 @@ READERS = {
     "detections": (topometric.read_detections_csv, "frame,node,probability", 3, ","),
     "metric_detections": (topometric.read_detections_csv,
                           "frame,node,probability,x_m,y_m,yaw_rad", 6, ","),
-    "kitti_times": (kitti_convert.read_times, None, 1, " "),
+    "kitti_times": (poses.read_timestamps, None, 1, " "),
     "kitti_calib": (convert.read_kitti_calib, "P0:", 12, " "),
     "tum_list": (tum_convert._read_tum_list, "# timestamp filename", 2, " "),
     "floc_nodes": (convert.read_floc_nodes, ",".join(convert.FLOC_HEADER), 9, ","),

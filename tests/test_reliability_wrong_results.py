@@ -90,7 +90,7 @@ def test_a_route_too_short_for_two_frames_is_refused(tmp_path, capsys):
   assert make_routes.main(["--wad", "freedoom1", "--map", "E1M6", "--length-m", "0.01",
                            "--size", "64x48", "--out", str(out), "--no-progress"]) == 2
   err = capsys.readouterr().err
-  assert err.startswith("error: [length_m]: length_m=0.01 gives map_run 1 frame(s)")
+  assert err.startswith("error: [--length-m]: length_m=0.01 gives map_run 1 frame(s)")
   assert err.count("\n") == 1 and "every run needs at least 2 frames" in err
   assert not out.exists()
 

@@ -301,9 +301,6 @@ class Route:
                  intrinsics=meta.get("intrinsics"), traversals=traversals, meta=meta)
 
 
-INTRINSICS_KEYS = ("fx", "fy", "cx", "cy")
-
-
 def _number(v) -> bool:
   return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
 
@@ -322,20 +319,7 @@ def _check_fields(path: pathlib.Path, meta: dict) -> None:
   if not (_number(mpu) and mpu > 0):
     raise RouteError(path, f"expected a positive number, got {mpu!r}"[:200],
                      key="metres_per_unit")
-  k = meta.get("intrinsics")
-  if k is None:
-    return
-  if not isinstance(k, dict):
-    raise RouteError(path, f"expected null or an object with {', '.join(INTRINSICS_KEYS)}, "
-                     f"got {k!r}"[:200], key="intrinsics")
-  for name in INTRINSICS_KEYS + ("width", "height"):
-    if name not in k:
-      if name in INTRINSICS_KEYS:
-        raise RouteError(path, "missing required field", key=f"intrinsics.{name}")
-      continue
-    if not _number(k[name]):
-      raise RouteError(path, f"expected a finite number, got {k[name]!r}"[:200],
-                       key=f"intrinsics.{name}")
+  check_intrinsics(meta.get("intrinsics"), path)
 
 
 def read_route_json(root) -> dict:
@@ -371,7 +355,6 @@ def read_route_json(root) -> dict:
                      "it again", key="complete")
   if not meta["traversals"]:
     raise RouteError(path, "route has no traversals", key="traversals")
-  check_intrinsics(meta.get("intrinsics"), path)
   return meta
 
 
