@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from experiments import classical, convert, export_trajectory, fuse, make_routes
-from jtopo import configs, launch, poses, topometric
+from jtopo import configs, launch, topometric
 from jtopo import sweep as sweep_lib
 from jtopo.data import keyframes
 from jtopo.errors import ConfigError, FusionInputError

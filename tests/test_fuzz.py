@@ -17,7 +17,6 @@ import pytest
 
 from jtopo import configs, poses, topometric
 from jtopo.data import convert
-from jtopo.data.convert import kitti as kitti_convert
 from jtopo.data.convert import tum as tum_convert
 from jtopo.data import route as route_lib
 from jtopo.errors import ConfigError, JtopoError
