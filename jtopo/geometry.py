@@ -50,6 +50,22 @@ def angle_diff(a, b):
   return jnp.arctan2(jnp.sin(d), jnp.cos(d))
 
 
+def safe_norm(x, axis: int = -1):
+  """The Euclidean norm of `x` over `axis`, with a gradient of 0 (not NaN) where it is 0.
+
+  Equal to `jnp.linalg.norm(x, axis=axis)` bit for bit (NaN stays NaN). The plain norm's
+  gradient at the zero vector is `0 / 0`, and a zero increment (standing still, a padded or
+  empty window slot) would poison every gradient it reaches, even multiplied by 0.
+
+  >>> import jax
+  >>> [float(v) for v in jax.grad(lambda v: safe_norm(v))(jnp.zeros(2))]
+  [0.0, 0.0]
+  """
+  sq = jnp.sum(x * x, axis=axis)
+  zero = sq == 0
+  return jnp.where(zero, 0.0, jnp.sqrt(jnp.where(zero, 1.0, sq)))
+
+
 def _split(p):
   p = jnp.asarray(p)
   if p.shape[-1] != 3:

@@ -156,14 +156,16 @@ class FilterState:
   travel_frames: Array
 
 
-def init_belief(graph: PlaceGraph, origin, params: FusionParams):
-  """The belief at frame 0: around `origin` (sigma `filter_init_sigma_m`; inf = anywhere),
-  facing its yaw (sigma `filter_heading_sigma_rad`)."""
-  origin = jnp.asarray(origin, jnp.float32)
+def init_belief(graph: PlaceGraph, origin, params: FusionParams, dtype=jnp.float32):
+  """The belief `[2K]` (in `dtype`) at frame 0: around `origin` (sigma `filter_init_sigma_m`;
+  inf = anywhere), facing its yaw (sigma `filter_heading_sigma_rad`)."""
+  origin = jnp.asarray(origin, dtype)
   d2 = jnp.sum((graph.poses[:, :2] - origin[:2]) ** 2, axis=-1)
-  sigma = jnp.asarray(params.filter_init_sigma_m, jnp.float32)
+  sigma = jnp.asarray(params.filter_init_sigma_m, dtype)
   dyaw = geometry.angle_diff(graph.poses[:, 2], origin[2])
-  logb = (jnp.where(jnp.isfinite(sigma), -0.5 * d2 / jnp.square(sigma), 0.0)
+  # An inf sigma's branch divides by 1 instead, so its gradient is 0, not inf * 0.
+  finite = jnp.isfinite(sigma)
+  logb = (jnp.where(finite, -0.5 * d2 / jnp.square(jnp.where(finite, sigma, 1.0)), 0.0)
           - 0.5 * jnp.square(dyaw / params.filter_heading_sigma_rad))
   b = jnp.exp(logb - jnp.max(logb))
   b = b / jnp.sum(b)
@@ -171,10 +173,11 @@ def init_belief(graph: PlaceGraph, origin, params: FusionParams):
   return (1.0 - params.filter_floor) * b + params.filter_floor / k
 
 
-def init(graph: PlaceGraph, origin, params: FusionParams) -> FilterState:
-  zero = jnp.zeros((), jnp.float32)
-  return FilterState(init_belief(graph, origin, params), jnp.zeros(3, jnp.float32),
-                     graph.spacing_m, zero, zero, zero, zero)
+def init(graph: PlaceGraph, origin, params: FusionParams, dtype=jnp.float32) -> FilterState:
+  """The filter's state at frame 0, in `dtype` (float32, or float64 for float64 inputs)."""
+  zero = jnp.zeros((), dtype)
+  return FilterState(init_belief(graph, origin, params, dtype), jnp.zeros(3, dtype),
+                     graph.spacing_m.astype(dtype), zero, zero, zero, zero)
 
 
 def _transition_weights(graph: PlaceGraph, travel, params: FusionParams, expected_m=0.0):
@@ -189,7 +192,7 @@ def _transition_weights(graph: PlaceGraph, travel, params: FusionParams, expecte
   d2 = jnp.square(graph.nbr_dx - travel[0]) + jnp.square(graph.nbr_dy - travel[1])
   turn = graph.nbr_dyaw - travel[2]
   dyaw = turn - 2.0 * jnp.pi * jnp.round(turn / (2.0 * jnp.pi))
-  dist = jnp.maximum(jnp.linalg.norm(travel[:2]), expected_m)
+  dist = jnp.maximum(geometry.safe_norm(travel[:2]), expected_m)
   var = params.filter_motion_sigma_m ** 2 + (params.filter_scale_sigma * dist) ** 2
   logw = -0.5 * d2 / var - 0.5 * jnp.square(dyaw / params.filter_heading_sigma_rad)
   logw = jnp.where(graph.nbr_ok, logw, -jnp.inf)
@@ -265,7 +268,7 @@ def _normalize(b):
 def _step_travel(state: FilterState, increment, graph: PlaceGraph, params: FusionParams):
   """Composes the increment into `travel`; returns (applied?, travel to apply, new travel)."""
   travel = geometry.compose(state.travel, increment)
-  move = jnp.linalg.norm(travel[:2]) >= graph.spacing_m
+  move = geometry.safe_norm(travel[:2]) >= graph.spacing_m
   return move, travel, jnp.where(move, jnp.zeros_like(travel), travel)
 
 
@@ -278,7 +281,7 @@ def step(state: FilterState, increment, obs_nodes, obs_probs, graph: PlaceGraph,
   since the last update times the typical step).
   """
   move, travel, rest = _step_travel(state, increment, graph, params)
-  step_m = jnp.linalg.norm(increment[:2])
+  step_m = geometry.safe_norm(increment[:2])
   step_sum = (1.0 - STEP_RATE) * state.step_sum + STEP_RATE * step_m
   step_norm = (1.0 - STEP_RATE) * state.step_norm + STEP_RATE
   typical = step_sum / step_norm
@@ -356,18 +359,21 @@ def filter_places(increments, obs_nodes, obs_probs, graph: PlaceGraph, origin,
 
   Returns:
     `Matches` with `[N]` fields; `probability` is the belief mass of the match (its weight).
+    The filter runs in the dtype of the increments, at least float32.
   """
-  increments = jnp.asarray(increments, jnp.float32)
+  increments = jnp.asarray(increments)
+  dtype = jnp.result_type(increments.dtype, jnp.float32)
+  increments = increments.astype(dtype)
   obs_nodes = jnp.asarray(obs_nodes, jnp.int32)
-  obs_probs = jnp.asarray(obs_probs, jnp.float32)
+  obs_probs = jnp.asarray(obs_probs, dtype)
   node_weight = 1.0
   if obs_relative is not None:
-    obs_relative = jnp.asarray(obs_relative, jnp.float32)
+    obs_relative = jnp.asarray(obs_relative, dtype)
     obs_probs = verified_probabilities(obs_probs, obs_relative, params)
     node_weight = params.metric_node_weight
   else:
-    obs_relative = jnp.full(obs_nodes.shape + (3,), jnp.nan, jnp.float32)
-  state0 = init(graph, origin, params)
+    obs_relative = jnp.full(obs_nodes.shape + (3,), jnp.nan, dtype)
+  state0 = init(graph, origin, params, dtype)
   # Frame 0 is the fixed origin: the filter starts there and its detections are not used (so
   # the streaming localizer, which starts at the origin, runs the same updates).
   score0 = jnp.zeros_like(state0.belief)
@@ -430,8 +436,13 @@ def _smooth(beliefs, scores, weights, moved, travel, expected, graph, params):
 
 
 def observations_from_probs(probs, top: int = 8):
-  """Dense `[N, K]` probabilities -> `([N, top] node indices, [N, top] probabilities)`."""
-  probs = jnp.asarray(probs, jnp.float32)
+  """Dense `[N, K]` probabilities -> `([N, top] node indices, [N, top] probabilities)`.
+
+  The probabilities keep their dtype (at least float32) and their gradient: `jax.lax.top_k`
+  passes it to the `top` values kept.
+  """
+  probs = jnp.asarray(probs)
+  probs = probs.astype(jnp.result_type(probs.dtype, jnp.float32))
   top = min(top, probs.shape[-1])
   p, idx = jax.lax.top_k(probs, top)
   return jnp.where(p > 0, idx, -1).astype(jnp.int32), p

@@ -35,10 +35,13 @@ def rigid_fit(src, dst, weights, iterations: int = 3, scale_m: float = 2.0):
     cs = jnp.sum(w[:, None] * src, axis=0) / total
     cd = jnp.sum(w[:, None] * dst, axis=0) / total
     a, b = src - cs, dst - cd
-    spread = jnp.sqrt(jnp.sum(w * jnp.sum(a * a, axis=-1)) / total)
+    spread_sq = jnp.sum(w * jnp.sum(a * a, axis=-1)) / total
     cos_part = jnp.sum(w * (a[:, 0] * b[:, 0] + a[:, 1] * b[:, 1]))
     sin_part = jnp.sum(w * (a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]))
-    theta = jnp.where(spread >= 1.0, jnp.arctan2(sin_part, cos_part), 0.0)
+    # arctan2's gradient at (0, 0) is 0 / 0: the unused branch sees (0, 1) instead.
+    turn = (spread_sq >= 1.0) & ((sin_part != 0) | (cos_part != 0))
+    theta = jnp.where(turn, jnp.arctan2(jnp.where(turn, sin_part, 0.0),
+                                        jnp.where(turn, cos_part, 1.0)), 0.0)
     c, s = jnp.cos(theta), jnp.sin(theta)
     t = cd - jnp.stack([c * cs[0] - s * cs[1], s * cs[0] + c * cs[1]])
     return jnp.stack([t[0], t[1], theta])
@@ -72,7 +75,7 @@ def relocalize(window: Window, z, poses, predicted, targets, weights, step_m, fa
   the window onto itself (`target ⊖ prediction`), and anything else moves nothing.
   """
   s = predicted.shape[0]
-  err = jnp.linalg.norm(predicted[:, :2] - targets[:, :2], axis=-1)
+  err = geometry.safe_norm(predicted[:, :2] - targets[:, :2])
   turn = jnp.abs(geometry.angle_diff(targets[:, 2], predicted[:, 2]))
   sure = weights >= params.reset_confidence
   near = sure & (err <= params.reset_m) & (turn <= params.reset_yaw_rad)
@@ -106,7 +109,7 @@ def relocalize(window: Window, z, poses, predicted, targets, weights, step_m, fa
     agree_share = jnp.sum(fit_w * agree) / jnp.maximum(jnp.sum(fit_w), 1e-9)
     # A turn beyond _MAX_RELOCALIZE_TURN needs a tracking failure of the odometry in the
     # window: one the tracking check replaced, or a step four times its median or more.
-    steps = jnp.linalg.norm(window.increments[:, :2], axis=-1)
+    steps = geometry.safe_norm(window.increments[:, :2])
     median = jnp.nanmedian(jnp.where(window.valid > 0, steps, jnp.nan))
     failed = jnp.max(jnp.where(window.valid > 0, steps, 0.0)) > 4.0 * median
     if window.failed is not None:

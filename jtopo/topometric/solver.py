@@ -275,7 +275,7 @@ def init_state(origin, params: FusionParams) -> SolverState:
 def calibrate(increments, log_scale, yaw_rate):
   """VO increments `[s, 3]` with the scale and yaw-bias estimate applied (identity at 0, 0)."""
   scale = jnp.exp(log_scale)
-  step_m = jnp.linalg.norm(increments[:, :2], axis=-1) * scale
+  step_m = geometry.safe_norm(increments[:, :2]) * scale
   return jnp.concatenate([increments[:, :2] * scale,
                           increments[:, 2:] + (yaw_rate * step_m)[:, None]], axis=-1)
 
@@ -318,7 +318,7 @@ def block_update(state: SolverState, increments, targets, weights, params: Fusio
   z0 = shift(state.z, jnp.zeros((s, 3), dtype))
   kept = state.poses[s:]
   sure = weights if certainty is None else certainty.astype(dtype) * (weights > 0)
-  step_m = jnp.linalg.norm(cal[:, :2], axis=-1)
+  step_m = geometry.safe_norm(cal[:, :2])
   window, z0, kept, predicted, _, far_run_m = relocalize.relocalize(
       window, z0, kept, predicted, targets, sure, step_m, state.far_run_m, params)
   # The shifted window's poses before solving: the kept poses and the VO predictions.
@@ -333,15 +333,15 @@ def block_update(state: SolverState, increments, targets, weights, params: Fusio
   d = corrections(window, z, params)[1:]
   inc = window.increments[1:]
   valid = window.valid[1:]
-  vo_len = jnp.sum(valid * jnp.linalg.norm(inc[:, :2], axis=-1))
-  sol_len = jnp.sum(valid * jnp.linalg.norm(inc[:, :2] + d[:, :2], axis=-1))
+  vo_len = jnp.sum(valid * geometry.safe_norm(inc[:, :2]))
+  sol_len = jnp.sum(valid * geometry.safe_norm(inc[:, :2] + d[:, :2]))
   share = jnp.minimum(1.0, 2.0 * jnp.sum(window.weights > 0) / params.window)
   ok = vo_len > 1e-3
   ratio = jnp.log(jnp.where(ok, sol_len, 1.0) / jnp.where(ok, vo_len, 1.0))
   log_scale = jnp.clip(state.log_scale + params.calib_rate * share * ratio, -_MAX_LOG_SCALE,
                        _MAX_LOG_SCALE)
   d_out = corrections(w, state.z, params)[:s]
-  out_len = jnp.sum(w.valid[:s] * jnp.linalg.norm(w.increments[:s, :2], axis=-1))
+  out_len = jnp.sum(w.valid[:s] * geometry.safe_norm(w.increments[:s, :2]))
   out_share = jnp.minimum(1.0, 2.0 * jnp.sum(w.weights > 0) / params.window)
   ok_out = out_len > 1e-3
   yaw_fix = jnp.where(ok_out, jnp.sum(d_out[:, 2]) / jnp.where(ok_out, out_len, 1.0), 0.0)
@@ -522,7 +522,7 @@ def prepare_inputs(increments, node_poses, *, place_probs=None, detections=None,
   if place_probs is not None:
     probs = inputs.check_probabilities(place_probs, n, nodes.shape[0])
     obs_nodes, obs_probs = placefilter.observations_from_probs(probs, top)
-    obs_nodes, obs_probs = np.asarray(obs_nodes), np.asarray(obs_probs)
+    obs_nodes, obs_probs = np.asarray(obs_nodes), np.asarray(obs_probs, np.float32)
   else:
     if detections is None:
       fi, ni, p = np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0)

@@ -67,14 +67,18 @@ class StreamState:
 
 def init(origin, graph: placefilter.PlaceGraph, params: FusionParams,
          mode: str = "default") -> StreamState:
-  """The state before the first increment; `origin` `[3]` is frame 0's (fixed) pose."""
+  """The state before the first increment; `origin` `[3]` is frame 0's (fixed) pose.
+
+  The localizer runs in `origin`'s dtype, at least float32 (float64 under `jax_enable_x64`).
+  """
   solver._check_mode(mode)
   params.validate()
-  origin = jnp.asarray(origin, jnp.float32)
+  origin = jnp.asarray(origin)
+  origin = origin.astype(jnp.result_type(origin.dtype, jnp.float32))
   s = params.stride if mode == "default" else 1
   core = (solver.init_state(origin, params) if mode == "default"
           else paper.init_state(origin, params))
-  return StreamState(core, placefilter.init(graph, origin, params),
+  return StreamState(core, placefilter.init(graph, origin, params, origin.dtype),
                      jnp.zeros((s, 3), origin.dtype), jnp.zeros((s, 3), origin.dtype),
                      jnp.zeros((s,), origin.dtype), jnp.zeros((s,), origin.dtype),
                      jnp.zeros((s,), origin.dtype), jnp.zeros((s,), origin.dtype),
@@ -114,9 +118,9 @@ def step(state: StreamState, increment, obs_nodes, obs_probs, graph: placefilter
   if checked is None:
     checked = obs_relative is not None
   if obs_relative is None:
-    obs_relative = jnp.full(obs_nodes.shape + (3,), jnp.nan, jnp.float32)
+    obs_relative = jnp.full(obs_nodes.shape + (3,), jnp.nan, dtype)
   else:
-    obs_relative = jnp.asarray(obs_relative, jnp.float32)
+    obs_relative = jnp.asarray(obs_relative, dtype)
     obs_probs = placefilter.verified_probabilities(obs_probs, obs_relative, params)
   places, fout = placefilter.step(state.places, increment, obs_nodes, obs_probs, graph, params)
   target, confident, mass, _, metric = placefilter.match_from_belief(
@@ -191,7 +195,7 @@ class StreamingLocalizer:
     self.num_nodes = len(nodes)
     self.graph = placefilter.build_graph(solver.to_local(nodes, self._origin),
                                          params.filter_neighbours)
-    self.state = init(np.zeros(3), self.graph, params, mode)
+    self.state = init(np.zeros(3, np.float32), self.graph, params, mode)
     self._top = 1 if mode == "paper" else params.filter_top
     self._finalized = []
     self._increments = []

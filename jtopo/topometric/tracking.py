@@ -26,6 +26,7 @@ import flax.struct
 import jax
 import jax.numpy as jnp
 
+from jtopo import geometry
 from jtopo.topometric.cost import FusionParams
 
 Array = jax.Array
@@ -52,7 +53,7 @@ def init(dtype=jnp.float32) -> StepState:
 
 def step(state: StepState, increment, params: FusionParams):
   """One VO increment `[3]` -> `(state, increment or its replacement, failed)`."""
-  length = jnp.linalg.norm(increment[:2])
+  length = geometry.safe_norm(increment[:2])
   typical = jnp.exp(state.log_typical)
   factor = params.odo_failure_factor
   started = state.moving > 0
