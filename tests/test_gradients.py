@@ -30,7 +30,7 @@ P = FusionParams(window=8, stride=4, iterations=3, filter_neighbours=8, filter_t
 N = 122  # 121 increments: not a multiple of the stride, so the last block is padded
 STEP_M = 0.5
 EPS = 1e-6
-MAX_REL_ERR = 1e-3  # float64 (the measured errors are 1e-5 or less)
+MAX_REL_ERR = 1e-3  # float64 (the measured errors are below 1e-4)
 # Fields that act only through comparisons: their gradient is 0 by construction.
 DISCRETE_FIELDS = ("delta", "filter_confidence", "reset_m", "reset_confidence",
                    "reset_persist_m", "odo_failure_factor")

@@ -29,10 +29,12 @@ first `stride` rows of z and appends zeros (pure VO prediction): the warm start 
 
 Paper mode (`mode="paper"`): the paper's literal procedure, `jtopo.topometric.paper`.
 
-The solver runs in float32 in the frame of the first pose (`fuse_offline` moves the nodes there
-and the result back in float64), so georeferenced coordinates lose nothing; the fused
-trajectory is the VO increments plus the solved corrections, chained in float64, so frames the
-matches do not touch keep the odometry exactly (but for its replaced tracking failures).
+The solver runs in float32 (float64 for float64 inputs under `jax_enable_x64`) in the frame of
+the first pose (`fuse_offline` moves the nodes there and the result back in float64), so
+georeferenced coordinates lose nothing; the fused trajectory is the VO increments plus the
+solved corrections, chained in float64, so frames the matches do not touch keep the odometry
+exactly (but for its replaced tracking failures). Every step is differentiable (see
+`fuse_matches` and `fuse_places` for what carries a gradient).
 
 >>> import jax.numpy as jnp
 >>> from jtopo import geometry
@@ -394,6 +396,13 @@ def fuse_matches(increments, targets, has_match, origin, params: FusionParams,
   Returns:
     `FusionResult` with `[N, 3]` poses and filtered poses, `[N]` accepted flags, `[N - 1, 3]`
     increments and `[N]` scale estimates (in the dtype of the increments, at least float32).
+
+  Gradients: the poses are differentiable (finite gradients, whatever `N`, padding included)
+  with respect to `increments`, `targets`, float `has_match` weights and the float
+  `FusionParams` fields (`method="sgd"`; L-BFGS' line search is a while loop, which reverse
+  mode does not cross). The decisions carry none: which frames have a match (`weight > 0`, the
+  paper's rule), the count of matched frames in the calibration, the re-localization's gates on
+  `certainty`, `reset_*` and `failed`, and the clipping of the calibration.
   """
   _check_mode(mode)
   params.validate()
@@ -449,6 +458,9 @@ def fuse_batch(increments, targets, has_match, origin, params: FusionParams,
   """`fuse_matches` vmapped over a leading batch axis of B trajectories of equal length.
 
   Args: `[B, N - 1, 3]`, `[B, N, 3]`, `[B, N]`, `[B, 3]`; params shared.
+
+  Its gradient is `fuse_matches`' of each trajectory (vmap runs both sides of the solver's
+  branches; each side is safe to differentiate).
   """
   return jax.vmap(lambda i, t, h, o: fuse_matches(i, t, h, o, params, mode))(
       increments, targets, has_match, origin)
@@ -469,6 +481,14 @@ def fuse_places(increments, obs_nodes, obs_probs, graph: placefilter.PlaceGraph,
 
   Returns:
     `(FusionResult, Matches)`: the fused trajectory and the per-frame matches it used.
+
+  Gradients: the poses are differentiable with respect to `increments`, `obs_probs` (through
+  `observations_from_probs`, the dense probabilities), `obs_relative` (its finite rows) and the
+  float `FusionParams` fields, as in `fuse_matches`. The probabilities reach the poses through
+  the place filter's belief, which makes the match weights; the filter's decisions carry no
+  gradient: the argmax that picks the matched node and its direction (so the target), the
+  `filter_confidence` gate, the tracking-failure threshold (`tracking.fix_increments`) and the
+  paper mode's delta rule (its poses do not depend on the probabilities).
   """
   if mode == "paper":
     ok = obs_nodes[:, 0] >= 0

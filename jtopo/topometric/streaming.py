@@ -102,6 +102,10 @@ def step(state: StreamState, increment, obs_nodes, obs_probs, graph: placefilter
     `(state, pose [3], finalized)`: the corrected pose of this frame, and the increments of the
     poses that left the window at this step (`[stride, 3]` in the default mode, valid when
     `count` wrapped to 0), or the pose that left it (`[1, 3]`, paper mode).
+
+  The pose is differentiable with respect to the increments, `obs_probs`, `obs_relative` and the
+  float `FusionParams` fields, carried through the state, with the decisions of
+  `solver.fuse_places` carrying none.
   """
   dtype = state.pose.dtype
   increment = jnp.asarray(increment, dtype)
