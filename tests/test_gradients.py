@@ -95,8 +95,8 @@ def _relative_obs(relative, obs_nodes):
 
 def _direction(name, x, rng):
   """A random direction for argument `name`: zero where a move would change a decision (a
-  probability or weight of 0 becoming a match) or on NaN entries; relative for the
-  parameters."""
+  probability or weight of 0 becoming a match, a standing-still step starting to move) or on
+  NaN entries; relative for the parameters."""
   if name == "params":
     leaves, tree = jax.tree.flatten(x)
     return jax.tree.unflatten(tree, [jnp.asarray(rng.normal() * max(abs(float(v)), 1e-2))
@@ -107,7 +107,9 @@ def _direction(name, x, rng):
   if name == "relative":
     v = np.where(np.isfinite(np.asarray(x)), v * 0.05, 0.0)
   if name == "increments":
-    v = v * np.array([0.02, 0.02, 0.002])
+    # A standing-still step is a kink (its length |u|), and moving it either way makes it a
+    # moving step (the tracking check counts those): no difference quotient of the gradient.
+    v = v * np.array([0.02, 0.02, 0.002]) * np.any(np.asarray(x) != 0, axis=-1, keepdims=True)
   return jnp.asarray(v)
 
 
@@ -243,6 +245,32 @@ def test_fuse_batch_gradients_are_those_of_each_trajectory(mode):
       np.testing.assert_allclose(float(a), float(b), rtol=1e-7, atol=1e-12)
 
 
+def _streaming_value_and_grad(graph, weights, mode):
+  """Value and gradient of `_loss` of the poses `streaming.step` returns, scanned over frames."""
+  top = P.filter_top if mode == "default" else 1
+
+  @jax.jit
+  @jax.value_and_grad
+  def value_and_grad(args):
+    params = args["params"]
+    obs_nodes, obs_probs = observations_from_probs(args["probs"], top)
+    rel = _relative_obs(args["relative"], obs_nodes)
+    origin = jnp.zeros(3, jnp.float64)
+    state = streaming.init(origin, graph, params, mode)
+
+    def body(state, xs):
+      inc, obs_n, obs_p, obs_rel = xs
+      state, pose, _ = streaming.step(state, inc, obs_n, obs_p, graph, params, mode, obs_rel,
+                                      True)
+      return state, pose
+
+    _, poses = jax.lax.scan(body, state, (args["increments"], obs_nodes[1:], obs_probs[1:],
+                                          rel[1:]))
+    return _loss(jnp.concatenate([origin[None], poses]), weights)
+
+  return value_and_grad
+
+
 @pytest.mark.parametrize("mode", ["default", "paper"])
 def test_streaming_step_gradients_match_finite_differences(corridor, mode):
   """The per-frame localizer's step, scanned over the corridor, differentiated end to end."""
@@ -250,28 +278,7 @@ def test_streaming_step_gradients_match_finite_differences(corridor, mode):
   n = 64
   graph = build_graph(nodes, P.filter_neighbours)
   with enable_x64():
-    weights = _weights(n)
-    top = P.filter_top if mode == "default" else 1
-
-    @jax.jit
-    @jax.value_and_grad
-    def value_and_grad(args):
-      params = args["params"]
-      obs_nodes, obs_probs = observations_from_probs(args["probs"], top)
-      rel = _relative_obs(args["relative"], obs_nodes)
-      origin = jnp.zeros(3, jnp.float64)
-      state = streaming.init(origin, graph, params, mode)
-
-      def body(state, xs):
-        inc, obs_n, obs_p, obs_rel = xs
-        state, pose, _ = streaming.step(state, inc, obs_n, obs_p, graph, params, mode, obs_rel,
-                                        True)
-        return state, pose
-
-      _, poses = jax.lax.scan(body, state, (args["increments"], obs_nodes[1:], obs_probs[1:],
-                                            rel[1:]))
-      return _loss(jnp.concatenate([origin[None], poses]), weights)
-
+    value_and_grad = _streaming_value_and_grad(graph, _weights(n), mode)
     args = {"increments": jnp.asarray(vo[:n - 1]), "probs": jnp.asarray(probs[:n]),
             "relative": jnp.asarray(relative[:n]), "params": _params64()}
     names = ["increments", "probs", "params"] + (["relative"] if mode == "default" else [])
