@@ -112,8 +112,12 @@ class VONet(nn.Module):
   def __init__(self, in_channels=3, *, stem_features=(32, 64), block_layers=(4, 4, 4),
                fusion_layers=4, growth_rate=16, bn_size=None, compression=0.5,
                spp_levels=(1, 2, 4), hidden=256, head_hidden=128, dropout=0.2, act="elu",
-               fc_norm=False, input_norm="dataset"):
+               fc_norm=False, input_norm="dataset", correlation=None, correlation_features=32):
     super().__init__()
+    if correlation is not None:
+      raise ValueError("the PyTorch reference VONet is the paper's network: it has no cost "
+                       f"volume (correlation=None), got correlation={correlation!r}")
+    del correlation_features  # the width of the cost volume's convolutions, unused without it
     self.input_norm = L.check_input_norm(input_norm)
     mods = [nn.Conv2d(in_channels, stem_features[0], 7, 2, 3, bias=False),
             nn.BatchNorm2d(stem_features[0], **_BN), _act(act),
