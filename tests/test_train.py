@@ -479,7 +479,7 @@ def test_varied_protocol_configs():
   assert topo.baseline_configs.deepvo.train_runs == runs
   assert topo.baseline_configs.vonet_rgbd.train_runs == runs
   assert topo.baseline_configs.vonet_rgbd.model == "vonet_rgbd"
-  with pytest.raises(ValueError, match="varied"):
+  with pytest.raises(ConfigError, match="varied"):
     configs.load(str(REPO / "experiments/configs/vonet.py:quick,fast"))
 
 
